@@ -1,0 +1,376 @@
+"""Online learners for the locomotion benchmarks: one seeded stable-baselines3
+run per task, trained in resumable chunks, leaving a learning history.
+
+Usage (from the repository root, after ``. scripts/env.sh``)::
+
+    python benchmarks/learners.py hopper                      # to the task's budget
+    python benchmarks/learners.py hopper --until-steps 300000 # a chunk, by steps
+    python benchmarks/learners.py hopper --chunk-s 3600       # a chunk, by wall clock
+    python benchmarks/learners.py --status                    # where every learner stands
+
+Run it again with the same task and it picks up where it stopped.
+
+What it keeps, and where:
+
+* ``out/learners/<task>/`` (not committed): what resuming needs. The
+  stable-baselines3 model (``model.zip``, optimiser state included), the
+  ``VecNormalize`` statistics (``vecnormalize.pkl``), the replay buffer for an
+  off-policy learner (``replay_buffer.pkl``) and ``state.json`` (episodes
+  finished since the last snapshot, the next snapshot's index, wall time so
+  far). These are stable-baselines3's own pickle-based formats; they never
+  leave ``out/``.
+* ``learners/<task>/`` (committed): the learning history.
+  ``snapshot_NNNN.safetensors`` holds the actor at that point of training
+  (weights in float16, to keep a task within a few MB) and the observation
+  normaliser's mean and variance as they were then (float64). Rollouts that
+  regenerate corpora must use these float16-rounded weights.
+  ``log.json`` lists every snapshot: its env step, the wall time so far, and
+  every training episode (return and length, from stable-baselines3's
+  ``Monitor``, so undiscounted raw reward) that finished since the previous
+  snapshot. Snapshot 0 is the untrained policy at step 0. The episodes that
+  the learner ran *after* snapshot k are those listed under snapshot k + 1.
+
+A chunk is saved at every snapshot and when it ends, so killing a learner
+loses at most one snapshot interval. An interrupted run resumes from its last
+saved state; snapshots past that state (written just before the kill) are
+written again. A resumed run is seeded (seed + number of chunks before it) but
+is not bit-for-bit the run an uninterrupted chunk would have made: PPO's
+rollout and the episode in progress are dropped at the stop.
+
+Why PPO: measured on this machine kind (2 cores, stable-baselines3 2.9,
+Hopper-v5, one env, CPU, 256x256 nets) SAC runs 31 env steps/s (1M steps in
+8.8 h), TD3 41/s, PPO 332/s (1M in 48 min). The COIL paper's learning
+histories come from SAC; ours come from PPO because only PPO fits a 1M-step
+budget in about an hour per task here. PPO's history is also one policy
+improving step by step, which is what COIL's "neighbouring policies" assume.
+The hyperparameters are rl-baselines3-zoo's tuned PPO settings for the
+MuJoCo v4 tasks (same model XML as v5), with its ``normalize: true``
+(VecNormalize on observations and rewards).
+
+Ant: Ant-v5's default observation includes 78 contact-force entries
+(``cfrc_ext``, 105 dims in all). We build it with
+``include_cfrc_ext_in_observation=False`` (27 dims: qpos without x, y, and
+qvel), as gym's Ant-v4 and most published results on v4 do, and because a
+robot does not publish those forces. The task spec in ``config/ant.yaml``
+assembles the same 27.
+
+Torch runs one thread per process; run at most one or two learners at a time
+on a 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+FORMAT = "oil-learner-snapshot/1"
+
+
+# --------------------------------------------------------------------------
+# The learners, one row per task.
+
+
+@dataclass(frozen=True)
+class Learner:
+    task: str
+    env_id: str
+    algo: str  # "ppo" (the only one exported to snapshots so far)
+    budget_steps: int
+    hyper: dict[str, Any]  # stable-baselines3 constructor arguments
+    net: tuple[int, ...] = (256, 256)
+    log_std_init: float = -2.0
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    seed: int = 0
+    snapshot_every: int = 50_000
+    notes: str = ""
+
+
+# rl-baselines3-zoo's tuned PPO values (hyperparams/ppo.yml, the MuJoCo v4
+# entries), with ReLU 256x256 policy and value nets, log_std_init -2 and no
+# orthogonal init; gamma also sets VecNormalize's reward discount.
+_ZOO_HOPPER = dict(
+    n_steps=512, batch_size=32, gamma=0.999, learning_rate=9.80828e-05,
+    ent_coef=0.00229519, clip_range=0.2, n_epochs=5, gae_lambda=0.99,
+    max_grad_norm=0.7, vf_coef=0.835671,
+)
+_ZOO_WALKER = dict(
+    n_steps=512, batch_size=32, gamma=0.99, learning_rate=5.05041e-05,
+    ent_coef=0.000585045, clip_range=0.1, n_epochs=20, gae_lambda=0.95,
+    max_grad_norm=1.0, vf_coef=0.871923,
+)
+_ZOO_HALFCHEETAH = dict(
+    n_steps=512, batch_size=64, gamma=0.98, learning_rate=2.0633e-05,
+    ent_coef=0.000401762, clip_range=0.1, n_epochs=20, gae_lambda=0.92,
+    max_grad_norm=0.8, vf_coef=0.58096,
+)
+
+LEARNERS: dict[str, Learner] = {
+    "hopper": Learner("hopper", "Hopper-v5", "ppo", 1_000_000, _ZOO_HOPPER),
+    "walker2d": Learner("walker2d", "Walker2d-v5", "ppo", 1_000_000, _ZOO_WALKER),
+    "halfcheetah": Learner("halfcheetah", "HalfCheetah-v5", "ppo", 1_000_000, _ZOO_HALFCHEETAH),
+    "ant": Learner(
+        "ant", "Ant-v5", "ppo", 1_000_000, _ZOO_HALFCHEETAH,
+        env_kwargs={"include_cfrc_ext_in_observation": False},
+        notes="zoo has no tuned PPO entry for Ant; HalfCheetah's values are used",
+    ),
+}
+
+
+# --------------------------------------------------------------------------
+# Files.
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _atomic_save(path: Path, save) -> None:
+    """save(tmp_path) then rename, so a kill never leaves a half file under ``path``."""
+    tmp = path.with_name(path.name + ".tmp" + path.suffix)
+    save(tmp)
+    os.replace(tmp, path)
+
+
+def actor_tensors(model) -> dict[str, "np.ndarray"]:
+    """The PPO actor as named arrays: hidden layers ``pi.<i>.weight/bias``, the
+    mean head ``mean.weight/bias`` and the state-independent ``log_std``.
+    The actor is mean = mean(relu(... relu(pi.0(obs)))), action ~ N(mean, exp(log_std)),
+    clipped to the action box by the caller."""
+    policy = model.policy
+    out: dict[str, np.ndarray] = {}
+    linears = [m for m in policy.mlp_extractor.policy_net if hasattr(m, "weight")]
+    for i, layer in enumerate(linears):
+        out[f"pi.{i}.weight"] = layer.weight.detach().cpu().numpy()
+        out[f"pi.{i}.bias"] = layer.bias.detach().cpu().numpy()
+    out["mean.weight"] = policy.action_net.weight.detach().cpu().numpy()
+    out["mean.bias"] = policy.action_net.bias.detach().cpu().numpy()
+    out["log_std"] = policy.log_std.detach().cpu().numpy()
+    return out
+
+
+def write_snapshot(path: Path, model, vecnorm, learner: Learner, index: int, steps: int) -> None:
+    from safetensors.numpy import save_file
+
+    tensors = {k: v.astype(np.float16) for k, v in actor_tensors(model).items()}
+    tensors["obs_mean"] = np.asarray(vecnorm.obs_rms.mean, dtype=np.float64)
+    tensors["obs_var"] = np.asarray(vecnorm.obs_rms.var, dtype=np.float64)
+    space = model.action_space
+    meta = {
+        "format": FORMAT,
+        "task": learner.task,
+        "env_id": learner.env_id,
+        "env_kwargs": json.dumps(learner.env_kwargs, sort_keys=True),
+        "algo": learner.algo,
+        "index": str(index),
+        "env_steps": str(steps),
+        "activation": "relu",
+        "obs_clip": repr(float(vecnorm.clip_obs)),
+        "obs_epsilon": repr(float(vecnorm.epsilon)),
+        "action_low": json.dumps([float(x) for x in space.low]),
+        "action_high": json.dumps([float(x) for x in space.high]),
+    }
+    _atomic_save(path, lambda p: save_file(tensors, str(p), metadata=meta))
+
+
+# --------------------------------------------------------------------------
+# The run.
+
+
+class _History:
+    """The committed log plus the resumable state: what the callback appends to."""
+
+    def __init__(self, learner: Learner, state_dir: Path, snap_dir: Path):
+        self.learner, self.state_dir, self.snap_dir = learner, state_dir, snap_dir
+        self.log_path = snap_dir / "log.json"
+        self.state_path = state_dir / "state.json"
+        state = json.loads(self.state_path.read_text()) if self.state_path.exists() else {}
+        self.next_index = int(state.get("next_index", 0))
+        self.pending_returns: list[float] = state.get("pending_returns", [])
+        self.pending_lengths: list[int] = state.get("pending_lengths", [])
+        self.wall_s = float(state.get("wall_s", 0.0))
+        self.chunks = int(state.get("chunks", 0))
+        log = json.loads(self.log_path.read_text()) if self.log_path.exists() else None
+        snapshots = log["snapshots"] if log else []
+        # Snapshots written after the last saved state (a kill in between) are redone.
+        self.snapshots: list[dict[str, Any]] = snapshots[: self.next_index]
+
+    def log_document(self) -> dict[str, Any]:
+        ln = self.learner
+        return {
+            "task": ln.task,
+            "env_id": ln.env_id,
+            "env_kwargs": ln.env_kwargs,
+            "algo": ln.algo,
+            "library": "stable-baselines3",
+            "hyperparameters": {**ln.hyper, "net": list(ln.net), "log_std_init": ln.log_std_init,
+                                "normalize": "VecNormalize(obs, reward)", "seed": ln.seed},
+            "budget_steps": ln.budget_steps,
+            "snapshot_every": ln.snapshot_every,
+            "notes": ln.notes,
+            "snapshots": self.snapshots,
+        }
+
+    def snapshot(self, model, vecnorm, steps: int, wall_s: float) -> None:
+        index = self.next_index
+        name = f"snapshot_{index:04d}.safetensors"
+        write_snapshot(self.snap_dir / name, model, vecnorm, self.learner, index, steps)
+        self.snapshots.append({
+            "index": index,
+            "file": name,
+            "env_steps": int(steps),
+            "wall_s": round(wall_s, 1),
+            "episodes_since_previous": len(self.pending_returns),
+            "returns_since_previous": [round(r, 3) for r in self.pending_returns],
+            "lengths_since_previous": list(self.pending_lengths),
+        })
+        self.pending_returns, self.pending_lengths = [], []
+        self.next_index += 1
+        _atomic_write_text(self.log_path, json.dumps(self.log_document(), indent=1) + "\n")
+
+    def save_state(self, model, vecnorm, wall_s: float) -> None:
+        _atomic_save(self.state_dir / "model.zip", lambda p: model.save(str(p)))
+        _atomic_save(self.state_dir / "vecnormalize.pkl", lambda p: vecnorm.save(str(p)))
+        if hasattr(model, "replay_buffer") and model.replay_buffer is not None:
+            _atomic_save(self.state_dir / "replay_buffer.pkl", lambda p: model.save_replay_buffer(str(p)))
+        state = {
+            "num_timesteps": int(model.num_timesteps),
+            "next_index": self.next_index,
+            "pending_returns": self.pending_returns,
+            "pending_lengths": self.pending_lengths,
+            "wall_s": wall_s,
+            "chunks": self.chunks,
+        }
+        _atomic_write_text(self.state_path, json.dumps(state) + "\n")
+
+
+def _make_env(learner: Learner, seed: int):
+    import gymnasium as gym
+    from stable_baselines3.common.env_util import make_vec_env
+
+    return make_vec_env(lambda: gym.make(learner.env_id, **learner.env_kwargs), n_envs=1, seed=seed)
+
+
+def _callback(history: _History, vecnorm, chunk_s: float | None, wall0: float, t0: float):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Snapshots(BaseCallback):
+        """Logs finished episodes, snapshots every ``snapshot_every`` steps, stops a chunk."""
+
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                if "episode" in info:
+                    history.pending_returns.append(float(info["episode"]["r"]))
+                    history.pending_lengths.append(int(info["episode"]["l"]))
+            steps = self.model.num_timesteps
+            wall = wall0 + time.monotonic() - t0
+            if steps >= history.next_index * history.learner.snapshot_every:
+                history.snapshot(self.model, vecnorm, steps, wall)
+                history.save_state(self.model, vecnorm, wall)
+            # learn() itself stops at ``until``, after training on the last rollout.
+            return chunk_s is None or time.monotonic() - t0 < chunk_s
+
+    return Snapshots()
+
+
+def train(learner: Learner, until: int, chunk_s: float | None, state_root: Path, snap_root: Path) -> dict[str, Any]:
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    if learner.algo != "ppo":
+        raise SystemExit(f"{learner.task}: algo {learner.algo!r} is not supported yet (ppo only)")
+    torch.set_num_threads(1)
+    state_dir, snap_dir = state_root / learner.task, snap_root / learner.task
+    state_dir.mkdir(parents=True, exist_ok=True)
+    snap_dir.mkdir(parents=True, exist_ok=True)
+    history = _History(learner, state_dir, snap_dir)
+    seed = learner.seed + history.chunks  # a resumed chunk draws fresh, still seeded, randomness
+    env = _make_env(learner, seed)
+    resumed = (state_dir / "model.zip").exists() and history.state_path.exists()
+    if resumed:
+        vecnorm = VecNormalize.load(str(state_dir / "vecnormalize.pkl"), env)
+        vecnorm.training, vecnorm.norm_reward = True, True
+        model = PPO.load(str(state_dir / "model.zip"), env=vecnorm, device="cpu")
+        model.set_random_seed(seed)
+    else:
+        vecnorm = VecNormalize(env, norm_obs=True, norm_reward=True, gamma=learner.hyper["gamma"])
+        model = PPO(
+            "MlpPolicy", vecnorm, seed=seed, device="cpu", verbose=0, **learner.hyper,
+            policy_kwargs=dict(log_std_init=learner.log_std_init, ortho_init=False,
+                               activation_fn=torch.nn.ReLU,
+                               net_arch=dict(pi=list(learner.net), vf=list(learner.net))),
+        )
+    start = int(model.num_timesteps)
+    t0, wall0 = time.monotonic(), history.wall_s
+    if history.next_index == 0:  # the untrained policy, step 0
+        history.snapshot(model, vecnorm, 0, wall0)
+        history.save_state(model, vecnorm, wall0)
+    if start < until:
+        callback = _callback(history, vecnorm, chunk_s, wall0, t0)
+        model.learn(total_timesteps=until - start, callback=callback, reset_num_timesteps=False)
+    history.chunks += 1
+    wall = wall0 + time.monotonic() - t0
+    history.save_state(model, vecnorm, wall)
+    steps = int(model.num_timesteps)
+    rate = (steps - start) / max(time.monotonic() - t0, 1e-9)
+    return {"task": learner.task, "resumed": resumed, "from_steps": start, "env_steps": steps,
+            "steps_per_s": round(rate, 1), "snapshots": history.next_index, "wall_s": round(wall, 1)}
+
+
+def status(state_root: Path, snap_root: Path) -> list[dict[str, Any]]:
+    rows = []
+    for task, learner in LEARNERS.items():
+        log_path = snap_root / task / "log.json"
+        if not log_path.exists():
+            rows.append({"task": task, "snapshots": 0})
+            continue
+        snaps = json.loads(log_path.read_text())["snapshots"]
+        last = snaps[-1]
+        recent = [r for s in snaps[-2:] for r in s["returns_since_previous"]][-20:]
+        state_path = state_root / task / "state.json"
+        state = json.loads(state_path.read_text()) if state_path.exists() else {}
+        rows.append({
+            "task": task, "snapshots": len(snaps), "snapshot_steps": last["env_steps"],
+            "state_steps": state.get("num_timesteps"), "budget": learner.budget_steps,
+            "wall_s": state.get("wall_s", last["wall_s"]),
+            "recent_train_return": round(float(np.mean(recent)), 1) if recent else None,
+        })
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("task", nargs="?", choices=sorted(LEARNERS))
+    ap.add_argument("--until-steps", type=int, help="train until this many env steps in all (default: the budget)")
+    ap.add_argument("--chunk-s", type=float, help="stop this chunk after this many seconds of wall clock")
+    ap.add_argument("--snapshot-every", type=int, help="env steps between snapshots (default: the task's)")
+    ap.add_argument("--state", type=Path, default=ROOT / "out" / "learners", help="resumable state (not committed)")
+    ap.add_argument("--snapshots", type=Path, default=ROOT / "learners", help="committed snapshots and logs")
+    ap.add_argument("--status", action="store_true", help="print where each learner stands and exit")
+    args = ap.parse_args(argv)
+    if args.status:
+        print(json.dumps(status(args.state, args.snapshots), indent=1))
+        return 0
+    if args.task is None:
+        ap.error("a task is needed (or --status)")
+    learner = LEARNERS[args.task]
+    if args.snapshot_every:
+        learner = replace(learner, snapshot_every=args.snapshot_every)
+    until = args.until_steps if args.until_steps is not None else learner.budget_steps
+    print(json.dumps(train(learner, until, args.chunk_s, args.state, args.snapshots)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

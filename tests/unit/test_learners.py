@@ -1,0 +1,94 @@
+"""benchmarks/learners.py: the online learners stop, resume and keep a history.
+
+A real stable-baselines3 PPO on Hopper-v5 with a tiny budget (a few thousand
+env steps), run twice through the command line as a user runs it.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+REPO = Path(__file__).resolve().parent.parent.parent
+SCRIPT = REPO / "benchmarks" / "learners.py"
+
+
+def learner(tmp: Path, *args: str) -> dict:
+    cmd = [sys.executable, str(SCRIPT), "hopper", "--snapshot-every", "512",
+           "--state", str(tmp / "state"), "--snapshots", str(tmp / "snap"), *args]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def two_chunks(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("learner")
+    first = learner(tmp, "--until-steps", "1024")
+    state_after_first = json.loads((tmp / "state" / "hopper" / "state.json").read_text())
+    second = learner(tmp, "--until-steps", "2048")
+    return tmp, first, state_after_first, second
+
+
+def test_a_stopped_learner_resumes_where_it_left_off(two_chunks):
+    tmp, first, state1, second = two_chunks
+    assert (first["resumed"], first["from_steps"], first["env_steps"]) == (False, 0, 1024)
+    assert (second["resumed"], second["from_steps"], second["env_steps"]) == (True, 1024, 2048)
+    assert state1["num_timesteps"] == 1024 and state1["next_index"] == 3
+    log = json.loads((tmp / "snap" / "hopper" / "log.json").read_text())
+    snaps = log["snapshots"]
+    # Numbering and step counts continue across the stop; nothing is written twice.
+    assert [s["index"] for s in snaps] == [0, 1, 2, 3, 4]
+    assert [s["env_steps"] for s in snaps] == [0, 512, 1024, 1536, 2048]
+    assert sorted(p.name for p in (tmp / "snap" / "hopper").iterdir()) == [
+        "log.json", *[f"snapshot_{i:04d}.safetensors" for i in range(5)]]
+    # Every finished training episode is logged once, with the raw return.
+    for s in snaps[1:]:
+        assert s["episodes_since_previous"] == len(s["returns_since_previous"]) > 0
+        assert len(s["lengths_since_previous"]) == s["episodes_since_previous"]
+    assert snaps[0]["episodes_since_previous"] == 0
+    state2 = json.loads((tmp / "state" / "hopper" / "state.json").read_text())
+    steps_logged = sum(sum(s["lengths_since_previous"]) for s in snaps) + sum(state2["pending_lengths"])
+    assert steps_logged <= 2048
+    assert state2["chunks"] == 2 and state2["num_timesteps"] == 2048
+
+
+def test_a_snapshot_is_the_learners_actor_in_float16(two_chunks, tmp_path):
+    """A snapshot's actor, evaluated by hand, is the sb3 policy's mean action
+    (to float16 rounding) on VecNormalize-normalised observations."""
+    import importlib.util
+
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    spec = importlib.util.spec_from_file_location("learners", SCRIPT)
+    learners = importlib.util.module_from_spec(spec)
+    sys.modules["learners"] = learners  # dataclasses look their module up
+    spec.loader.exec_module(learners)
+    tmp, *_ = two_chunks
+    state = tmp / "state" / "hopper"
+    model = PPO.load(str(state / "model.zip"), device="cpu")
+    vecnorm = VecNormalize.load(str(state / "vecnormalize.pkl"), learners._make_env(learners.LEARNERS["hopper"], 0))
+    learners.write_snapshot(tmp_path / "s.safetensors", model, vecnorm, learners.LEARNERS["hopper"], 9, 2048)
+    snap = load_file(str(tmp_path / "s.safetensors"))
+    assert snap["pi.0.weight"].dtype == np.float16 and snap["obs_mean"].dtype == np.float64
+    assert not np.allclose(snap["obs_var"], 1.0)  # the normaliser's statistics, not defaults
+    rng = np.random.default_rng(0)
+    raw = rng.normal(size=(16, 11)) * 2.0
+    obs = np.clip((raw - snap["obs_mean"]) / np.sqrt(snap["obs_var"] + 1e-8), -10, 10)
+    np.testing.assert_allclose(obs, vecnorm.normalize_obs(raw), atol=1e-9)
+    h = obs.astype(np.float32)
+    for i in range(2):
+        h = np.maximum(h @ snap[f"pi.{i}.weight"].astype(np.float32).T + snap[f"pi.{i}.bias"], 0)
+    mean = h @ snap["mean.weight"].astype(np.float32).T + snap["mean.bias"]
+    with torch.no_grad():
+        want = model.policy.get_distribution(torch.as_tensor(obs, dtype=torch.float32)).distribution.mean.numpy()
+    np.testing.assert_allclose(mean, want, atol=2e-2)
+    np.testing.assert_allclose(snap["log_std"].astype(np.float32), model.policy.log_std.detach().numpy(), atol=1e-2)
