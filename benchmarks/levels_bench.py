@@ -29,7 +29,7 @@ except ImportError:  # not installed: use the source tree
 import numpy as np
 
 from oil_nodes.sim import LEVELS, TASKS, evaluate, make_demonstrator, make_task, random_policy
-from oil_nodes.sim.tasks import normalized_score
+from oil_nodes.sim.tasks import BUNDLED, normalized_score
 
 SKILLS = (0.0, 0.25, 0.5, 0.75, 1.0)
 LEVEL_SEED0 = 1000  # held out from the reference seeds 0..99
@@ -102,7 +102,7 @@ def print_table(results: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--tasks", nargs="*", default=list(TASKS), choices=list(TASKS))
+    ap.add_argument("--tasks", nargs="*", default=list(BUNDLED), choices=list(BUNDLED))
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--reference-episodes", type=int, default=100)
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here (atomically)")

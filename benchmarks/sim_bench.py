@@ -25,7 +25,7 @@ from oil_nodes import procs
 from oil_nodes.nodes.clients import SimClient
 from oil_nodes.sim.demonstrators import make_demonstrator
 from oil_nodes.sim.evaluate import evaluate
-from oil_nodes.sim.tasks import TASKS, make_task
+from oil_nodes.sim.tasks import BUNDLED, make_task
 
 RESULTS = RESULTS_DIR / "sim.json"
 
@@ -75,7 +75,7 @@ def main() -> int:
     episodes = {"reacher": 4 if args.quick else 40, "inverted_double_pendulum": 1 if args.quick else 5}
     logs = Path(tempfile.mkdtemp(prefix="oil_sim_bench_"))
     results = {}
-    for task in TASKS:
+    for task in BUNDLED:  # the locomotion tasks have no analytic demonstrators
         ros_rate, ros_steps = over_ros(task, episodes[task], logs)
         local_rate, local_steps = in_process(task, episodes[task])
         results[task] = {"episodes": episodes[task], "steps": ros_steps,

@@ -170,6 +170,31 @@ def test_synthetic_episode_alignment(tmp_path):
     assert ds.episodes[0].label == "expert"
 
 
+def test_omit_clip_and_order_read_the_same_from_a_bag_as_live(tmp_path):
+    """Ingest's batch decoder applies a spec's omit, clip and observation_order
+    exactly as the live path (TaskSpec.observation_vector) does."""
+    messages = synthetic_messages(steps=10)
+    for k, (topic, mtype, t, msg) in enumerate(messages):
+        if topic == "/joint_states":
+            msg.velocity = np.array([-40.0 + 8 * k, 0.3 * k])
+    obs0 = yaml.safe_load((CONFIG / "reacher.yaml").read_text())["observation"]
+    obs0[0]["omit"] = {"position": ["joint0"]}
+    obs0[0]["clip"] = {"velocity": [-10.0, 10.0]}
+    spec_path = spec_with(tmp_path, observation=obs0,
+                          observation_order=["/target", "/joint_states/velocity", "/joint_states/position"])
+    bag = write_bag(tmp_path / "ok", messages)
+    ingest([bag], spec_path, tmp_path / "d.oilds")
+    ds = Dataset.load(tmp_path / "d.oilds")
+    spec = TaskSpec.load(spec_path)
+    live = []
+    for topic, _, t, msg in messages:
+        if topic == "/joint_states":
+            live.append(spec.observation_vector({"/joint_states": msg, "/target": point(t)}))
+    assert ds.observations.shape == (10, 5)
+    np.testing.assert_array_equal(ds.observations, np.array(live[:10]))
+    assert np.abs(ds.observations[:, 2]).max() == 10.0  # clipped
+
+
 def test_per_bag_and_gap_episodes(tmp_path):
     msgs = [m for m in synthetic_messages(steps=10) if m[0] != "/episode"]
     later = [(topic, mt, t + 5 * 10**9, type(msg)(**{**msg.__dict__, "header": header(t + 5 * 10**9)})

@@ -20,10 +20,10 @@ from oil_nodes.sim import (
     run_episode,
 )
 from oil_nodes.sim.demonstrators import LEVEL_FLAWS, linearize, skill_flaws
-from oil_nodes.sim.tasks import config_path
+from oil_nodes.sim.tasks import BUNDLED, config_path
 from oil_nodes.spec import TaskSpec
 
-TASK_NAMES = list(TASKS)
+TASK_NAMES = list(BUNDLED)  # the locomotion tasks: tests/unit/test_locomotion.py
 # Seeds for the quality checks (held out from the reference seeds 0..99).
 SEEDS = {"reacher": range(1000, 1010), "inverted_double_pendulum": range(1000, 1004)}
 

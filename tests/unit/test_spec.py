@@ -201,6 +201,18 @@ BAD_SPECS = [
     ("episodes", {"from": "per_bag", "gap_s": 1.0}, "episodes.gap_s: does not apply to episodes from per_bag"),
     ("labels", {"default": "good"}, "labels.default: 'good' is not one of expert, unlabelled"),
     ("on_stale", "ignore", "on_stale: 'ignore' is not one of drop, keep"),
+    ("observation.0.omit", {"position": ["wrist"]}, "observation[0].omit.position: joint(s) ['wrist'] are not in this entry's joints"),
+    ("observation.0.omit", {"effort": ["elbow"]}, "observation[0].omit.effort: unknown key"),
+    ("observation.0.omit", {"position": ["shoulder", "elbow"], "velocity": ["shoulder", "elbow"]},
+     "observation[0].omit: leaves nothing of the topic"),
+    ("observation.1.omit", {"point.x": ["a"]}, "observation[1].omit: omit applies to JointState joints only"),
+    ("observation.0.clip", {"velocity": [1.0, -1.0]}, "observation[0].clip.velocity: low must be < high"),
+    ("observation.0.clip", {"velocity": 10}, "observation[0].clip.velocity: expected [low, high]"),
+    ("observation.1.clip", {"point.z": [0, 1]}, "observation[1].clip.point.z: unknown key"),
+    ("observation_order", ["/target", "/joint_states/pos"], "observation_order: no prefix matches ['/joint_states/velocity/shoulder'"),
+    ("observation_order", ["/target", "/nothing"], "observation_order[1]: '/nothing' starts none of"),
+    ("observation_order", ["/target", "/joint_states", "/joint_states/velocity"],
+     "observation_order[2]: /joint_states/velocity/shoulder is also matched by '/joint_states'"),
 ]
 
 
@@ -210,6 +222,29 @@ def test_bad_spec_names_the_key(path, value, message):
         TaskSpec.from_dict(edit(path, value), source="bad.yaml")
     assert str(err.value).startswith("task spec bad.yaml: ")
     assert message in str(err.value)
+
+
+def test_omit_clip_and_observation_order_shape_the_vector():
+    """A JointState entry can leave joints out of one field and clip another;
+    observation_order then moves whole groups of names (gymnasium's layouts)."""
+    d = example_dict()
+    d["observation"][0]["omit"] = {"position": ["shoulder"]}
+    d["observation"][0]["clip"] = {"velocity": [-10.0, 10.0]}
+    d["observation_order"] = ["/joint_states/position", "/target", "/joint_states/velocity"]
+    spec = TaskSpec.from_dict(d)
+    assert spec.obs_dim == 5
+    assert spec.observation_names() == [
+        "/joint_states/position/elbow", "/target/point.x", "/target/point.y",
+        "/joint_states/velocity/shoulder", "/joint_states/velocity/elbow"]
+    latest = {"/joint_states": joint_state(["elbow", "shoulder"], [0.2, 0.1], [-30.0, 3.0]),
+              "/target": point_stamped(0.5, 0.6)}
+    np.testing.assert_array_equal(spec.observation_vector(latest), [0.2, 0.5, 0.6, 3.0, -10.0])
+    latest["/joint_states"] = joint_state(["elbow", "shoulder"], [0.2, 0.1], [float("nan"), 3.0])
+    assert np.isnan(spec.observation_vector(latest)[-1])  # clipping keeps NaN for on_nonfinite
+    plain = TaskSpec.from_dict(example_dict())
+    assert any("clip" in line for line in spec.differences(plain))
+    with pytest.raises(MessageError, match="omits values"):
+        spec.observation[0].to_message([0.2, 3.0, -10.0], SimpleNamespace())
 
 
 def test_unreadable_and_invalid_yaml_files(tmp_path):

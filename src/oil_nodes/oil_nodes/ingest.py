@@ -234,7 +234,7 @@ class TopicBuffer:
     def _vectors(self, out: dict) -> np.ndarray:
         src, n = self.src, len(self.raws)
         if src.is_joint_state:
-            values = np.empty((n, src.dim))
+            values = np.empty((n, src.raw_dim))
             names = out["name"]
             groups: dict[tuple, list[int]] = {}
             for i, key in enumerate(names):
@@ -253,14 +253,14 @@ class TopicBuffer:
                         raise self.fail(f"message {self.offset + rows[0]}: topic {src.topic}: field {fname} has "
                                         f"{arr.shape[1]} values for {len(key)} joint names")
                     values[rows_a, f * len(cols):(f + 1) * len(cols)] = arr[rows_a][:, cols]
-            return values
+            return src.finish(values)
         if src.is_array:
             arr = out[src.fields[0]]
             if arr.shape[1] != src.size:
                 raise self.fail(f"message {self.offset}: topic {src.topic}: field {src.fields[0]} has "
                                 f"{arr.shape[1]} values, the spec expects {src.size}")
-            return np.asarray(arr, dtype=np.float64)
-        return np.stack([np.asarray(out[f], dtype=np.float64) for f in src.fields], axis=1)
+            return src.finish(np.asarray(arr, dtype=np.float64))
+        return src.finish(np.stack([np.asarray(out[f], dtype=np.float64) for f in src.fields], axis=1))
 
     def _vectors_one_by_one(self, log_times: np.ndarray) -> np.ndarray:
         values = np.empty((len(self.raws), self.src.dim))
@@ -467,7 +467,7 @@ def sample_episode(bag: BagData, span: EpisodeSpan, spec: TaskSpec, counts: Coun
         parts.append(stream.values[np.maximum(idx, 0)])
         if src.max_age_s is not None:
             stale |= (grid - stream.times[np.maximum(idx, 0)]) > src.max_age_s * 1e9
-    observations = np.concatenate(parts, axis=1)
+    observations = spec.assemble(parts)
     nxt = grid + period
     a = np.searchsorted(bag.action.times, grid, side="left")  # first command at or after t_k
     a_end = np.searchsorted(bag.action.times, nxt, side="left")

@@ -107,15 +107,35 @@ class TopicFields:
         return self.size is not None
 
     @property
-    def dim(self) -> int:
+    def raw_dim(self) -> int:
+        """How many numbers are read from one message (before ``finish``)."""
         if self.is_joint_state:
             return len(self.joints) * len(self.fields)
         if self.is_array:
             return self.size
         return len(self.fields)
 
+    @property
+    def dim(self) -> int:
+        return self.raw_dim
+
+    def finish(self, raw: np.ndarray) -> np.ndarray:
+        """Raw numbers (``(..., raw_dim)``) to the vector; the identity here."""
+        return raw
+
+    def raw_fields(self) -> list[str]:
+        """The field (JointState field, array field or dotted path) of each raw number."""
+        if self.is_joint_state:
+            return [f for f in self.fields for _ in self.joints]
+        if self.is_array:
+            return [self.fields[0]] * self.size
+        return list(self.fields)
+
     def names(self) -> list[str]:
-        """A label per vector element, e.g. ``/joint_states/position/elbow``."""
+        return self.raw_names()
+
+    def raw_names(self) -> list[str]:
+        """A label per raw number, e.g. ``/joint_states/position/elbow``."""
         if self.is_joint_state:
             return [f"{self.topic}/{f}/{j}" for f in self.fields for j in self.joints]
         if self.is_array:
@@ -129,6 +149,10 @@ class TopicFields:
 
     def to_vector(self, msg: Any) -> np.ndarray:
         """The numbers of one message, in spec order (float64)."""
+        return self.finish(self.read_raw(msg))
+
+    def read_raw(self, msg: Any) -> np.ndarray:
+        """The raw numbers of one message (``raw_dim``), before ``finish``."""
         if self.is_joint_state:
             return self._joint_state_to_vector(msg)
         if self.is_array:
@@ -167,6 +191,8 @@ class TopicFields:
     def to_message(self, vector: Sequence[float], msg: Any) -> Any:
         """Write ``vector`` into ``msg`` (a fresh message instance) and return it."""
         vector = np.asarray(vector, dtype=np.float64)
+        if self.dim != self.raw_dim:
+            raise MessageError(f"topic {self.topic}: the spec omits values of it; a message cannot be written back")
         if vector.shape != (self.dim,):
             raise MessageError(
                 f"topic {self.topic}: vector of shape {vector.shape}, the spec expects ({self.dim},)"
@@ -189,6 +215,45 @@ class ObservationSource(TopicFields):
     # Older than this (seconds) at sample time makes the sample stale;
     # None: never stale (a latched topic, such as a target set once per episode).
     max_age_s: float | None = None
+    # JointState only: (field, joints) pairs left out of the vector, e.g. the
+    # planar walkers' x position (gymnasium leaves it out of the observation).
+    omit: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    # (field, low, high): the field's values are clipped to [low, high] in the
+    # vector, e.g. gymnasium's Hopper and Walker2d clip velocities to +-10.
+    clip: tuple[tuple[str, float, float], ...] = ()
+
+    def _keep(self) -> np.ndarray:
+        """Indices of the raw numbers that stay in the vector."""
+        if not self.omit:
+            return np.arange(self.raw_dim)
+        left_out = {(f, j) for f, joints in self.omit for j in joints}
+        pairs = [(f, j) for f in self.fields for j in self.joints]
+        return np.array([i for i, p in enumerate(pairs) if p not in left_out], dtype=int)
+
+    @property
+    def dim(self) -> int:
+        return len(self._keep())
+
+    def names(self) -> list[str]:
+        raw = self.raw_names()
+        return [raw[i] for i in self._keep()]
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-element clip bounds of the vector (-inf, inf where none)."""
+        fields = [self.raw_fields()[i] for i in self._keep()]
+        lo, hi = np.full(len(fields), -np.inf), np.full(len(fields), np.inf)
+        for f, low, high in self.clip:
+            at = [i for i, name in enumerate(fields) if name == f]
+            lo[at], hi[at] = low, high
+        return lo, hi
+
+    def finish(self, raw: np.ndarray) -> np.ndarray:
+        """Leave out the omitted joints, then clip."""
+        out = raw[..., self._keep()] if self.omit else raw
+        if self.clip:
+            lo, hi = self.bounds()
+            out = np.clip(out, lo, hi)  # NaN stays NaN: on_nonfinite still sees it
+        return out
 
 
 @dataclass(frozen=True)
@@ -229,6 +294,9 @@ class TaskSpec:
     on_stale: str = "drop"
     on_nonfinite: str = "reject"
     description: str = ""
+    # observation_order: where each element of the concatenated entries goes
+    # (vector[i] = concatenated[order[i]]); () keeps the entries' order.
+    order: tuple[int, ...] = ()
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     # ---- loading ------------------------------------------------------
@@ -276,7 +344,8 @@ class TaskSpec:
         return 1.0 / self.rate_hz
 
     def observation_names(self) -> list[str]:
-        return [n for s in self.observation for n in s.names()]
+        names = [n for s in self.observation for n in s.names()]
+        return [names[i] for i in self.order] if self.order else names
 
     def observation_topics(self) -> list[str]:
         return [s.topic for s in self.observation]
@@ -288,7 +357,15 @@ class TaskSpec:
             if src.topic not in latest:
                 raise MessageError(f"topic {src.topic}: no message received yet")
             parts.append(src.to_vector(latest[src.topic]))
-        return np.concatenate(parts) if parts else np.empty(0)
+        return self.assemble(parts)
+
+    def assemble(self, parts: Sequence[np.ndarray]) -> np.ndarray:
+        """The observation from each entry's numbers (``(..., dim)`` arrays, one
+        per entry, in entry order): concatenated, then put in ``observation_order``."""
+        if not parts:
+            return np.empty(0)
+        out = np.concatenate(parts, axis=-1)
+        return out[..., self.order] if self.order else out
 
     def action_vector(self, msg: Any) -> np.ndarray:
         return self.action.to_vector(msg)
@@ -311,6 +388,8 @@ class TaskSpec:
         for a, b in zip(self.observation, other.observation):
             if a.type != b.type:
                 out.append(f"observation {a.topic}: type {a.type} != {b.type}")
+            if a.clip != b.clip:
+                out.append(f"observation {a.topic}: clip {list(a.clip)} != {list(b.clip)}")
         if self.action.names() != other.action.names() or self.action.type != other.action.type:
             out.append(
                 f"action: {self.action.type} {self.action.names()} != "
@@ -331,7 +410,7 @@ class TaskSpec:
 class _SpecParser:
     TOP_KEYS = {
         "version", "task", "description", "rate_hz", "observation", "action",
-        "reward", "episodes", "labels", "on_stale", "on_nonfinite",
+        "reward", "episodes", "labels", "on_stale", "on_nonfinite", "observation_order",
     }
 
     def __init__(self, source: str):
@@ -444,18 +523,27 @@ class _SpecParser:
         observation = []
         for i, item in enumerate(obs_items):
             key = f"observation[{i}]"
-            item = self.mapping(item, key, {"topic", "type", "joints", "fields", "size", "max_age_s"}, ["topic", "type"])
+            item = self.mapping(item, key, {"topic", "type", "joints", "fields", "size", "max_age_s", "omit", "clip"},
+                                ["topic", "type"])
             if "max_age_s" not in item:
                 max_age = DEFAULT_STALE_PERIODS / rate
             elif item["max_age_s"] is None:
                 max_age = None
             else:
                 max_age = self.number(item["max_age_s"], f"{key}.max_age_s", positive=True)
-            observation.append(self.topic_fields(item, key, ObservationSource, max_age_s=max_age))
+            src = self.topic_fields(item, key, ObservationSource, max_age_s=max_age)
+            omit = self.omit(item.get("omit"), f"{key}.omit", src)
+            clip = self.clip(item.get("clip"), f"{key}.clip", src)
+            src = ObservationSource(**{**src.__dict__, "omit": omit, "clip": clip})
+            if src.dim == 0:
+                raise self.fail(f"{key}.omit", "leaves nothing of the topic in the observation")
+            observation.append(src)
         topics = [s.topic for s in observation]
         for i, t in enumerate(topics):
             if topics.index(t) != i:
                 raise self.fail(f"observation[{i}].topic", f"{t} is listed twice; list all its fields in one entry")
+
+        order = self.order(d.get("observation_order"), "observation_order", observation)
 
         a = self.mapping(d["action"], "action", {"topic", "type", "joints", "fields", "size", "low", "high"}, ["topic", "type", "low", "high"])
         action = self.topic_fields(a, "action", ActionSpec, low=(), high=())
@@ -504,8 +592,62 @@ class _SpecParser:
             on_stale=self.choice(d.get("on_stale", "drop"), "on_stale", ON_STALE),
             on_nonfinite=self.choice(d.get("on_nonfinite", "reject"), "on_nonfinite", ON_NONFINITE),
             description=str(d.get("description", "")),
+            order=order,
             raw=data,
         )
+
+    def order(self, value: Any, key: str, observation: Sequence[ObservationSource]) -> tuple[int, ...]:
+        """observation_order: a list of name prefixes (``/joint_states/position``,
+        ``/odom/pose``); the vector takes the names that start with each prefix,
+        in entry order, prefix after prefix. Every name must match exactly one."""
+        if value is None:
+            return ()
+        prefixes = self.string_list(value, key)
+        names = [n for s in observation for n in s.names()]
+        order: list[int] = []
+        owner: dict[int, str] = {}
+        for i, prefix in enumerate(prefixes):
+            hits = [k for k, n in enumerate(names) if n.startswith(prefix)]
+            if not hits:
+                raise self.fail(f"{key}[{i}]", f"{prefix!r} starts none of the observation's names")
+            for k in hits:
+                if k in owner:
+                    raise self.fail(f"{key}[{i}]", f"{names[k]} is also matched by {owner[k]!r}")
+                owner[k] = prefix
+            order += hits
+        missing = [n for k, n in enumerate(names) if k not in owner]
+        if missing:
+            raise self.fail(key, f"no prefix matches {missing}")
+        return tuple(order)
+
+    def omit(self, value: Any, key: str, src: TopicFields) -> tuple[tuple[str, tuple[str, ...]], ...]:
+        if value is None:
+            return ()
+        if not src.is_joint_state:
+            raise self.fail(key, f"omit applies to JointState joints only, not {src.type}")
+        value = self.mapping(value, key, set(src.fields), [])
+        out = []
+        for f, joints in value.items():
+            joints = self.string_list(joints, f"{key}.{f}")
+            unknown = [j for j in joints if j not in src.joints]
+            if unknown:
+                raise self.fail(f"{key}.{f}", f"joint(s) {unknown} are not in this entry's joints")
+            out.append((f, joints))
+        return tuple(out)
+
+    def clip(self, value: Any, key: str, src: TopicFields) -> tuple[tuple[str, float, float], ...]:
+        if value is None:
+            return ()
+        value = self.mapping(value, key, set(src.fields), [])
+        out = []
+        for f, bounds in value.items():
+            if not isinstance(bounds, list) or len(bounds) != 2:
+                raise self.fail(f"{key}.{f}", f"expected [low, high], got {bounds!r}")
+            low, high = (self.number(b, f"{key}.{f}[{i}]") for i, b in enumerate(bounds))
+            if not low < high:
+                raise self.fail(f"{key}.{f}", f"low must be < high, got [{low}, {high}]")
+            out.append((f, low, high))
+        return tuple(out)
 
     def bounds(self, value: Any, key: str, dim: int) -> tuple[float, ...]:
         if not isinstance(value, list) or len(value) != dim:

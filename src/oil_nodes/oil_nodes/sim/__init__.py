@@ -20,10 +20,12 @@ from oil_nodes.sim.demonstrators import (
     skill_flaws,
 )
 from oil_nodes.sim.evaluate import EpisodeResult, EvaluationSummary, evaluate, random_policy, run_episode
-from oil_nodes.sim.tasks import TASKS, SimTask, StepResult, TaskDef, config_path, make_task
+from oil_nodes.sim.tasks import BUNDLED, LOCOMOTION, TASKS, SimTask, StepResult, TaskDef, config_path, make_task
 
 __all__ = [
+    "BUNDLED",
     "LEVELS",
+    "LOCOMOTION",
     "TASKS",
     "Demonstrator",
     "EpisodeResult",

@@ -14,8 +14,25 @@ the episode length is kept here). It exposes what a robot would publish:
   is the observation, built by the same code the policy server runs on live
   topics. ``observation()`` is that.
 
-Tasks are rows of ``TASKS`` (a table, not if-chains): adding Hopper, HalfCheetah
-or Walker2d is one more ``TaskDef`` and one more spec YAML in ``config/``.
+Tasks are rows of ``TASKS`` (a table, not if-chains): a task is one
+``TaskDef`` and one spec YAML in ``config/``. Two suites:
+
+* ``bundled`` (reacher, inverted_double_pendulum): analytic demonstrators
+  (``demonstrators.py``), the small bags in ``bags/``, quick tests and the demo;
+  their normalized score uses measured random and analytic-expert returns.
+* ``locomotion`` (hopper, walker2d, halfcheetah, ant): the papers' benchmarks.
+  Their experts are online-learner snapshots (``benchmarks/learners.py``), and
+  the spec-assembled observation is exactly gymnasium's observation vector, so
+  returns compare with the literature. Their normalized score is D4RL's: 0 at
+  D4RL's random and 100 at D4RL's expert reference return (the figures D4RL
+  gives for the gym v2 tasks; v5 has the same model XML and rewards).
+  The planar walkers' root joints (``rootx``, ``rootz`` slides and ``rooty``
+  hinge) are model joints and come on ``/joint_states`` like the others. The
+  Ant's floating base (a free joint, with a quaternion) comes as
+  ``nav_msgs/Odometry`` on ``/odom`` (pose in the world frame, twist in the
+  torso frame, as REP 105 has it) plus ``geometry_msgs/TwistStamped`` on
+  ``/torso/velocity`` (the same twist in the world frame), because gymnasium's
+  observation holds the world-frame linear and the torso-frame angular velocity.
 
 Time: ``sim_time`` counts physics steps since construction (times the model
 timestep), so it never runs backwards, across resets too (MuJoCo's
@@ -53,6 +70,49 @@ def _body_point(body: str) -> Callable[[Any], dict[str, float]]:
     return read
 
 
+def _free_joint(env: Any, joint: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(position, quaternion w x y z, world linear velocity, body angular
+    velocity) of a free joint, straight from qpos and qvel (MuJoCo's free-joint
+    qvel is linear in the world frame, angular in the body frame)."""
+    j = env.model.joint(joint)
+    qa, va = int(j.qposadr[0]), int(j.dofadr[0])
+    q, v = env.data.qpos, env.data.qvel
+    return q[qa:qa + 3].copy(), q[qa + 3:qa + 7].copy(), v[va:va + 3].copy(), v[va + 3:va + 6].copy()
+
+
+def _rotation(quat: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    mat = np.empty(9)
+    mujoco.mju_quat2Mat(mat, quat)
+    return mat.reshape(3, 3)  # body -> world
+
+
+def _odometry(env: Any, joint: str) -> dict[str, Any]:
+    """nav_msgs/Odometry of the floating base: pose in the world, twist in the body frame."""
+    pos, quat, lin_world, ang_body = _free_joint(env, joint)
+    lin_body = _rotation(quat).T @ lin_world
+    out: dict[str, Any] = {"child_frame_id": "torso"}
+    for axis, p, lb, ab in zip("xyz", pos, lin_body, ang_body):
+        out[f"pose.pose.position.{axis}"] = float(p)
+        out[f"twist.twist.linear.{axis}"] = float(lb)
+        out[f"twist.twist.angular.{axis}"] = float(ab)
+    for axis, value in zip("wxyz", quat):
+        out[f"pose.pose.orientation.{axis}"] = float(value)
+    return out
+
+
+def _world_twist(env: Any, joint: str) -> dict[str, float]:
+    """geometry_msgs/TwistStamped of the floating base in the world frame."""
+    _, quat, lin_world, ang_body = _free_joint(env, joint)
+    ang_world = _rotation(quat) @ ang_body
+    out = {}
+    for axis, lw, aw in zip("xyz", lin_world, ang_world):
+        out[f"twist.linear.{axis}"] = float(lw)
+        out[f"twist.angular.{axis}"] = float(aw)
+    return out
+
+
 @dataclass(frozen=True)
 class ExtraTopic:
     """A task-specific observation topic besides /joint_states."""
@@ -85,6 +145,7 @@ class TaskDef:
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     published: Mapping[str, float] = field(default_factory=dict)
     notes: str = ""
+    suite: str = "bundled"  # "bundled" or "locomotion" (see the module docstring)
 
 
 # Published returns, for a reader to compare the expert with (same model XML):
@@ -143,6 +204,81 @@ TASKS: dict[str, TaskDef] = {
         "terminates when the tip drops below 1 m, 1000 steps at 20 Hz.",
     ),
 }
+
+
+# D4RL's reference returns (Fu et al. 2020, the D4RL code's REF_MIN_SCORE and
+# REF_MAX_SCORE for the gym v2 tasks): the locomotion tasks' random_return and
+# expert_return, so their normalized score is D4RL's.
+# TD3's Table 1 (max average return over 10 trials, gym v1) is given beside.
+TASKS.update({
+    "hopper": TaskDef(
+        name="hopper",
+        env_id="Hopper-v5",
+        max_episode_steps=1000,
+        random_return=-20.272305,
+        expert_return=3234.3,
+        suite="locomotion",
+        published={"TD3 [TD3]": 3564.07, "reward_threshold [gym]": 3800.0},
+        notes="planar one-legged hopper: root slides rootx, rootz and hinge rooty, "
+        "three actuated hinges (gear 200); reward forward velocity + 1 alive - "
+        "1e-3 |a|^2; terminates when unhealthy (height, angle, state bounds); "
+        "1000 steps at 125 Hz. Observation: qpos without rootx, and qvel clipped "
+        "to +-10 (11).",
+    ),
+    "walker2d": TaskDef(
+        name="walker2d",
+        env_id="Walker2d-v5",
+        max_episode_steps=1000,
+        random_return=1.629008,
+        expert_return=4592.3,
+        suite="locomotion",
+        published={"TD3 [TD3]": 4682.82},
+        notes="planar biped: root slides rootx, rootz and hinge rooty, six actuated "
+        "hinges (gear 100); reward forward velocity + 1 alive - 1e-3 |a|^2; "
+        "terminates when unhealthy; 1000 steps at 125 Hz. Observation: qpos "
+        "without rootx, and qvel clipped to +-10 (17).",
+    ),
+    "halfcheetah": TaskDef(
+        name="halfcheetah",
+        env_id="HalfCheetah-v5",
+        max_episode_steps=1000,
+        random_return=-280.178953,
+        expert_return=12135.0,
+        suite="locomotion",
+        published={"TD3 [TD3]": 9636.95, "reward_threshold [gym]": 4800.0},
+        notes="planar cheetah: root slides rootx, rootz and hinge rooty, six "
+        "actuated hinges; reward forward velocity - 0.1 |a|^2; never terminates; "
+        "1000 steps at 20 Hz. Observation: qpos without rootx, and qvel (17).",
+    ),
+    "ant": TaskDef(
+        name="ant",
+        env_id="Ant-v5",
+        max_episode_steps=1000,
+        random_return=-325.6,
+        expert_return=3879.7,
+        hidden_joints=("root",),
+        extras=(
+            ExtraTopic("/odom", "nav_msgs/msg/Odometry", lambda env: _odometry(env, "root")),
+            ExtraTopic("/torso/velocity", "geometry_msgs/msg/TwistStamped",
+                       lambda env: _world_twist(env, "root")),
+        ),
+        env_kwargs={"include_cfrc_ext_in_observation": False},
+        suite="locomotion",
+        published={"TD3 [TD3]": 4372.44, "reward_threshold [gym]": 6000.0},
+        notes="quadruped on a free joint, eight actuated hinges (gear 150); reward "
+        "forward velocity + 1 healthy - 0.5 |a|^2 - contact cost; terminates when "
+        "the torso leaves z in [0.2, 1]; 1000 steps at 20 Hz. Observation: "
+        "qpos without x, y (torso z, quaternion w x y z, hinges), and qvel "
+        "(world linear, torso-frame angular, hinges): 27. Built with "
+        "include_cfrc_ext_in_observation=False: v5's default appends 78 contact "
+        "forces (105 in all) that a robot does not publish; gym's Ant-v4 "
+        "observation and most v4 results are the 27.",
+    ),
+})
+
+SUITES = ("bundled", "locomotion")
+BUNDLED: tuple[str, ...] = tuple(n for n, d in TASKS.items() if d.suite == "bundled")
+LOCOMOTION: tuple[str, ...] = tuple(n for n, d in TASKS.items() if d.suite == "locomotion")
 
 
 def normalized_score(definition: TaskDef, ret: float) -> float:
