@@ -39,6 +39,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from oil_nodes.learn.gaussian import GaussianPolicy
+
 ACTION_EPS = 1e-7  # DWBC code: actions clipped to +-(1 - EPS) before atanh
 LOG_STD_BOUNDS = (-5.0, 2.0)  # DWBC code (rlkit/COIL: -20, 2)
 MEAN_CLIP = 9.0  # DWBC code: the pre-tanh mean clipped to +-9
@@ -351,6 +353,7 @@ class EnsembleTanhGaussianPolicy(nn.Module):
 
 
 POLICY_KINDS = {TanhGaussianPolicy.kind: TanhGaussianPolicy, EnsembleTanhGaussianPolicy.kind: EnsembleTanhGaussianPolicy}
+POLICY_KINDS[GaussianPolicy.kind] = GaussianPolicy  # PPO actors of the online learners (learn/gaussian.py)
 
 
 def build_policy(config: dict[str, Any]) -> nn.Module:

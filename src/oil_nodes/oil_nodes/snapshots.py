@@ -1,0 +1,141 @@
+"""Online-learner snapshots as oil policies and checkpoints.
+
+``benchmarks/learners.py`` trains one stable-baselines3 PPO per locomotion
+task and commits its actor at regular steps to ``learners/<task>/`` as
+``snapshot_NNNN.safetensors`` (format ``oil-learner-snapshot/1``: the actor's
+weights in float16, the observation normaliser's running mean and variance in
+float64, JSON metadata; no pickle). This module turns one into what the rest
+of oil uses:
+
+* ``load_snapshot(path)`` -> ``Snapshot``: a ``learn.gaussian.GaussianPolicy``
+  holding the float16-rounded weights (in float32, the rounding kept: every
+  rollout uses exactly the committed numbers), the ``Normalizer``
+  (std = sqrt(var + epsilon), eps 0, as ``VecNormalize`` divides), the
+  ``ActionScaler`` and the task spec (``config/<task>.yaml``, whose
+  observation is gymnasium's, so the learner's observation order holds);
+* ``Snapshot.save_checkpoint(path)``: an ordinary oil checkpoint (algorithm
+  ``ppo``), which ``policy_server`` serves and ``Checkpoint.load`` reads.
+
+The learner's own box is gymnasium's action space; all four locomotion tasks
+have [-1, 1] on every actuator, which is the policy's unit box, so the action
+scaler is the identity. A snapshot whose box is not the spec's is refused.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.numpy import load_file
+
+from oil_nodes.learn import ActionScaler, Normalizer
+from oil_nodes.learn.gaussian import GaussianPolicy
+from oil_nodes.spec import TaskSpec
+
+FORMAT = "oil-learner-snapshot/1"
+
+
+class SnapshotError(ValueError):
+    """Not a learner snapshot, or one that does not fit its task; names the file."""
+
+
+@dataclass
+class Snapshot:
+    path: Path
+    task: str
+    index: int
+    env_steps: int
+    meta: dict[str, Any]
+    policy: GaussianPolicy
+    normalizer: Normalizer
+    scaler: ActionScaler
+    spec: TaskSpec
+
+    def act_fn(self, stochastic: bool = False, seed: int = 0):
+        """obs (spec vector) -> action in the spec's units: the deterministic
+        clip(mean) or, with ``stochastic``, the learner's sampled action
+        (a torch generator seeded with ``seed``)."""
+        gen = torch.Generator().manual_seed(int(seed))
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            x = torch.as_tensor(self.normalizer.normalize(np.asarray(obs, dtype=np.float64).reshape(1, -1)),
+                                dtype=torch.float32)
+            with torch.no_grad():
+                u = self.policy.sample(x, gen) if stochastic else self.policy.act(x)
+            return self.scaler.from_unit(u[0].double().numpy())
+
+        return act
+
+    def save_checkpoint(self, path: str | Path, policy_id: str | None = None) -> Path:
+        """Write this snapshot as an oil checkpoint (``checkpoint.save_checkpoint``)."""
+        from oil_nodes.checkpoint import save_checkpoint
+
+        config = SimpleNamespace(
+            library="stable-baselines3", algo=self.meta.get("algo", "ppo"), env_id=self.meta.get("env_id"),
+            env_kwargs=json.loads(self.meta.get("env_kwargs", "{}")), snapshot=self.path.name,
+            snapshot_index=self.index, env_steps=self.env_steps,
+        )
+        algorithm = SimpleNamespace(policy=self.policy, name="ppo", seed=int(self.meta.get("seed", 0)),
+                                    config=config, normalizer=self.normalizer, scaler=self.scaler)
+        dataset = SimpleNamespace(spec=self.spec, id=f"{self.task}-learner", sha256="", path="")
+        return save_checkpoint(
+            path, algorithm, dataset, metrics={"env_steps": self.env_steps, "snapshot_index": self.index},
+            policy_id=policy_id or f"{self.task}-ppo-snapshot{self.index:04d}-step{self.env_steps}",
+        )
+
+
+def load_snapshot(path: str | Path, spec: TaskSpec | None = None) -> Snapshot:
+    """Read ``path`` (see the module docstring); ``spec`` defaults to the task's YAML."""
+    path = Path(path)
+    where = f"snapshot {path}"
+    try:
+        with safe_open(str(path), framework="np") as f:
+            meta = dict(f.metadata() or {})
+        arrays = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise SnapshotError(f"{where}: not a safetensors file ({exc})") from None
+    if meta.get("format") != FORMAT:
+        raise SnapshotError(f"{where}: format {meta.get('format')!r}, expected {FORMAT!r}")
+    try:
+        task = meta["task"]
+        hidden = []
+        while f"pi.{len(hidden)}.weight" in arrays:
+            hidden.append(int(arrays[f"pi.{len(hidden)}.weight"].shape[0]))
+        obs_dim = int(arrays["obs_mean"].shape[0])
+        act_dim = int(arrays["log_std"].shape[0])
+        obs_clip = float(meta["obs_clip"])
+        eps = float(meta["obs_epsilon"])
+        low, high = json.loads(meta["action_low"]), json.loads(meta["action_high"])
+    except (KeyError, ValueError) as exc:
+        raise SnapshotError(f"{where}: bad metadata or tensors: {exc}") from None
+    if spec is None:
+        from oil_nodes.sim.tasks import config_path
+
+        spec = TaskSpec.load(config_path(task))
+    if spec.obs_dim != obs_dim or spec.action_dim != act_dim:
+        raise SnapshotError(f"{where}: observation/action sizes {obs_dim}/{act_dim} do not match the "
+                            f"{spec.task} spec's {spec.obs_dim}/{spec.action_dim}")
+    if list(spec.action.low) != low or list(spec.action.high) != high:
+        raise SnapshotError(f"{where}: the learner's action box {low}..{high} is not the spec's "
+                            f"{list(spec.action.low)}..{list(spec.action.high)}")
+    if any(lo != -1.0 or hi != 1.0 for lo, hi in zip(low, high)):
+        raise SnapshotError(f"{where}: action box {low}..{high}: only [-1, 1] boxes map one to one")
+    policy = GaussianPolicy(obs_dim, act_dim, hidden, obs_clip=obs_clip)
+    state = {"mu.weight": arrays["mean.weight"], "mu.bias": arrays["mean.bias"], "log_std": arrays["log_std"]}
+    for i in range(len(hidden)):
+        state[f"layers.{i}.weight"] = arrays[f"pi.{i}.weight"]
+        state[f"layers.{i}.bias"] = arrays[f"pi.{i}.bias"]
+    try:
+        policy.load_state_dict({k: torch.from_numpy(v.astype(np.float32)) for k, v in state.items()})
+    except RuntimeError as exc:
+        raise SnapshotError(f"{where}: weights do not fit the architecture: {exc}") from None
+    policy.eval()
+    normalizer = Normalizer(arrays["obs_mean"], np.sqrt(arrays["obs_var"] + eps), eps=0.0)
+    return Snapshot(path=path, task=task, index=int(meta.get("index", -1)), env_steps=int(meta.get("env_steps", -1)),
+                    meta=meta, policy=policy, normalizer=normalizer, scaler=ActionScaler(low, high), spec=spec)
