@@ -44,8 +44,11 @@ histories come from SAC; ours come from PPO because only PPO fits a 1M-step
 budget in about an hour per task here. PPO's history is also one policy
 improving step by step, which is what COIL's "neighbouring policies" assume.
 The hyperparameters are rl-baselines3-zoo's tuned PPO settings for the
-MuJoCo v4 tasks (same model XML as v5), with its ``normalize: true``
-(VecNormalize on observations and rewards).
+MuJoCo v4 tasks (same model XML as v5), with ``VecNormalize`` on the
+observations only: the zoo's published PPO agents for Hopper-v3 (2410 +- 10)
+and Walker2d-v3 (3572 +- 808) were trained with ``norm_reward=False``. A first
+hopper run that also normalised rewards sat at 1000 (standing still for the
+alive bonus) from 50k to 400k steps.
 
 Ant: Ant-v5's default observation includes 78 contact-force entries
 (``cfrc_ext``, 105 dims in all). We build it with
@@ -88,6 +91,7 @@ class Learner:
     hyper: dict[str, Any]  # stable-baselines3 constructor arguments
     net: tuple[int, ...] = (256, 256)
     log_std_init: float = -2.0
+    norm_reward: bool = False  # VecNormalize always normalises observations
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     seed: int = 0
     snapshot_every: int = 50_000
@@ -214,7 +218,8 @@ class _History:
             "algo": ln.algo,
             "library": "stable-baselines3",
             "hyperparameters": {**ln.hyper, "net": list(ln.net), "log_std_init": ln.log_std_init,
-                                "normalize": "VecNormalize(obs, reward)", "seed": ln.seed},
+                                "normalize": f"VecNormalize(norm_obs=True, norm_reward={ln.norm_reward})",
+                                "seed": ln.seed},
             "budget_steps": ln.budget_steps,
             "snapshot_every": ln.snapshot_every,
             "notes": ln.notes,
@@ -300,11 +305,11 @@ def train(learner: Learner, until: int, chunk_s: float | None, state_root: Path,
     resumed = (state_dir / "model.zip").exists() and history.state_path.exists()
     if resumed:
         vecnorm = VecNormalize.load(str(state_dir / "vecnormalize.pkl"), env)
-        vecnorm.training, vecnorm.norm_reward = True, True
+        vecnorm.training, vecnorm.norm_reward = True, learner.norm_reward
         model = PPO.load(str(state_dir / "model.zip"), env=vecnorm, device="cpu")
         model.set_random_seed(seed)
     else:
-        vecnorm = VecNormalize(env, norm_obs=True, norm_reward=True, gamma=learner.hyper["gamma"])
+        vecnorm = VecNormalize(env, norm_obs=True, norm_reward=learner.norm_reward, gamma=learner.hyper["gamma"])
         model = PPO(
             "MlpPolicy", vecnorm, seed=seed, device="cpu", verbose=0, **learner.hyper,
             policy_kwargs=dict(log_std_init=learner.log_std_init, ortho_init=False,
@@ -349,6 +354,56 @@ def status(state_root: Path, snap_root: Path) -> list[dict[str, Any]]:
     return rows
 
 
+# Seeds of the evaluation: every snapshot on SELECT_SEEDS (deterministic
+# actions); the best of them, the expert, again on HELD_OUT_SEEDS, which no
+# choice was made on.
+SELECT_SEEDS = tuple(range(5))
+HELD_OUT_SEEDS = tuple(range(1000, 1020))
+
+
+def evaluate_learners(snap_root: Path, tasks: list[str]) -> dict[str, Any]:
+    """Every committed snapshot's return and D4RL-normalized score (in-process,
+    through the task spec, as served), and the expert's over held-out seeds."""
+    from oil_nodes.sim import evaluate, make_task
+    from oil_nodes.snapshots import load_snapshot
+
+    out: dict[str, Any] = {}
+    for task_name in tasks:
+        log_path = snap_root / task_name / "log.json"
+        if not log_path.exists():
+            continue
+        log = json.loads(log_path.read_text())
+        task = make_task(task_name)
+        rows = []
+        for entry in log["snapshots"]:
+            snap = load_snapshot(snap_root / task_name / entry["file"])
+            summary = evaluate(task, snap.act_fn(), seeds=SELECT_SEEDS)
+            rows.append({"index": entry["index"], "env_steps": entry["env_steps"],
+                         "return": round(summary.mean, 2), "return_std": round(summary.std, 2),
+                         "normalized_score": round(summary.normalized_score, 2)})
+        best = max(rows, key=lambda r: r["return"])
+        expert = load_snapshot(snap_root / task_name / log["snapshots"][best["index"]]["file"])
+        held_out = evaluate(task, expert.act_fn(), seeds=HELD_OUT_SEEDS)
+        task.close()
+        snaps = log["snapshots"]
+        wall = snaps[-1]["wall_s"]
+        out[task_name] = {
+            "env_id": log["env_id"], "env_kwargs": log["env_kwargs"], "algo": log["algo"],
+            "library": log["library"], "hyperparameters": log["hyperparameters"],
+            "budget_steps": log["budget_steps"], "env_steps": snaps[-1]["env_steps"],
+            "finished": snaps[-1]["env_steps"] >= log["budget_steps"],
+            "training_wall_s": wall, "training_core_hours": round(wall / 3600.0, 3),
+            "steps_per_s": round(snaps[-1]["env_steps"] / wall, 1) if wall else None,
+            "training_episodes": sum(s["episodes_since_previous"] for s in snaps),
+            "snapshots": rows,
+            "select_seeds": list(SELECT_SEEDS),
+            "expert": {"index": best["index"], "env_steps": best["env_steps"], "seeds": list(HELD_OUT_SEEDS),
+                       "return": round(held_out.mean, 2), "return_std": round(held_out.std, 2),
+                       "normalized_score": round(held_out.normalized_score, 2)},
+        }
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("task", nargs="?", choices=sorted(LEARNERS))
@@ -358,9 +413,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--state", type=Path, default=ROOT / "out" / "learners", help="resumable state (not committed)")
     ap.add_argument("--snapshots", type=Path, default=ROOT / "learners", help="committed snapshots and logs")
     ap.add_argument("--status", action="store_true", help="print where each learner stands and exit")
+    ap.add_argument("--evaluate", action="store_true",
+                    help="score every committed snapshot (all tasks, or the one given) into --results")
+    ap.add_argument("--results", type=Path, default=ROOT / "benchmarks" / "results" / "learners.json")
     args = ap.parse_args(argv)
     if args.status:
         print(json.dumps(status(args.state, args.snapshots), indent=1))
+        return 0
+    if args.evaluate:
+        tasks = [args.task] if args.task else list(LEARNERS)
+        results = json.loads(args.results.read_text()) if args.results.exists() else {}
+        results.update(evaluate_learners(args.snapshots, tasks))
+        args.results.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_write_text(args.results, json.dumps(results, indent=1) + "\n")
+        print(json.dumps({t: {"env_steps": r["env_steps"], "expert": r["expert"]} for t, r in results.items()}))
         return 0
     if args.task is None:
         ap.error("a task is needed (or --status)")
