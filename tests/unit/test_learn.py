@@ -24,14 +24,8 @@ from torch.distributions.transforms import TanhTransform
 
 from oil_nodes.dataset import EpisodeInfo, statistics
 from oil_nodes.learn import bc, bcnd, coil, dwbc
-from oil_nodes.learn.policy import (
-    ActionScaler,
-    EnsembleTanhGaussianPolicy,
-    Normalizer,
-    TanhGaussianPolicy,
-    build_policy,
-    make_act_fn,
-)
+from oil_nodes.learn.policy import EnsembleTanhGaussianPolicy, TanhGaussianPolicy, build_policy, make_act_fn
+from oil_nodes.learn.preprocessing import ActionScaler, Normalizer
 
 
 class FakeDataset:
@@ -426,3 +420,86 @@ def test_resume_refuses_other_config_or_dataset():
         bc.BC(other, {"steps": 3, "hidden": (8,)}).load_state_dict(tensors, meta)
     with pytest.raises(ValueError, match="algorithm"):
         dwbc.DWBC(ds, {"steps": 3, "hidden": (8,)}).load_state_dict(tensors, meta)
+
+
+# --------------------------------------------------------------------------
+# Batched seeds: K seeds in one run, each the single run of its seed.
+
+BATCH_CASES = [
+    (bc.BC, {"steps": 25, "hidden": (16, 16), "batch_size": 32}),
+    (bc.BC, {"steps": 25, "hidden": (16,), "batch_size": 32, "variant": "expert"}),
+    (bc.BC, {"steps": 25, "hidden": (16,), "batch_size": 32, "variant": "topk", "top_percent": 30}),
+    (coil.COIL, {"num_trajectories": 2, "loops_per_trajectory": 4, "pretrain_steps": 5, "hidden": (16,),
+                 "batch_size": 32, "alpha": 0.3}),
+    (dwbc.DWBC, {"steps": 25, "d_update_every": 3, "hidden": (16,), "batch_size": 32}),
+    (bcnd.BCND, {"members": 2, "iterations": 2, "steps_per_iteration": 8, "hidden": (8,), "batch_size": 16}),
+]
+BATCH_IDS = ["bc", "bc_expert", "bc_topk", "coil", "dwbc", "bcnd"]
+
+
+def member_tensors(algo, k: int) -> dict[str, torch.Tensor]:
+    out = {f"policy.{n}": v for n, v in algo.member_module("policy", k).state_dict().items()}
+    disc = algo.member_module("discriminator", k)
+    if disc is not None:
+        out.update({f"discriminator.{n}": v for n, v in disc.state_dict().items()})
+    return out
+
+
+@pytest.mark.parametrize("cls,cfg", BATCH_CASES, ids=BATCH_IDS)
+def test_seed_k_of_a_batched_run_is_the_single_run_of_seed_k(cls, cfg):
+    ds = synthetic(labelled=2, returns=[3, 1, 4, 1, 5, 9, 2, 6, 5])
+    seeds = [3, 1, 4]
+    batched = cls(ds, cfg, seeds=seeds)
+    m = batched.run()
+    assert m["seeds"] == seeds and [r["seed"] for r in m["members"]] == seeds
+    for k, seed in enumerate(seeds):
+        single = cls(ds, cfg, seed=seed)
+        ms = single.run()
+        mine, theirs = member_tensors(batched, k), member_tensors(single, 0)
+        assert mine.keys() == theirs.keys()
+        for name in mine:  # float tolerance; on the CPU they are in fact equal bit for bit
+            torch.testing.assert_close(mine[name], theirs[name], rtol=1e-6, atol=1e-7, msg=name)
+        assert m["members"][k]["steps"] == ms["steps"]
+        if cls is coil.COIL:  # each seed its own pool and curriculum
+            assert m["members"][k]["stages"] == ms["stages"]
+    # ... and the seeds differ from each other.
+    a, b = member_tensors(batched, 0), member_tensors(batched, 1)
+    assert all((a[n] - b[n]).abs().max() > 1e-4 for n in a if n.endswith("weight"))
+
+
+def test_coil_seeds_follow_their_own_curricula():
+    ds = synthetic(n_expert=3, n_random=5, length=30, labelled=0, returns=[8, 7, 6, 5, 4, 3, 2, 1])
+    cfg = {"num_trajectories": 1, "loops_per_trajectory": 3, "pretrain_steps": 0, "hidden": (16,), "alpha": 0.5,
+           "batch_size": 16}
+    m = coil.COIL(ds, cfg, seeds=[0, 1, 2, 3]).run()
+    orders = [tuple(r["order"]) for r in m["members"]]
+    assert len(set(orders)) > 1, orders  # the picks depend on each seed's policy
+    # A seed whose pool empties early stops stepping; the others go on.
+    steps = [r["steps"] for r in m["members"]]
+    assert all(r["finished"] for r in m["members"])
+    assert steps == [3 * r["num_stages"] for r in m["members"]]
+
+
+@pytest.mark.parametrize("cls,cfg", [BATCH_CASES[3], BATCH_CASES[4], BATCH_CASES[5]], ids=["coil", "dwbc", "bcnd"])
+def test_batched_resume_is_bit_for_bit_and_each_seed_resumes_alone(cls, cfg):
+    ds = synthetic(labelled=2, returns=[3, 1, 4, 1, 5, 9, 2, 6, 5])
+    seeds = [5, 2]
+    full = cls(ds, cfg, seeds=seeds)
+    full.run()
+    algo = cls(ds, cfg, seeds=seeds)
+    algo.run(should_stop=stop_after(algo, 11))
+    states = [checkpoint_roundtrip(*algo.member_state_dict(k)) for k in range(2)]
+    resumed = cls(ds, cfg, seeds=seeds)
+    resumed.load_state_dicts(states)
+    resumed.run()
+    alone = cls(ds, cfg, seed=2)  # seed 2's state from the batch, finished as a single run
+    alone.load_state_dict(*states[1])
+    alone.run()
+    for k in range(2):
+        assert member_tensors(full, k).keys() == member_tensors(resumed, k).keys()
+        for name, v in member_tensors(full, k).items():
+            assert torch.equal(v, member_tensors(resumed, k)[name]), name
+    for name, v in member_tensors(full, 1).items():
+        assert torch.equal(v, member_tensors(alone, 0)[name]), name
+    with pytest.raises(ValueError, match="seed"):
+        cls(ds, cfg, seed=7).load_state_dict(*states[0])

@@ -25,7 +25,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
-from oil_nodes.learn.policy import ActionScaler, Normalizer, build_policy
+from oil_nodes.learn.policy import build_policy
+from oil_nodes.learn.preprocessing import ActionScaler, Normalizer
 from oil_nodes.spec import TaskSpec
 
 FORMAT = "oil-checkpoint"

@@ -1,11 +1,17 @@
 """Learning policies from datasets, ROS-free: BC, COIL, DWBC, BCND.
 
-One module per algorithm, each read top to bottom beside its seed
-(../shared/seeds/): ``bc`` (BC on all / expert-labelled / top-k% episodes),
-``coil`` (curriculum offline imitation learning), ``dwbc``
-(discriminator-weighted BC), ``bcnd`` (BC from noisy demonstrations);
-``policy`` holds the tanh-Gaussian policy, the observation normaliser, the
-action scaler and the scaffolding they share.
+The algorithms, one module each, read top to bottom beside their papers:
+  ``bc``      BC on all / expert-labelled / top-k% episodes
+  ``coil``    curriculum offline imitation learning
+  ``dwbc``    discriminator-weighted BC
+  ``bcnd``    BC from noisy demonstrations
+and what they are built from:
+  ``policy``         the tanh-Gaussian policy and its ensemble, ``build_policy``, ``make_act_fn``
+  ``preprocessing``  the observation normaliser and the action scaler
+  ``config``         ``ConfigBase``, the typed, validated-once hyperparameters
+  ``data``           the dataset on the device, minibatches per seed
+  ``stacked``        batched seeds: K copies of a network as one model, and their Adam
+  ``base``           ``AlgorithmBase``: seeds, state without pickle, progress
 
 Every algorithm has a ``Config`` dataclass and a class with the same shape:
 
@@ -14,19 +20,19 @@ Every algorithm has a ``Config`` dataclass and a class with the same shape:
     tensors, meta = algo.state_dict()      # resumable, bit for bit; no pickle
     algo.policy, algo.normalizer, algo.scaler   (+ algo.discriminator for DWBC)
 
+``seeds=[0, 1, 2]`` instead of ``seed`` trains the three seeds together as one
+batched model; ``algo.member(k)`` is seed k as a single run looks (what
+``checkpoint.save_checkpoint`` takes), and seed k ends with the weights of a
+single run of seed k.
+
 ``run`` trains to completion or until ``should_stop()`` is true; a new
-instance given ``load_state_dict(tensors, meta)`` continues to exactly the
-weights an uninterrupted run of the same seed ends with (same device type).
+instance given ``load_state_dict(tensors, meta)`` (per seed:
+``load_state_dicts``) continues to exactly the weights an uninterrupted run of
+the same seed ends with (same device type).
 """
 
-from oil_nodes.learn.policy import (
-    ActionScaler,
-    EnsembleTanhGaussianPolicy,
-    Normalizer,
-    TanhGaussianPolicy,
-    build_policy,
-    make_act_fn,
-)
+from oil_nodes.learn.policy import EnsembleTanhGaussianPolicy, TanhGaussianPolicy, build_policy, make_act_fn
+from oil_nodes.learn.preprocessing import ActionScaler, Normalizer
 
 # name -> (module, class); BC's variants are its Config.variant.
 ALGORITHMS = {"bc": ("bc", "BC"), "coil": ("coil", "COIL"), "dwbc": ("dwbc", "DWBC"), "bcnd": ("bcnd", "BCND")}

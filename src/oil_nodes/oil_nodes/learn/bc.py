@@ -13,28 +13,24 @@ against and the quantity-quality dilemma of the COIL seed (Figure 1):
     (ceil, at least one; the COIL code's ``filter_percent``).
 
 Minibatches are drawn uniformly with replacement from the chosen transitions
-with the algorithm's own ``torch.Generator``.
+with each seed's own ``torch.Generator``; several seeds train together as one
+batched policy (``seeds=[...]``, see ``base``), each exactly as it would alone.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import torch
 from torch import Tensor, nn
 
-from oil_nodes.learn.policy import (
-    AlgorithmBase,
-    ConfigBase,
-    TanhGaussianPolicy,
-    adam,
-    check,
-    check_choice,
-    nll,
-    top_fraction,
-)
+from oil_nodes.learn.base import AlgorithmBase, nll
+from oil_nodes.learn.config import ConfigBase, check, check_choice
+from oil_nodes.learn.data import top_fraction
+from oil_nodes.learn.policy import TanhGaussianPolicy
+from oil_nodes.learn.stacked import Adam, Stack
 
 VARIANTS = ("all", "expert", "topk")
 
@@ -63,12 +59,14 @@ class Config(ConfigBase):
         check(self.log_every >= 1, f"bc.log_every must be >= 1, got {self.log_every}")
 
 
-def bc_update(policy: nn.Module, optimizer: torch.optim.Optimizer, obs_n: Tensor, act_unit: Tensor) -> Tensor:
-    """One gradient step on J_BC; returns the (detached) loss."""
+def bc_update(policy: nn.Module, optimizer: Adam, obs_n: Tensor, act_unit: Tensor,
+              members: Sequence[int] | None = None) -> Tensor:
+    """One gradient step on J_BC of every member (or of ``members`` only:
+    their rows of the [K, B, .] batch); returns the (detached) losses [K]."""
     loss = nll(policy, obs_n, act_unit)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    optimizer.step()
+    optimizer.zero_grad()
+    (loss.sum() if members is None else loss[list(members)].sum()).backward()
+    optimizer.step(members)
     return loss.detach()
 
 
@@ -76,8 +74,9 @@ class BC(AlgorithmBase):
     name = "bc"
     Config = Config
 
-    def __init__(self, dataset: Any, config: Config | dict | None = None, device: str | torch.device = "cpu", seed: int = 0):
-        super().__init__(dataset, config, device, seed)
+    def __init__(self, dataset: Any, config: Config | dict | None = None, device: str | torch.device = "cpu",
+                 seed: int = 0, seeds: Sequence[int] | None = None):
+        super().__init__(dataset, config, device, seed, seeds)
         c = self.config
         d = self.data
         if c.variant == "all":
@@ -90,28 +89,34 @@ class BC(AlgorithmBase):
             ids = top_fraction(d.returns, d.episode_ids(), c.top_percent)
         self.episodes = [int(i) for i in ids]
         self.index = d.index(ids)
-        self.policy = self._init(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std), salt=1)
-        self.optimizer = adam(self.policy.parameters(), c.lr, c.betas, c.weight_decay)
+        self.policies = self._stack(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std), salt=1)
+        self.optimizer = self._adam(self.policies, c.lr, c.betas, c.weight_decay)
 
-    def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
+    def _stacks(self) -> dict[str, Stack]:
+        return {"policy": self.policies}
+
+    def _optimizers(self) -> dict[str, Adam]:
         return {"policy": self.optimizer}
 
     def run(self, callback: Callable[[dict], None] | None = None, should_stop: Callable[[], bool] = lambda: False) -> dict:
-        c, st = self.config, self.state
+        c, st = self.config, self.state  # every seed follows the same schedule
         t0 = time.perf_counter()
         loss = None
         stage = f"bc-{c.variant}"
+        indices = [self.index] * self.size
         while st["step"] < c.steps:
             if should_stop():
                 break
-            obs, act = self.data.sample(self.index, c.batch_size, self.generator)
-            loss = bc_update(self.policy, self.optimizer, obs, act)
-            st["step"] += 1
+            obs, act = self.data.sample_members(indices, c.batch_size, self.generators)
+            loss = bc_update(self.policies.module, self.optimizer, obs, act)
+            for s in self.states:
+                s["step"] += 1
             if st["step"] % c.log_every == 0 or st["step"] == c.steps:
                 self._progress(callback, stage, len(self.episodes), total_steps=c.steps, t0=t0, losses={"bc": loss})
         if loss is not None:
-            self.last_losses = {"bc": float(loss)}
-        st["done"] = st["step"] >= c.steps
-        st["elapsed_s"] += time.perf_counter() - t0
-        return {**self.metrics(), "variant": c.variant, "episodes": list(self.episodes),
-                "transitions": int(self.index.numel())}
+            self._record_losses({"bc": loss})
+        for s in self.states:
+            s["done"] = s["step"] >= c.steps
+        self._add_elapsed(t0)
+        return self._result([{**self.metrics(k), "variant": c.variant, "episodes": list(self.episodes),
+                              "transitions": int(self.index.numel())} for k in range(self.size)])

@@ -58,21 +58,16 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from oil_nodes.learn.policy import (
-    AlgorithmBase,
-    ConfigBase,
-    EnsembleTanhGaussianPolicy,
-    adam,
-    check,
-    check_choice,
-    seeded_init,
-)
+from oil_nodes.learn.base import AlgorithmBase, seeded_init
+from oil_nodes.learn.config import ConfigBase, check, check_choice
+from oil_nodes.learn.policy import EnsembleTanhGaussianPolicy
+from oil_nodes.learn.stacked import Adam, Stack
 
 
 @dataclass
@@ -108,95 +103,119 @@ class Config(ConfigBase):
 
 
 def bcnd_loss(policy: EnsembleTanhGaussianPolicy, obs_n: Tensor, act_unit: Tensor, weight: Tensor) -> Tensor:
-    """-sum_k 1/N sum_n log pi_theta^k(a_n|s_n) . R(s_n, a_n); inputs [K, N, .], weight [K, N].
-    Members are independent, so the sum gives each its own gradient."""
-    return -(policy.member_log_prob(obs_n, act_unit) * weight).mean(1).sum()
+    """-1/N sum_n log pi_theta^k(a_n|s_n) . R(s_n, a_n) of every member k; inputs [K, N, .],
+    weight [K, N]; [K]. Members are independent, so their sum gives each its own gradient."""
+    return -(policy.member_log_prob(obs_n, act_unit) * weight).mean(1)
 
 
 class BCND(AlgorithmBase):
     name = "bcnd"
     Config = Config
 
-    def __init__(self, dataset: Any, config: Config | dict | None = None, device: str | torch.device = "cpu", seed: int = 0):
-        super().__init__(dataset, config, device, seed)
+    def __init__(self, dataset: Any, config: Config | dict | None = None, device: str | torch.device = "cpu",
+                 seed: int = 0, seeds: Sequence[int] | None = None):
+        super().__init__(dataset, config, device, seed, seeds)
         c, d = self.config, self.data
-        K = c.members
-        # Split D into K disjoint sets (from the algorithm's generator, on the CPU for the same split everywhere).
-        g = torch.Generator().manual_seed(self.seed * 1000 + 7)
+        M = c.members
         ids = d.episode_ids()
-        if c.split == "episodes":
-            if len(ids) < K:
-                raise ValueError(f"bcnd: split 'episodes' needs >= members ({K}) episodes, the dataset has {len(ids)}")
-            perm = ids[torch.randperm(len(ids), generator=g).numpy()]
-            parts = [np.sort(perm[k::K]) for k in range(K)]
-            subsets = [d.index(p) for p in parts]
-        else:
-            index = d.index(ids)
-            if index.numel() < K:
-                raise ValueError(f"bcnd: {index.numel()} transitions cannot be split into {K} sets")
-            perm = index[torch.randperm(index.numel(), generator=g).to(self.device)]
-            subsets = [torch.sort(perm[k::K]).values for k in range(K)]
         self.all_index = d.index(ids)
+        # Each seed splits D into M disjoint sets (from (seed, 7), on the CPU for the same split everywhere);
+        # the table has one row per member of every seed, [K x M, width], padded with each row's first entry.
+        subsets, sizes = [], []
+        for seed in self.seeds:
+            g = torch.Generator().manual_seed(seed * 1000 + 7)
+            if c.split == "episodes":
+                if len(ids) < M:
+                    raise ValueError(f"bcnd: split 'episodes' needs >= members ({M}) episodes, the dataset has {len(ids)}")
+                perm = ids[torch.randperm(len(ids), generator=g).numpy()]
+                subsets += [d.index(np.sort(perm[m::M])) for m in range(M)]
+            else:
+                index = self.all_index
+                if index.numel() < M:
+                    raise ValueError(f"bcnd: {index.numel()} transitions cannot be split into {M} sets")
+                perm = index[torch.randperm(index.numel(), generator=g).to(self.device)]
+                subsets += [torch.sort(perm[m::M]).values for m in range(M)]
         self.subset_sizes = torch.tensor([s.numel() for s in subsets], device=self.device)
         width = int(self.subset_sizes.max())
-        self.subset_table = torch.stack([torch.cat([s, s[:1].expand(width - s.numel())]) for s in subsets])  # [K, width]
-        self.weights = torch.ones(len(d), device=self.device)  # R(s, a), per transition of the dataset
-        self.policy = self._init(self._build, salt=1)
-        self.optimizer = adam(self.policy.parameters(), c.lr, c.betas, c.weight_decay)
-        self.state.update({"iteration": 0, "iteration_step": 0, "initialized": 0, "history": []})
+        self.subset_table = torch.stack([torch.cat([s, s[:1].expand(width - s.numel())]) for s in subsets])
+        self.member_weights = torch.ones(self.size, len(d), device=self.device)  # R(s, a) of each seed, per transition
+        self.policies = self._stack(self._build, salt=1)  # K ensembles of M: one of K x M members
+        self.optimizer = self._adam(self.policies, c.lr, c.betas, c.weight_decay)
+        for st in self.states:
+            st.update({"iteration": 0, "iteration_step": 0, "initialized": 0, "history": []})
+
+    @property
+    def weights(self) -> Tensor:
+        """R(s, a) of the first seed, per transition of the dataset."""
+        return self.member_weights[0]
 
     def _build(self) -> EnsembleTanhGaussianPolicy:
         c, d = self.config, self.data
         return EnsembleTanhGaussianPolicy(d.obs_dim, d.act_dim, c.members, c.hidden, c.fixed_std, act_mode=c.act_mode)
 
-    def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
+    def _stacks(self) -> dict[str, Stack]:
+        return {"policy": self.policies}
+
+    def _optimizers(self) -> dict[str, Adam]:
         return {"policy": self.optimizer}
 
-    def _extra_tensors(self) -> dict[str, Tensor]:
-        return {"weights": self.weights}
+    def _extra_tensors(self, k: int) -> dict[str, Tensor]:
+        return {"weights": self.member_weights[k]}
 
-    def _load_extra_tensors(self, tensors: dict[str, Tensor]) -> None:
-        self.weights = tensors["weights"].to(self.device).clone()
+    def _load_extra_tensors(self, k: int, tensors: dict[str, Tensor]) -> None:
+        self.member_weights[k] = tensors["weights"].to(self.device)
 
     def _start_iteration(self) -> None:
         """Line 6: fresh members (seeded by (seed, iteration)) and fresh Adam state."""
         it = self.state["iteration"]
         if it > 0 and self.config.reinit_each_iteration:
-            fresh = seeded_init(self.seed * 1000 + 100 + it, self._build)
-            self.policy.load_state_dict(fresh.state_dict())
-            self.optimizer = adam(self.policy.parameters(), self.config.lr, self.config.betas, self.config.weight_decay)
-        self.state["initialized"] = it + 1
+            for k, seed in enumerate(self.seeds):
+                self.policies.load_member(k, seeded_init(seed * 1000 + 100 + it, self._build).state_dict())
+            self.optimizer.reset()
+        for st in self.states:
+            st["initialized"] = it + 1
 
     def _sample(self) -> tuple[Tensor, Tensor, Tensor]:
-        """A minibatch of N pairs from every D^k: [K, N, .] and weights [K, N]."""
-        c = self.config
-        r = torch.rand(c.members, c.batch_size, generator=self.generator, device=self.device, dtype=torch.float64)
-        pos = torch.minimum((r * self.subset_sizes.unsqueeze(1)).long(), self.subset_sizes.unsqueeze(1) - 1)
+        """A minibatch of N pairs from every D^k of every seed: [K x M, N, .] and weights [K x M, N]."""
+        c, K, M = self.config, self.size, self.config.members
+        r = torch.cat([torch.rand(M, c.batch_size, generator=g, device=self.device, dtype=torch.float64)
+                       for g in self.generators])
+        sizes = self.subset_sizes.unsqueeze(1)
+        pos = torch.minimum((r * sizes).long(), sizes - 1)
         pick = self.subset_table.gather(1, pos)
-        return self.data.obs[pick], self.data.act[pick], self.weights[pick]
+        weight = self.member_weights.gather(1, pick.view(K, M * c.batch_size)).view(K * M, c.batch_size)
+        return self.data.obs[pick], self.data.act[pick], weight
 
     @torch.no_grad()
-    def _update_weights(self) -> dict[str, float]:
-        """Line 14: R(s, a) = pi_old(a|s), the ensemble's mixture density, over all of D."""
-        c = self.config
-        self.policy.eval()
+    def _update_weights(self) -> list[dict[str, float]]:
+        """Line 14: R(s, a) = pi_old(a|s), each seed's ensemble mixture density, over all of D."""
+        c, K, M = self.config, self.size, self.config.members
+        policy = self.policies.module
+        policy.eval()
         idx = self.all_index
         jac = c.weight_space == "action"
-        logp = torch.cat([self.policy.log_prob(self.data.obs[idx[i:i + 65536]], self.data.act[idx[i:i + 65536]], jac)
-                          for i in range(0, idx.numel(), 65536)])
-        self.policy.train()
+        logp = []
+        for i in range(0, idx.numel(), 65536):
+            obs, act = self.data.obs[idx[i:i + 65536]], self.data.act[idx[i:i + 65536]]
+            member = policy.member_log_prob(obs.unsqueeze(0).expand(K * M, -1, -1),
+                                            act.unsqueeze(0).expand(K * M, -1, -1), jac)  # [K x M, n]
+            logp.append(torch.logsumexp(member.view(K, M, -1), 1) - math.log(M))  # each seed's mixture
+        logp = torch.cat(logp, 1)  # [K, N]
+        policy.train()
         if c.normalize_weights:
-            logw = logp - (torch.logsumexp(logp, 0) - math.log(logp.numel()))  # R / mean(R), in log space
+            logw = logp - (torch.logsumexp(logp, 1, keepdim=True) - math.log(logp.shape[1]))  # R / mean(R), in log space
         else:
             logw = logp.clamp(max=80.0)
-        self.weights = torch.zeros_like(self.weights)
-        self.weights[idx] = torch.exp(logw)
-        w = self.weights[idx]
-        return {"mean_log_density": float(logp.mean()), "weight_min": float(w.min()), "weight_max": float(w.max()),
-                "weight_effective_fraction": float(w.sum() ** 2 / (w.numel() * (w ** 2).sum()))}
+        self.member_weights = torch.zeros_like(self.member_weights)
+        self.member_weights[:, idx] = torch.exp(logw)
+        w = self.member_weights[:, idx]
+        return [{"mean_log_density": float(logp[k].mean()), "weight_min": float(w[k].min()),
+                 "weight_max": float(w[k].max()),
+                 "weight_effective_fraction": float(w[k].sum() ** 2 / (w[k].numel() * (w[k] ** 2).sum()))}
+                for k in range(K)]
 
     def run(self, callback: Callable[[dict], None] | None = None, should_stop: Callable[[], bool] = lambda: False) -> dict:
-        c, st = self.config, self.state
+        c, st = self.config, self.state  # every seed follows the same schedule
         t0 = time.perf_counter()
         total = c.iterations * c.steps_per_iteration
         loss = None
@@ -207,25 +226,28 @@ class BCND(AlgorithmBase):
                 self._start_iteration()
             if st["iteration_step"] < c.steps_per_iteration:
                 obs, act, w = self._sample()
-                loss = bcnd_loss(self.policy, obs, act, w)
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
+                per_member = bcnd_loss(self.policies.module, obs, act, w)  # [K x M]
+                self.optimizer.zero_grad()
+                per_member.sum().backward()
                 self.optimizer.step()
-                loss = loss.detach()
-                st["iteration_step"] += 1
-                st["step"] += 1
+                loss = per_member.detach().view(self.size, c.members).sum(1)  # each seed's loss
+                for s in self.states:
+                    s["iteration_step"] += 1
+                    s["step"] += 1
                 if st["step"] % c.log_every == 0:
                     self._progress(callback, f"iteration {st['iteration']}", 0, total_steps=total, t0=t0,
                                    losses={"bcnd": loss}, iteration=st["iteration"])
                 continue
-            stats = self._update_weights()
-            st["history"].append({"iteration": st["iteration"], "end_step": st["step"], **stats})
-            st["iteration"] += 1
-            st["iteration_step"] = 0
+            for s, stats in zip(self.states, self._update_weights()):
+                s["history"].append({"iteration": s["iteration"], "end_step": s["step"], **stats})
+                s["iteration"] += 1
+                s["iteration_step"] = 0
         if loss is not None:
-            self.last_losses = {"bcnd": float(loss)}
-        st["done"] = st["iteration"] >= c.iterations
-        st["elapsed_s"] += time.perf_counter() - t0
+            self._record_losses({"bcnd": loss})
+        for s in self.states:
+            s["done"] = s["iteration"] >= c.iterations
+        self._add_elapsed(t0)
         if st["done"]:
             self._progress(callback, "done", 0, total_steps=total, t0=None)
-        return {**self.metrics(), "iterations": [dict(h) for h in st["history"]]}
+        return self._result([{**self.metrics(k), "iterations": [dict(h) for h in self.states[k]["history"]]}
+                             for k in range(self.size)])

@@ -61,24 +61,19 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from oil_nodes.learn.base import AlgorithmBase
 from oil_nodes.learn.bc import bc_update
-from oil_nodes.learn.policy import (
-    AlgorithmBase,
-    ConfigBase,
-    Normalizer,
-    TanhGaussianPolicy,
-    TransitionData,
-    adam,
-    tanh_gaussian_log_prob,
-    check,
-    check_choice,
-)
+from oil_nodes.learn.config import ConfigBase, check, check_choice
+from oil_nodes.learn.data import TransitionData
+from oil_nodes.learn.policy import TanhGaussianPolicy, tanh_gaussian_log_prob
+from oil_nodes.learn.preprocessing import Normalizer
+from oil_nodes.learn.stacked import Adam, Stack
 
 CODE_QUANTILE = 0.9545  # the code's t_list[2]: the "2-sigma" level
 
@@ -196,31 +191,36 @@ class COIL(AlgorithmBase):
     name = "coil"
     Config = Config
 
-    def __init__(self, dataset: Any, config: Config | dict | None = None, device: str | torch.device = "cpu", seed: int = 0):
-        super().__init__(dataset, config, device, seed)
+    def __init__(self, dataset: Any, config: Config | dict | None = None, device: str | torch.device = "cpu",
+                 seed: int = 0, seeds: Sequence[int] | None = None):
+        super().__init__(dataset, config, device, seed, seeds)
         c, d = self.config, self.data
-        self.policy = self._init(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std,
-                                                            init=c.policy_init), salt=1)
-        self.optimizer = adam(self.policy.parameters(), c.lr, c.betas, c.weight_decay)
+        self.policies = self._stack(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std,
+                                                               init=c.policy_init), salt=1)
+        self.optimizer = self._adam(self.policies, c.lr, c.betas, c.weight_decay)
         self.all_index = d.index(d.episode_ids())
         pool = [int(i) for i in d.episode_ids()]
         v0 = 0.0 if c.filter_init == "zero" else min(0.0, float(d.returns[pool].min()))
-        self.state.update({
-            "phase": "pretrain" if c.pretrain_steps > 0 else "curriculum",
-            "pretrain_step": 0,
-            "pool": pool,  # trajectories left in D
-            "buffer": [],  # this stage's picked trajectories (the replay buffer B)
-            "in_stage": False,
-            "stage": 0,  # stages started
-            "stage_step": 0,
-            "stage_steps": 0,  # L x N of the current stage
-            "return_filter": v0,
-            "epoch_min": None,  # filter_update "epoch": min return picked in this epoch so far
-            "stages": [],  # one record per stage (picked, their returns and scores, filter, dropped)
-        })
-        self._buffer_index: Tensor | None = None
+        for st in self.states:  # each seed its own pool and curriculum
+            st.update({
+                "phase": "pretrain" if c.pretrain_steps > 0 else "curriculum",
+                "pretrain_step": 0,
+                "pool": list(pool),  # trajectories left in D
+                "buffer": [],  # this stage's picked trajectories (the replay buffer B)
+                "in_stage": False,
+                "stage": 0,  # stages started
+                "stage_step": 0,
+                "stage_steps": 0,  # L x N of the current stage
+                "return_filter": v0,
+                "epoch_min": None,  # filter_update "epoch": min return picked in this epoch so far
+                "stages": [],  # one record per stage (picked, their returns and scores, filter, dropped)
+            })
+        self._buffer_index: list[Tensor | None] = [None] * self.size
 
-    def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
+    def _stacks(self) -> dict[str, Stack]:
+        return {"policy": self.policies}
+
+    def _optimizers(self) -> dict[str, Adam]:
         return {"policy": self.optimizer}
 
     def _make_normalizer(self, dataset: Any) -> Normalizer:
@@ -228,22 +228,22 @@ class COIL(AlgorithmBase):
             return Normalizer.identity(len(dataset.stats["observations"]["mean"]))
         return super()._make_normalizer(dataset)
 
-    def load_state_dict(self, tensors: dict[str, Tensor], meta: dict[str, Any]) -> None:
-        super().load_state_dict(tensors, meta)
-        self._buffer_index = None
+    def load_member_state_dict(self, k: int, tensors: dict[str, Tensor], meta: dict[str, Any]) -> None:
+        super().load_member_state_dict(k, tensors, meta)
+        self._buffer_index[k] = None
 
-    # -- the curriculum ------------------------------------------------------
-    def scores(self, episode_ids: list[int] | None = None) -> np.ndarray:
-        """s(tau) of ``episode_ids`` (default: the pool) under the current policy."""
-        ids = self.state["pool"] if episode_ids is None else list(episode_ids)
-        return neighbouring_scores(self.policy, self.data, ids, self.config.beta, self.config.score_rule,
-                                   self.config.score_chunk, self.config.score_jacobian)
+    # -- the curriculum (of seed k) ----------------------------------------------
+    def scores(self, episode_ids: list[int] | None = None, k: int = 0) -> np.ndarray:
+        """s(tau) of ``episode_ids`` (default: seed k's pool) under seed k's current policy."""
+        ids = self.states[k]["pool"] if episode_ids is None else list(episode_ids)
+        return neighbouring_scores(self.member_module("policy", k), self.data, ids, self.config.beta,
+                                   self.config.score_rule, self.config.score_chunk, self.config.score_jacobian)
 
-    def _select(self) -> bool:
+    def _select(self, k: int) -> bool:
         """Start a stage: pick the N most likely trajectories of the pool. False: the curriculum ends."""
-        c, st = self.config, self.state
+        c, st = self.config, self.states[k]
         pool = st["pool"]
-        scores = self.scores(pool)
+        scores = self.scores(pool, k)
         order = np.argsort(-scores, kind="stable")  # highest s(tau) first; ties by pool order
         qualified = len(pool)
         if c.selection == "threshold":
@@ -272,12 +272,12 @@ class COIL(AlgorithmBase):
             "qualified": qualified,
             "pool_before": len(pool),
         })
-        self._buffer_index = None
+        self._buffer_index[k] = None
         return True
 
-    def _end_stage(self) -> None:
+    def _end_stage(self, k: int) -> None:
         """Return filter: V <- (1 - alpha) V + alpha min R(picked); drop R < V from the pool."""
-        c, st = self.config, self.state
+        c, st = self.config, self.states[k]
         rec = st["stages"][-1]
         m = min(rec["picked_returns"])
         update = True
@@ -297,61 +297,96 @@ class COIL(AlgorithmBase):
         st["in_stage"] = False
         st["buffer"] = []
         st["stage"] += 1
-        self._buffer_index = None
+        self._buffer_index[k] = None
 
-    def run(self, callback: Callable[[dict], None] | None = None, should_stop: Callable[[], bool] = lambda: False) -> dict:
-        c, st = self.config, self.state
-        t0 = time.perf_counter()
-        loss = None
-
-        def progress(stage: str) -> None:
-            self._progress(callback, stage, len(st["pool"]), st["return_filter"], 0, t0,
-                           {"bc": loss} if loss is not None else None, curriculum_stage=st["stage"])
-
-        while not st["done"]:
+    def _advance(self, k: int, should_stop: Callable[[], bool], progress: Callable[[int, str], None]) -> str:
+        """Bring seed k to its next gradient step: "step" (its batch comes from
+        ``self._batch_index(k)``), "done" (its curriculum ended) or "stop"
+        (``should_stop`` asked, between two stages)."""
+        c, st = self.config, self.states[k]
+        while True:
             if st["phase"] == "pretrain":  # BC on the whole dataset
                 if st["pretrain_step"] >= c.pretrain_steps:
                     st["phase"] = "curriculum"
                     continue
-                if should_stop():
-                    break
-                obs, act = self.data.sample(self.all_index, c.batch_size, self.generator)
-                loss = bc_update(self.policy, self.optimizer, obs, act)
-                st["pretrain_step"] += 1
-                st["step"] += 1
-                if st["step"] % c.log_every == 0:
-                    progress("pretrain")
-                continue
+                return "step"
             if not st["in_stage"]:
                 if st["pool"] and st["stage"] < c.max_stages and should_stop():
-                    break  # between stages: the next selection is made on resuming
-                if not st["pool"] or st["stage"] >= c.max_stages or not self._select():
+                    return "stop"  # between stages: the next selection is made on resuming
+                if not st["pool"] or st["stage"] >= c.max_stages or not self._select(k):
                     st.setdefault("stop_reason", "the pool is empty" if not st["pool"] else "max_stages reached")
                     st["done"] = True
-                    break
+                    return "done"
             if st["stage_step"] < st["stage_steps"]:  # BC on this stage's trajectories only
-                if should_stop():
-                    break
-                if self._buffer_index is None:
-                    self._buffer_index = self.data.index(st["buffer"])
-                obs, act = self.data.sample(self._buffer_index, c.batch_size, self.generator)
-                loss = bc_update(self.policy, self.optimizer, obs, act)
-                st["stage_step"] += 1
-                st["step"] += 1
-                if st["step"] % c.log_every == 0:
-                    progress(f"stage {st['stage']}")
-                continue
-            self._end_stage()
-            progress(f"stage {st['stage'] - 1} done")
-        if loss is not None:
-            self.last_losses = {"bc": float(loss)}
-        st["elapsed_s"] += time.perf_counter() - t0
-        if st["done"]:
-            self._progress(callback, "done", len(st["pool"]), st["return_filter"], st["step"], None)
-        return self.metrics()
+                return "step"
+            self._end_stage(k)
+            progress(k, f"stage {st['stage'] - 1} done")
 
-    def metrics(self) -> dict[str, Any]:
-        st = self.state
-        return {**super().metrics(), "stages": [dict(s) for s in st["stages"]], "num_stages": len(st["stages"]),
+    def _batch_index(self, k: int) -> Tensor:
+        st = self.states[k]
+        if st["phase"] == "pretrain":
+            return self.all_index
+        if self._buffer_index[k] is None:
+            self._buffer_index[k] = self.data.index(st["buffer"])
+        return self._buffer_index[k]
+
+    def run(self, callback: Callable[[dict], None] | None = None, should_stop: Callable[[], bool] = lambda: False) -> dict:
+        """Every seed's curriculum, one gradient step of each unfinished seed at a time."""
+        c = self.config
+        t0 = time.perf_counter()
+        last: list = []  # the latest losses and the seeds they are of (read only when reported: no sync per step)
+
+        def record() -> None:
+            if last:
+                self._record_losses({"bc": last[0][last[1]]}, last[1])
+
+        def progress(k: int, stage: str) -> None:
+            if k == 0:  # reports follow the first seed
+                st = self.states[0]
+                record()
+                self._progress(callback, stage, len(st["pool"]), st["return_filter"], 0, t0, None,
+                               curriculum_stage=st["stage"])
+
+        while True:
+            stepping, stopped = [], False
+            for k, st in enumerate(self.states):
+                if st["done"]:
+                    continue
+                outcome = self._advance(k, should_stop, progress)
+                if outcome == "stop":
+                    stopped = True
+                    break
+                if outcome == "step":
+                    stepping.append(k)
+            if stopped or not stepping or should_stop():
+                break
+            indices = [self._batch_index(k) if k in stepping else self.all_index for k in range(self.size)]
+            gens = self.generators
+            obs, act = self.data.sample_members([indices[k] for k in stepping], c.batch_size, [gens[k] for k in stepping])
+            if len(stepping) < self.size:  # finished seeds take no step: their rows only fill the batch
+                fill_o = obs[:1].expand(self.size, -1, -1).clone()
+                fill_a = act[:1].expand(self.size, -1, -1).clone()
+                fill_o[stepping], fill_a[stepping] = obs, act
+                obs, act = fill_o, fill_a
+            loss = bc_update(self.policies.module, self.optimizer, obs, act, None if len(stepping) == self.size
+                             else stepping)
+            last[:] = [loss, stepping]
+            for k in stepping:
+                st = self.states[k]
+                st["pretrain_step" if st["phase"] == "pretrain" else "stage_step"] += 1
+                st["step"] += 1
+            st0 = self.states[0]
+            if 0 in stepping and st0["step"] % c.log_every == 0:
+                progress(0, "pretrain" if st0["phase"] == "pretrain" else f"stage {st0['stage']}")
+        record()
+        self._add_elapsed(t0)
+        if self.states[0]["done"]:
+            st0 = self.states[0]
+            self._progress(callback, "done", len(st0["pool"]), st0["return_filter"], st0["step"], None)
+        return self._result([self.metrics(k) for k in range(self.size)])
+
+    def metrics(self, k: int = 0) -> dict[str, Any]:
+        st = self.states[k]
+        return {**super().metrics(k), "stages": [dict(s) for s in st["stages"]], "num_stages": len(st["stages"]),
                 "pool_size": len(st["pool"]), "return_filter": float(st["return_filter"]),
                 "order": [e for s in st["stages"] for e in s["picked"]], "stop_reason": st.get("stop_reason", "")}

@@ -58,14 +58,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from oil_nodes.learn.policy import (
-    AlgorithmBase,
-    ConfigBase,
-    TanhGaussianPolicy,
-    adam,
-    check,
-    check_choice,
-)
+from oil_nodes.learn.base import AlgorithmBase
+from oil_nodes.learn.config import ConfigBase, check, check_choice
+from oil_nodes.learn.policy import TanhGaussianPolicy
+from oil_nodes.learn.stacked import Adam, Stack
 
 LOG_PI_MIN, LOG_PI_MAX = -20.0, 10.0  # code: LOG_PI_NORM_MIN / MAX
 
@@ -168,10 +164,12 @@ def logpi_features(log_pi_per_dim: Tensor, per_dim: bool = True, normalize: bool
 
 
 def discriminator_loss(d_e: Tensor, d_o: Tensor, eta: float, pu: bool = True) -> Tensor:
-    """L_d: the PU objective (or the plain one with ``pu=False``)."""
+    """L_d: the PU objective (or the plain one with ``pu=False``); expectations over
+    the last dimension (one loss per member of [K, B] inputs)."""
     if pu:
-        return eta * (-torch.log(d_e)).mean() + (-torch.log(1.0 - d_o)).mean() - eta * (-torch.log(1.0 - d_e)).mean()
-    return (-torch.log(d_e)).mean() + (-torch.log(1.0 - d_o)).mean()
+        return (eta * (-torch.log(d_e)).mean(-1) + (-torch.log(1.0 - d_o)).mean(-1)
+                - eta * (-torch.log(1.0 - d_e)).mean(-1))
+    return (-torch.log(d_e)).mean(-1) + (-torch.log(1.0 - d_o)).mean(-1)
 
 
 def bc_weights(d_e: Tensor, d_o: Tensor, alpha: float, eta: float, form: str = "paper",
@@ -186,16 +184,18 @@ def bc_weights(d_e: Tensor, d_o: Tensor, alpha: float, eta: float, form: str = "
 
 
 def policy_loss(log_pi_e: Tensor, log_pi_o: Tensor, w_e: Tensor, w_o: Tensor) -> Tensor:
-    """L_pi = E_{D_e}[-log pi . w_e] + E_{D_o}[-log pi . w_o] (log pi summed over dims)."""
-    return (-log_pi_e * w_e).mean() + (-log_pi_o * w_o).mean()
+    """L_pi = E_{D_e}[-log pi . w_e] + E_{D_o}[-log pi . w_o] (log pi summed over dims;
+    expectations over the last dimension)."""
+    return (-log_pi_e * w_e).mean(-1) + (-log_pi_o * w_o).mean(-1)
 
 
 class DWBC(AlgorithmBase):
     name = "dwbc"
     Config = Config
 
-    def __init__(self, dataset: Any, config: Config | dict | None = None, device: str | torch.device = "cpu", seed: int = 0):
-        super().__init__(dataset, config, device, seed)
+    def __init__(self, dataset: Any, config: Config | dict | None = None, device: str | torch.device = "cpu",
+                 seed: int = 0, seeds: Sequence[int] | None = None):
+        super().__init__(dataset, config, device, seed, seeds)
         c, d = self.config, self.data
         self.expert_episodes = [int(i) for i in d.episode_ids("expert")]
         self.unlabelled_episodes = [int(i) for i in d.episode_ids() if d.labels[i] != "expert"]
@@ -205,51 +205,57 @@ class DWBC(AlgorithmBase):
             raise ValueError("dwbc: every episode is labelled expert (D_o is empty); use bc")
         self.index_e = d.index(self.expert_episodes)
         self.index_o = d.index(self.unlabelled_episodes)
-        self.policy = self._init(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std), salt=1)
-        self.discriminator = self._init(lambda: Discriminator(d.obs_dim, d.act_dim, c.d_clip, c.logpi_per_dim,
-                                                              c.logpi_normalize), salt=2)
-        self.policy_optimizer = adam(self.policy.parameters(), c.lr, c.betas, c.weight_decay)
-        self.discriminator_optimizer = adam(self.discriminator.parameters(), c.d_lr, c.betas)
+        self.policies = self._stack(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std), salt=1)
+        self.discriminators = self._stack(lambda: Discriminator(d.obs_dim, d.act_dim, c.d_clip, c.logpi_per_dim,
+                                                                c.logpi_normalize), salt=2)
+        self.policy_optimizer = self._adam(self.policies, c.lr, c.betas, c.weight_decay)
+        self.discriminator_optimizer = self._adam(self.discriminators, c.d_lr, c.betas)
 
-    def _modules(self) -> dict[str, nn.Module]:
-        return {"policy": self.policy, "discriminator": self.discriminator}
+    def _stacks(self) -> dict[str, Stack]:
+        return {"policy": self.policies, "discriminator": self.discriminators}
 
-    def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
+    def _optimizers(self) -> dict[str, Adam]:
         return {"policy": self.policy_optimizer, "discriminator": self.discriminator_optimizer}
 
+    @property
+    def discriminator(self) -> nn.Module:
+        return self.member_module("discriminator", 0)
+
     def train_step(self) -> dict[str, Tensor]:
-        """One DWBC iteration: the discriminator (every ``d_update_every``-th)
-        and the policy, on 256 + 256 fresh samples."""
-        c = self.config
-        s_e, a_e = self.data.sample(self.index_e, c.batch_size, self.generator)
-        s_o, a_o = self.data.sample(self.index_o, c.batch_size, self.generator)
-        # One policy pass for both sets: log pi per dimension, [2B, act_dim].
-        s, a = torch.cat([s_e, s_o]), torch.cat([a_e, a_o])
-        log_pi = self.policy.log_prob_per_dim(s, a)
+        """One DWBC iteration of every seed: the discriminator (every
+        ``d_update_every``-th) and the policy, on 256 + 256 fresh samples each.
+        Tensors are [K, B, .], one row per seed; losses [K]."""
+        c, B = self.config, self.config.batch_size
+        s_e, a_e = self.data.sample_members([self.index_e] * self.size, B, self.generators)
+        s_o, a_o = self.data.sample_members([self.index_o] * self.size, B, self.generators)
+        # One policy pass for both sets: log pi per dimension, [K, 2B, act_dim].
+        s, a = torch.cat([s_e, s_o], 1), torch.cat([a_e, a_o], 1)
+        log_pi = self.policies.module.log_prob_per_dim(s, a)
         update_d = (self.state["step"] + 1) % c.d_update_every == 0  # code: total_it % 100 == 0, counted from 1
         with torch.set_grad_enabled(update_d):
-            d = self.discriminator(s, a, log_pi)  # log pi enters detached
-        d_e, d_o = d[: c.batch_size], d[c.batch_size:]
+            d = self.discriminators.module(s, a, log_pi)  # log pi enters detached
+        d_e, d_o = d[:, :B], d[:, B:]
         losses: dict[str, Tensor] = {}
         if update_d:
             d_loss = discriminator_loss(d_e, d_o, c.eta, c.pu)
             if c.pu_divide_by_eta:
                 d_loss = d_loss / c.eta
-            self.discriminator_optimizer.zero_grad(set_to_none=True)
-            d_loss.backward()
+            self.discriminator_optimizer.zero_grad()
+            d_loss.sum().backward()  # seeds are independent: the sum gives each its own gradient
             self.discriminator_optimizer.step()
             losses["discriminator"] = d_loss.detach()
         w_e, w_o = bc_weights(d_e, d_o, c.alpha, c.eta, c.weights, c.zero_low_d)
         lp = log_pi.sum(-1)
-        p_loss = policy_loss(lp[: c.batch_size], lp[c.batch_size:], w_e, w_o)
-        self.policy_optimizer.zero_grad(set_to_none=True)
-        p_loss.backward()
+        p_loss = policy_loss(lp[:, :B], lp[:, B:], w_e, w_o)
+        self.policy_optimizer.zero_grad()
+        p_loss.sum().backward()
         self.policy_optimizer.step()
-        losses.update({"policy": p_loss.detach(), "d_expert": d_e.detach().mean(), "d_unlabelled": d_o.detach().mean()})
+        losses.update({"policy": p_loss.detach(), "d_expert": d_e.detach().mean(-1),
+                       "d_unlabelled": d_o.detach().mean(-1)})
         return losses
 
     def run(self, callback: Callable[[dict], None] | None = None, should_stop: Callable[[], bool] = lambda: False) -> dict:
-        c, st = self.config, self.state
+        c, st = self.config, self.state  # every seed follows the same schedule
         t0 = time.perf_counter()
         last: dict[str, Tensor] = {}
         while st["step"] < c.steps:
@@ -257,24 +263,28 @@ class DWBC(AlgorithmBase):
                 break
             losses = self.train_step()
             last.update(losses)
-            st["step"] += 1
+            for s in self.states:
+                s["step"] += 1
             if st["step"] % c.log_every == 0 or st["step"] == c.steps:
                 self._progress(callback, "dwbc", len(self.unlabelled_episodes), total_steps=c.steps, t0=t0, losses=last)
         if last:
-            self.last_losses = {k: float(v) for k, v in last.items()}
-        st["done"] = st["step"] >= c.steps
-        st["elapsed_s"] += time.perf_counter() - t0
-        return {**self.metrics(), "expert_episodes": list(self.expert_episodes),
-                "unlabelled_episodes": len(self.unlabelled_episodes),
-                **{f"mean_d_{k}": v for k, v in self.episode_d().items()}}
+            self._record_losses(last)
+        for s in self.states:
+            s["done"] = s["step"] >= c.steps
+        self._add_elapsed(t0)
+        return self._result([{**self.metrics(k), "expert_episodes": list(self.expert_episodes),
+                              "unlabelled_episodes": len(self.unlabelled_episodes),
+                              **{f"mean_d_{key}": v for key, v in self.episode_d(k).items()}}
+                             for k in range(self.size)])
 
     # -- the discriminator as a tool -------------------------------------------
     @torch.no_grad()
-    def d_values(self, index: Tensor, policy: nn.Module | None = None, normalizer: Any = None) -> Tensor:
-        """d(s, a, log pi(a|s)) on transitions ``index`` of the dataset, log pi
-        from ``policy`` (default: the trained one; a candidate policy with its
-        own ``normalizer`` sees the observations normalised its way)."""
-        policy = self.policy if policy is None else policy
+    def d_values(self, index: Tensor, policy: nn.Module | None = None, normalizer: Any = None, k: int = 0) -> Tensor:
+        """d(s, a, log pi(a|s)) on transitions ``index`` of the dataset, under seed
+        k's discriminator, log pi from ``policy`` (default: seed k's; a candidate
+        policy with its own ``normalizer`` sees the observations normalised its way)."""
+        policy = self.member_module("policy", k) if policy is None else policy
+        discriminator = self.member_module("discriminator", k)
         obs, act = self.data.obs[index], self.data.act[index]
         obs_pi = obs
         if normalizer is not None:  # back to raw observations, then the candidate's normalisation
@@ -285,13 +295,14 @@ class DWBC(AlgorithmBase):
         policy.eval()
         log_pi = policy.log_prob_per_dim(obs_pi, act)
         policy.train(was)
-        return self.discriminator(obs, act, log_pi)
+        return discriminator(obs, act, log_pi)
 
     def policy_score(self, policy: nn.Module | None = None, normalizer: Any = None) -> float:
         """The seed's offline policy selection: the mean of d over D_e with the
         candidate's log pi (higher: closer to the expert)."""
         return float(self.d_values(self.index_e, policy, normalizer).mean())
 
-    def episode_d(self) -> dict[str, float]:
-        """Mean d over D_e and over D_o under the trained policy (diagnostics)."""
-        return {"expert": float(self.d_values(self.index_e).mean()), "unlabelled": float(self.d_values(self.index_o).mean())}
+    def episode_d(self, k: int = 0) -> dict[str, float]:
+        """Mean d over D_e and over D_o under seed k's trained policy (diagnostics)."""
+        return {"expert": float(self.d_values(self.index_e, k=k).mean()),
+                "unlabelled": float(self.d_values(self.index_o, k=k).mean())}

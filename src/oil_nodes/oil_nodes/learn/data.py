@@ -1,0 +1,96 @@
+"""The dataset on the device: ``TransitionData`` (every transition as float32
+tensors, the episode table beside them) and minibatches drawn from it with
+each seed's own ``torch.Generator``."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from oil_nodes.learn.preprocessing import ActionScaler, Normalizer
+
+class TransitionData:
+    """Every transition of a dataset on ``device``: ``obs`` [N, obs_dim]
+    normalised, ``act`` [N, act_dim] in [-1, 1] (float32), plus the episode
+    table as NumPy (start, length, return, label)."""
+
+    def __init__(self, dataset: Any, normalizer: Normalizer, scaler: ActionScaler, device: torch.device):
+        obs = np.asarray(dataset.observations, dtype=np.float64)
+        act = np.asarray(dataset.actions, dtype=np.float64)
+        if obs.ndim != 2 or act.ndim != 2 or len(obs) != len(act):
+            raise ValueError(f"dataset: observations {obs.shape} and actions {act.shape} do not pair up")
+        if obs.shape[1] != normalizer.dim or act.shape[1] != scaler.dim:
+            raise ValueError(f"dataset: obs_dim {obs.shape[1]} / act_dim {act.shape[1]}, the normaliser and "
+                             f"action limits have {normalizer.dim} / {scaler.dim}")
+        if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(act))):
+            raise ValueError("dataset: observations or actions are not finite")
+        self.device = device
+        self.obs = torch.as_tensor(normalizer.normalize(obs), dtype=torch.float32, device=device)
+        self.act = torch.as_tensor(scaler.to_unit(act), dtype=torch.float32, device=device)
+        eps = list(dataset.episodes)
+        self.starts = np.array([e.start for e in eps], dtype=np.int64)
+        self.lengths = np.array([e.length for e in eps], dtype=np.int64)
+        self.returns = np.array([e.episode_return for e in eps], dtype=np.float64)
+        self.labels = [e.label for e in eps]
+        self.num_episodes = len(eps)
+        if np.any(self.starts + self.lengths > len(obs)) or np.any(self.starts < 0):
+            raise ValueError("dataset: the episode table runs outside the arrays")
+
+    def __len__(self) -> int:
+        return int(self.obs.shape[0])
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.obs.shape[1])
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.act.shape[1])
+
+    def episode_ids(self, label: str | None = None) -> np.ndarray:
+        """Episodes with at least one transition (and ``label``, if given)."""
+        keep = [i for i in range(self.num_episodes) if self.lengths[i] > 0 and (label is None or self.labels[i] == label)]
+        return np.array(keep, dtype=np.int64)
+
+    def segments(self, episode_ids: Sequence[int]) -> tuple[Tensor, Tensor, Tensor]:
+        """For episodes ``episode_ids`` (in that order): (transition index [M],
+        segment id [M] in 0..P-1, lengths [P]) on the device, built without a
+        Python loop over steps."""
+        ids = torch.as_tensor(np.asarray(episode_ids, dtype=np.int64), device=self.device)
+        starts = torch.as_tensor(self.starts, device=self.device)[ids]
+        lengths = torch.as_tensor(self.lengths, device=self.device)[ids]
+        seg = torch.repeat_interleave(torch.arange(len(ids), device=self.device), lengths)
+        offsets = torch.cumsum(lengths, 0) - lengths
+        pos = torch.arange(seg.numel(), device=self.device) - offsets[seg]
+        return starts[seg] + pos, seg, lengths
+
+    def index(self, episode_ids: Sequence[int]) -> Tensor:
+        """Transition indices [M] of the episodes ``episode_ids``."""
+        return self.segments(episode_ids)[0]
+
+    def sample(self, index: Tensor, batch_size: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        """A minibatch drawn uniformly with replacement from the transitions ``index``."""
+        pick = index[torch.randint(index.numel(), (batch_size,), generator=generator, device=self.device)]
+        return self.obs[pick], self.act[pick]
+
+    def sample_members(self, indices: Sequence[Tensor], batch_size: int,
+                       generators: Sequence[torch.Generator]) -> tuple[Tensor, Tensor]:
+        """One minibatch per member, [K, B, .]: member k draws uniformly with
+        replacement from the transitions ``indices[k]`` with ``generators[k]``
+        (the same draws as ``sample`` makes for a single run of that seed)."""
+        picks = [index[torch.randint(index.numel(), (batch_size,), generator=g, device=self.device)]
+                 for index, g in zip(indices, generators)]
+        pick = torch.stack(picks)
+        return self.obs[pick], self.act[pick]
+
+
+def top_fraction(returns: np.ndarray, ids: np.ndarray, percent: float) -> np.ndarray:
+    """The ceil(percent% of |ids|) episodes of ``ids`` with the highest returns
+    (at least one; ties broken by episode order)."""
+    n = max(1, int(math.ceil(len(ids) * float(percent) / 100.0 - 1e-9)))
+    order = np.argsort(-returns[ids], kind="stable")
+    return np.sort(ids[order[:n]])
