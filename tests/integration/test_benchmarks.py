@@ -75,3 +75,17 @@ def test_rank_bench_quick(tmp_path):
         assert -1 <= c["spearman"] <= 1 and -1 <= c["kendall"] <= 1 and c["regret"] >= 0
         assert c["top_pick"] in reacher["scores"]
     assert "| candidate |" in (tmp_path / "result.md").read_text()
+
+
+def test_train_bench_quick(tmp_path):
+    line = run_bench("train_bench.py", tmp_path)
+    cpu = line["cpu"]
+    assert line["seed_counts"] == [1, 2] and line["conditions"]["torch_threads"] >= 1
+    assert cpu["matmul_gflops"] > 0 and cpu["plain_pytorch_bc_ms_per_step"] > 0
+    for name in ("bc", "dwbc", "coil"):
+        for k in ("1", "2"):
+            figures = cpu["algorithms"][name][k]
+            assert figures["ms_per_seed_step"] > 0 and figures["over_floor"] > 0
+            assert figures["cpu_ms_per_seed_step"] > 0
+    assert cpu["step_gflop"]["dwbc"] > cpu["step_gflop"]["bc"] > 0
+    assert cpu["ratios"]["dwbc_over_bc_K1"] > 0 and cpu["ratios"]["floor_dwbc_over_bc"] > 1

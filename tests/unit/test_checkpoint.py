@@ -104,3 +104,23 @@ def test_validation_comes_first(tmp_path, dataset):
     with pytest.raises(TrainError, match="algorithm 'gail' is not one of"):
         train(dataset.path, "gail", tmp_path / "x.safetensors")
     assert not (tmp_path / "x.safetensors").exists()
+
+
+def test_a_batched_job_writes_one_ordinary_checkpoint_per_seed(tmp_path, dataset):
+    config = {"steps": 60, "log_every": 10, "d_update_every": 5}
+    seen = []
+    part = train(dataset.path, "dwbc", tmp_path / "dwbc.safetensors", config, seeds=[4, 1], progress=seen.append,
+                 should_stop=lambda: bool(seen) and seen[-1]["step"] >= 20)
+    assert not part["finished"] and part["checkpoints"] == [
+        str(resumable_path(tmp_path / f"dwbc.seed{s}.safetensors")) for s in (4, 1)]
+    assert seen[-1]["seeds"] == [4, 1] and len(seen[-1]["member_losses"]) == 2
+    done = train(dataset.path, "dwbc", tmp_path / "dwbc.safetensors", config, seeds=[4, 1],
+                 resume=tmp_path / "dwbc.seed{seed}.resume.safetensors")
+    assert done["finished"] and done["checkpoints"] == [str(tmp_path / f"dwbc.seed{s}.safetensors") for s in (4, 1)]
+    single = train(dataset.path, "dwbc", tmp_path / "single.safetensors", config, seed=1)
+    a, b = Checkpoint.load(done["checkpoints"][1]), Checkpoint.load(single["checkpoint"])  # each loads alone
+    assert a.meta["seed"] == 1 and not a.resumable and a.discriminator_tensors()
+    obs = dataset.observations[:50]
+    np.testing.assert_allclose(a.act_batch(obs), b.act_batch(obs), rtol=1e-6, atol=1e-6)
+    assert not np.allclose(Checkpoint.load(done["checkpoints"][0]).act_batch(obs), a.act_batch(obs))
+    assert not any(p.name.endswith(".resume.safetensors") for p in tmp_path.iterdir())

@@ -10,12 +10,20 @@ cancelled goal) writes a resumable checkpoint beside the output,
 ``<output stem>.resume.safetensors``; ``train(..., resume=that)`` continues
 where it stopped and ends with the same weights as an uninterrupted run of
 the same seed. A finished job writes ``output`` and removes the resumable one.
+
+``seeds=[0, 1, 2]`` trains those seeds together, as one batched model (see
+``oil_nodes.learn.base``), and writes one ordinary checkpoint per seed:
+``output`` with ``{seed}`` in its name replaced by the seed, or
+``<stem>.seed<k>.safetensors`` beside it (``seed_output``). Each seed ends as
+a single run of that seed would; a stopped batch writes each seed's
+resumable checkpoint, and ``resume`` takes them back (one path per seed, or
+one with ``{seed}`` in it).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import torch
 
@@ -51,6 +59,33 @@ def resumable_path(output: str | Path) -> Path:
     return output.with_name(output.name.removesuffix(".safetensors") + ".resume.safetensors")
 
 
+def seed_output(output: str | Path, seed: int, seeds: Sequence[int]) -> Path:
+    """Where ``seed``'s checkpoint goes in a run of ``seeds``: ``output`` itself for a
+    single seed (``{seed}`` in it filled in), else ``{seed}`` filled in or
+    ``.seed<k>`` before the suffix."""
+    output = Path(output)
+    if "{seed}" in output.name:
+        return output.with_name(output.name.replace("{seed}", str(seed)))
+    if len(seeds) == 1:
+        return output
+    stem = output.name.removesuffix(".safetensors")
+    return output.with_name(f"{stem}.seed{seed}.safetensors")
+
+
+def _resume_paths(resume: str | Path | Sequence[str | Path] | None, seeds: Sequence[int]) -> list[Path] | None:
+    if resume is None or resume == "" or (not isinstance(resume, (str, Path)) and len(resume) == 0):
+        return None
+    if isinstance(resume, (str, Path)):
+        if "{seed}" in Path(resume).name or len(seeds) == 1:
+            return [seed_output(resume, s, [s]) for s in seeds]
+        raise TrainError(f"resume {resume}: a run of {len(seeds)} seeds resumes from one checkpoint per seed "
+                         f"(a list, or a path with {{seed}} in its name)")
+    paths = [Path(p) for p in resume]
+    if len(paths) != len(seeds):
+        raise TrainError(f"resume: {len(paths)} checkpoints for {len(seeds)} seeds")
+    return paths
+
+
 def pick_device(device: str) -> str:
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
@@ -80,28 +115,40 @@ def validate(name: str, dataset: Dataset, config: dict) -> dict:
 
 
 def train(dataset_path: str | Path, algorithm: str, output: str | Path, config: dict | None = None, seed: int = 0,
-          device: str = "cpu", resume: str | Path | None = None, progress: Callable[[dict], None] | None = None,
-          should_stop: Callable[[], bool] = lambda: False, policy_id: str | None = None) -> dict[str, Any]:
-    """Run a job; returns {"finished", "checkpoint", "metrics"}."""
+          device: str = "cpu", resume: str | Path | Sequence[str | Path] | None = None,
+          progress: Callable[[dict], None] | None = None, should_stop: Callable[[], bool] = lambda: False,
+          policy_id: str | None = None, seeds: Sequence[int] | None = None) -> dict[str, Any]:
+    """Run a job; returns {"finished", "checkpoint", "metrics"} of the first seed, and
+    "seeds", "checkpoints" and "member_metrics" of every seed."""
+    seeds = [int(s) for s in (seeds if seeds else [seed])]
+    if len(set(seeds)) != len(seeds):
+        raise TrainError(f"seeds {seeds}: each seed once")
     try:
         dataset = Dataset.load(dataset_path)
     except DatasetError as exc:
         raise TrainError(str(exc)) from None
     full = validate(algorithm, dataset, config or {})
     cls = algorithm_class(algorithm)
-    algo = cls(dataset, full, device=pick_device(device), seed=seed)
-    if resume:
+    algo = cls(dataset, full, device=pick_device(device), seeds=seeds)
+    resume_paths = _resume_paths(resume, seeds)
+    if resume_paths:
         try:
-            tensors, meta = Checkpoint.load(resume).resume_state()
-            algo.load_state_dict(tensors, meta)
+            algo.load_state_dicts([Checkpoint.load(p).resume_state() for p in resume_paths])
         except (CheckpointError, ValueError, KeyError) as exc:
-            raise TrainError(f"cannot resume from {resume}: {exc}") from None
-    metrics = algo.run(progress, should_stop)
-    output = Path(output)
-    if algo.state.get("done"):
-        path = save_checkpoint(output, algo, dataset, metrics, policy_id=policy_id, name=algorithm)
-        resumable_path(output).unlink(missing_ok=True)
-        return {"finished": True, "checkpoint": str(path), "metrics": metrics}
-    path = save_checkpoint(resumable_path(output), algo, dataset, metrics, resumable=True, policy_id=policy_id,
-                           name=algorithm)
-    return {"finished": False, "checkpoint": str(path), "metrics": metrics}
+            raise TrainError(f"cannot resume from {', '.join(map(str, resume_paths))}: {exc}") from None
+    result = algo.run(progress, should_stop)
+    per_seed = result.get("members", [result])
+    finished = all(st.get("done") for st in algo.states)
+    paths = []
+    for k, s in enumerate(seeds):
+        out = seed_output(output, s, seeds)
+        pid = None if policy_id is None else (policy_id if len(seeds) == 1 else f"{policy_id}-seed{s}")
+        metrics = {**per_seed[k], "seeds_in_run": len(seeds)}
+        if finished:
+            paths.append(str(save_checkpoint(out, algo.member(k), dataset, metrics, policy_id=pid, name=algorithm)))
+            resumable_path(out).unlink(missing_ok=True)
+        else:
+            paths.append(str(save_checkpoint(resumable_path(out), algo.member(k), dataset, metrics, resumable=True,
+                                             policy_id=pid, name=algorithm)))
+    return {"finished": finished, "checkpoint": paths[0], "metrics": per_seed[0], "seeds": seeds,
+            "checkpoints": paths, "member_metrics": per_seed}

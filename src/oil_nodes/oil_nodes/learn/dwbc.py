@@ -148,8 +148,9 @@ class Discriminator(nn.Module):
     def forward(self, obs_n: Tensor, act_unit: Tensor, log_pi_per_dim: Tensor) -> Tensor:
         """[B]: d in [clip]."""
         f = logpi_features(log_pi_per_dim, self.logpi_per_dim, self.logpi_normalize)
-        h = torch.cat([F.relu(self.fc1_1(torch.cat([obs_n, act_unit], -1))), F.relu(self.fc1_2(f))], -1)
-        return torch.sigmoid(self.fc3(F.relu(self.fc2(h)))).squeeze(-1).clamp(*self.clip)
+        h = torch.cat([F.relu(self.fc1_1(torch.cat([obs_n, act_unit], -1)), inplace=True),
+                       F.relu(self.fc1_2(f), inplace=True)], -1)
+        return torch.sigmoid(self.fc3(F.relu(self.fc2(h), inplace=True))).squeeze(-1).clamp(*self.clip)
 
 
 def logpi_features(log_pi_per_dim: Tensor, per_dim: bool = True, normalize: bool = True) -> Tensor:

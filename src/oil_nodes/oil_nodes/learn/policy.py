@@ -85,7 +85,7 @@ def _gaussian_head(net: nn.Module, h: Tensor) -> tuple[Tensor, Tensor]:
     """The hidden layers, then (mean, log_std) of the pre-tanh Gaussian; shared
     by the single policy and the ensemble (whose layers are batched)."""
     for layer in net.layers:
-        h = F.relu(layer(h))
+        h = F.relu(layer(h), inplace=True)  # in place: a linear layer's backward does not need its output
     mu = net.mu(h)
     if net.mean_clip is not None:
         mu = mu.clamp(-net.mean_clip, net.mean_clip)
