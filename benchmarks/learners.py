@@ -91,6 +91,8 @@ class Learner:
     hyper: dict[str, Any]  # stable-baselines3 constructor arguments
     net: tuple[int, ...] = (256, 256)
     log_std_init: float = -2.0
+    activation: str = "relu"  # or "tanh" (stable-baselines3's default)
+    ortho_init: bool = False
     norm_reward: bool = False  # VecNormalize always normalises observations
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     seed: int = 0
@@ -111,6 +113,12 @@ _ZOO_WALKER = dict(
     ent_coef=0.000585045, clip_range=0.1, n_epochs=20, gae_lambda=0.95,
     max_grad_norm=1.0, vf_coef=0.871923,
 )
+# stable-baselines3's PPO defaults, written out (the zoo's PPO entry for Ant
+# keeps them: its published Ant-v3 agent scores 2934 +- 1271 after 1M steps).
+_SB3_DEFAULTS = dict(
+    n_steps=2048, batch_size=64, gamma=0.99, learning_rate=3e-4, ent_coef=0.0,
+    clip_range=0.2, n_epochs=10, gae_lambda=0.95, max_grad_norm=0.5, vf_coef=0.5,
+)
 _ZOO_HALFCHEETAH = dict(
     n_steps=512, batch_size=64, gamma=0.98, learning_rate=2.0633e-05,
     ent_coef=0.000401762, clip_range=0.1, n_epochs=20, gae_lambda=0.92,
@@ -120,11 +128,13 @@ _ZOO_HALFCHEETAH = dict(
 LEARNERS: dict[str, Learner] = {
     "hopper": Learner("hopper", "Hopper-v5", "ppo", 1_000_000, _ZOO_HOPPER),
     "walker2d": Learner("walker2d", "Walker2d-v5", "ppo", 1_000_000, _ZOO_WALKER),
-    "halfcheetah": Learner("halfcheetah", "HalfCheetah-v5", "ppo", 1_000_000, _ZOO_HALFCHEETAH),
+    # The zoo's HalfCheetah-v3 agent reaches 5836 +- 172 after 1M steps: D4RL 49.3,
+    # just short of the 50 wanted, so this one runs 2M.
+    "halfcheetah": Learner("halfcheetah", "HalfCheetah-v5", "ppo", 2_000_000, _ZOO_HALFCHEETAH),
     "ant": Learner(
-        "ant", "Ant-v5", "ppo", 1_000_000, _ZOO_HALFCHEETAH,
-        env_kwargs={"include_cfrc_ext_in_observation": False},
-        notes="zoo has no tuned PPO entry for Ant; HalfCheetah's values are used",
+        "ant", "Ant-v5", "ppo", 2_000_000, _SB3_DEFAULTS, net=(64, 64), log_std_init=0.0,
+        activation="tanh", ortho_init=True, env_kwargs={"include_cfrc_ext_in_observation": False},
+        notes="stable-baselines3's PPO defaults (64x64 tanh, orthogonal init), as the zoo's Ant entry",
     ),
 }
 
@@ -178,7 +188,7 @@ def write_snapshot(path: Path, model, vecnorm, learner: Learner, index: int, ste
         "algo": learner.algo,
         "index": str(index),
         "env_steps": str(steps),
-        "activation": "relu",
+        "activation": learner.activation,
         "obs_clip": repr(float(vecnorm.clip_obs)),
         "obs_epsilon": repr(float(vecnorm.epsilon)),
         "action_low": json.dumps([float(x) for x in space.low]),
@@ -217,7 +227,8 @@ class _History:
             "env_kwargs": ln.env_kwargs,
             "algo": ln.algo,
             "library": "stable-baselines3",
-            "hyperparameters": {**ln.hyper, "net": list(ln.net), "log_std_init": ln.log_std_init,
+            "hyperparameters": {**ln.hyper, "net": list(ln.net), "activation": ln.activation,
+                                "ortho_init": ln.ortho_init, "log_std_init": ln.log_std_init,
                                 "normalize": f"VecNormalize(norm_obs=True, norm_reward={ln.norm_reward})",
                                 "seed": ln.seed},
             "budget_steps": ln.budget_steps,
@@ -266,6 +277,20 @@ def _make_env(learner: Learner, seed: int):
     return make_vec_env(lambda: gym.make(learner.env_id, **learner.env_kwargs), n_envs=1, seed=seed)
 
 
+def build_model(learner: Learner, vecnorm, seed: int, **overrides):
+    """A fresh stable-baselines3 model for ``learner`` (``overrides``: constructor
+    arguments to change, for tests)."""
+    import torch
+    from stable_baselines3 import PPO
+
+    return PPO(
+        "MlpPolicy", vecnorm, seed=seed, device="cpu", verbose=0, **{**learner.hyper, **overrides},
+        policy_kwargs=dict(log_std_init=learner.log_std_init, ortho_init=learner.ortho_init,
+                           activation_fn={"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}[learner.activation],
+                           net_arch=dict(pi=list(learner.net), vf=list(learner.net))),
+    )
+
+
 def _callback(history: _History, vecnorm, chunk_s: float | None, wall0: float, t0: float):
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -310,12 +335,7 @@ def train(learner: Learner, until: int, chunk_s: float | None, state_root: Path,
         model.set_random_seed(seed)
     else:
         vecnorm = VecNormalize(env, norm_obs=True, norm_reward=learner.norm_reward, gamma=learner.hyper["gamma"])
-        model = PPO(
-            "MlpPolicy", vecnorm, seed=seed, device="cpu", verbose=0, **learner.hyper,
-            policy_kwargs=dict(log_std_init=learner.log_std_init, ortho_init=False,
-                               activation_fn=torch.nn.ReLU,
-                               net_arch=dict(pi=list(learner.net), vf=list(learner.net))),
-        )
+        model = build_model(learner, vecnorm, seed)
     start = int(model.num_timesteps)
     t0, wall0 = time.monotonic(), history.wall_s
     if history.next_index == 0:  # the untrained policy, step 0

@@ -29,7 +29,6 @@ STEPS = 150  # per episode, both sides
 
 
 def learner_snapshot(task: str, path: Path) -> Path:
-    from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
     spec = importlib.util.spec_from_file_location("learners", REPO / "benchmarks" / "learners.py")
@@ -39,9 +38,7 @@ def learner_snapshot(task: str, path: Path) -> Path:
     ln = mod.LEARNERS[task]
     torch.manual_seed(0)
     vecnorm = VecNormalize(mod._make_env(ln, 0), norm_reward=False)
-    model = PPO("MlpPolicy", vecnorm, seed=0, device="cpu", **{**ln.hyper, "n_steps": 512, "batch_size": 128},
-                policy_kwargs=dict(log_std_init=-2.0, ortho_init=False, activation_fn=torch.nn.ReLU,
-                                   net_arch=dict(pi=[64, 64], vf=[64, 64])))
+    model = mod.build_model(ln, vecnorm, 0, n_steps=512, batch_size=128, n_epochs=2)
     model.learn(1024)
     mod.write_snapshot(path, model, vecnorm, ln, 1, int(model.num_timesteps))
     return path

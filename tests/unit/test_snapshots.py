@@ -35,16 +35,12 @@ def learners_module():
 @pytest.fixture(scope="module", params=["hopper", "ant"])
 def learner(request, tmp_path_factory):
     """(sb3 model, VecNormalize, snapshot path) for a PPO built as the learner builds it."""
-    from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
-    torch.manual_seed(0)
     mod = learners_module()
-    ln = mod.LEARNERS[request.param]
+    ln = mod.LEARNERS[request.param]  # hopper: 256x256 relu; ant: 64x64 tanh
     vecnorm = VecNormalize(mod._make_env(ln, 0), gamma=ln.hyper["gamma"])
-    model = PPO("MlpPolicy", vecnorm, seed=0, device="cpu", **{**ln.hyper, "n_steps": 256, "batch_size": 64},
-                policy_kwargs=dict(log_std_init=-1.0, ortho_init=False, activation_fn=torch.nn.ReLU,
-                                   net_arch=dict(pi=[64, 64], vf=[64, 64])))
+    model = mod.build_model(ln, vecnorm, 0, n_steps=256, batch_size=64, n_epochs=2)
     model.learn(512)  # VecNormalize statistics and one update of the weights
     path = tmp_path_factory.mktemp("snap") / "snapshot_0001.safetensors"
     mod.write_snapshot(path, model, vecnorm, ln, 1, int(model.num_timesteps))
@@ -67,6 +63,7 @@ def test_a_snapshot_acts_as_stable_baselines3_does(learner):
     model, vecnorm, path, task = learner
     snap = load_snapshot(path)
     assert isinstance(snap.policy, GaussianPolicy) and snap.task == task and snap.index == 1
+    assert snap.policy.activation == {"hopper": "relu", "ant": "tanh"}[task]
     obs = observations(task)
     act = snap.act_fn()
     want, _ = model.predict(vecnorm.normalize_obs(obs), deterministic=True)

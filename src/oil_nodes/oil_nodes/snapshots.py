@@ -110,6 +110,7 @@ def load_snapshot(path: str | Path, spec: TaskSpec | None = None) -> Snapshot:
         obs_dim = int(arrays["obs_mean"].shape[0])
         act_dim = int(arrays["log_std"].shape[0])
         obs_clip = float(meta["obs_clip"])
+        activation = meta.get("activation", "relu")
         eps = float(meta["obs_epsilon"])
         low, high = json.loads(meta["action_low"]), json.loads(meta["action_high"])
     except (KeyError, ValueError) as exc:
@@ -126,7 +127,10 @@ def load_snapshot(path: str | Path, spec: TaskSpec | None = None) -> Snapshot:
                             f"{list(spec.action.low)}..{list(spec.action.high)}")
     if any(lo != -1.0 or hi != 1.0 for lo, hi in zip(low, high)):
         raise SnapshotError(f"{where}: action box {low}..{high}: only [-1, 1] boxes map one to one")
-    policy = GaussianPolicy(obs_dim, act_dim, hidden, obs_clip=obs_clip)
+    try:
+        policy = GaussianPolicy(obs_dim, act_dim, hidden, obs_clip=obs_clip, activation=activation)
+    except ValueError as exc:
+        raise SnapshotError(f"{where}: {exc}") from None
     state = {"mu.weight": arrays["mean.weight"], "mu.bias": arrays["mean.bias"], "log_std": arrays["log_std"]}
     for i in range(len(hidden)):
         state[f"layers.{i}.weight"] = arrays[f"pi.{i}.weight"]

@@ -2,7 +2,7 @@
 stable-baselines3's PPO, as the online learners (``benchmarks/learners.py``)
 train it and their snapshots store it.
 
-    mean = W_out relu(... relu(W_0 clip(obs_n, -c, c)))      log_std: one parameter per action
+    mean = W_out f(... f(W_0 clip(obs_n, -c, c)))      f: relu or tanh; log_std: one parameter per action
     a ~ N(mean, exp(log_std)), clipped to the action box [-1, 1]
 
 ``obs_n`` is the observation normalised by the checkpoint's ``Normalizer``
@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+ACTIVATIONS = {"relu": F.relu, "tanh": torch.tanh}
 
 
 class GaussianPolicy(nn.Module):
@@ -39,10 +40,13 @@ class GaussianPolicy(nn.Module):
     kind = "gaussian"
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int] = (256, 256),
-                 obs_clip: float | None = 10.0, log_std_init: float = 0.0):
+                 obs_clip: float | None = 10.0, activation: str = "relu", log_std_init: float = 0.0):
         super().__init__()
         if obs_clip is not None and not obs_clip > 0:
             raise ValueError(f"obs_clip must be > 0 or None, got {obs_clip}")
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {activation!r}")
+        self.activation = activation
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         self.hidden = tuple(int(h) for h in hidden)
         self.obs_clip = None if obs_clip is None else float(obs_clip)
@@ -57,13 +61,14 @@ class GaussianPolicy(nn.Module):
     def config(self) -> dict[str, Any]:
         """Constructor arguments (JSON-able); ``build_policy(config)`` rebuilds it."""
         return {"kind": self.kind, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
-                "hidden": list(self.hidden), "obs_clip": self.obs_clip}
+                "hidden": list(self.hidden), "obs_clip": self.obs_clip, "activation": self.activation}
 
     def forward(self, obs_n: Tensor) -> tuple[Tensor, Tensor]:
         """(mean, log_std), each [..., act_dim]."""
         h = obs_n if self.obs_clip is None else obs_n.clamp(-self.obs_clip, self.obs_clip)
+        f = ACTIVATIONS[self.activation]
         for layer in self.layers:
-            h = F.relu(layer(h))
+            h = f(layer(h))
         mu = self.mu(h)
         return mu, self.log_std.expand_as(mu)
 
