@@ -4,6 +4,8 @@
         -p output:=policies/dwbc.safetensors -p config.steps:=20000
     ros2 run oil_nodes trainer --ros-args --params-file config/trainer.yaml
     ros2 run oil_nodes trainer --ros-args -p serve:=true          # the ~/train action (oil_msgs/Train)
+    ros2 run oil_nodes trainer --ros-args -p dataset:=data/reacher_mixed.oilds -p algorithm:=bc \
+        -p output:=policies/bc.seed{seed}.safetensors -p seeds:="[0, 1, 2]"     # three seeds, one batched run
 
 As a job it trains, saves and exits 0. Progress goes to ~/progress
 (oil_msgs/TrainingProgress) and, in a terminal, to a progress bar. Ctrl-C or
@@ -13,7 +15,10 @@ continue. As a server, each goal runs in a worker thread (feedback, cancel
 and progress keep flowing); a cancelled goal saves a resumable checkpoint.
 Hyperparameters: parameters under ``config.`` (``-p config.steps:=20000``, or
 a ``config:`` mapping in the parameter file), over those of ``config_file``
-(a YAML file of them).
+(a YAML file of them). ``seeds`` (a list; empty: ``seed``) trains several
+seeds together as one batched model and writes one checkpoint per seed
+(``{seed}`` in ``output`` and ``resume_from``, or ``<stem>.seed<k>``); the
+train action's goal has the same ``seeds``.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from tqdm import tqdm
 from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.duration import Duration
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.node import Node
 
 from oil_msgs.action import Train
@@ -94,6 +100,8 @@ class Trainer(Node):
         declare("output", "policy.safetensors")
         declare("resume_from", "")
         declare("seed", 0)
+        if not self.has_parameter("seeds"):  # a list of seeds trained together; empty: [seed]
+            self.declare_parameter("seeds", [], ParameterDescriptor(type=ParameterType.PARAMETER_INTEGER_ARRAY))
         declare("device", "cpu")  # cpu, cuda or auto
         declare("serve", False)  # action server instead of one job
         declare("wait_for_subscribers", False)  # a job first waits until ~/progress has a subscriber
@@ -115,7 +123,7 @@ class Trainer(Node):
             raise TrainError("parameter dataset: the dataset to train on is required (or serve:=true)")
         job = dict(dataset_path=p("dataset"), algorithm=p("algorithm"), output=p("output"),
                    config={**load_config("", p("config_file")), **self.config_parameters()}, seed=int(p("seed")),
-                   device=p("device"),
+                   seeds=[int(s) for s in (p("seeds") or [])] or None, device=p("device"),
                    resume=p("resume_from") or None)
         self.wait_for_subscribers = bool(p("wait_for_subscribers"))
         self.worker = threading.Thread(target=self.run_job, args=(job,), daemon=True)
@@ -140,16 +148,18 @@ class Trainer(Node):
                 log.info("waiting for a subscriber on ~/progress")
                 while self.progress_pub.get_subscription_count() == 0 and not self.stop.wait(0.05):
                     pass
-            log.info(f"training {job['algorithm']} on {job['dataset_path']} (seed {job['seed']}, {job['device']})")
+            seeds = job["seeds"] or [job["seed"]]
+            log.info(f"training {job['algorithm']} on {job['dataset_path']} "
+                     f"(seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}, {job['device']})")
             result = train(**job, progress=lambda p: self.on_progress(p, run_id, job["algorithm"], bar),
                            should_stop=self.stop.is_set)
             bar.close()
             if result["finished"]:
-                log.info(f"wrote {result['checkpoint']} ({result['metrics']['steps']} steps, "
+                log.info(f"wrote {', '.join(result['checkpoints'])} ({result['metrics']['steps']} steps, "
                          f"{result['metrics']['elapsed_s']:.1f} s)")
             else:
-                log.info(f"stopped: resumable checkpoint {result['checkpoint']} "
-                         f"(continue with -p resume_from:={result['checkpoint']})")
+                log.info(f"stopped: resumable checkpoint(s) {', '.join(result['checkpoints'])} "
+                         f"(continue with -p resume_from:= set to them, {{seed}} for the seed)")
         except (TrainError, ValueError) as exc:
             bar.close()
             print(f"error: {exc}", file=sys.stderr)
@@ -172,7 +182,7 @@ class Trainer(Node):
             try:
                 outcome["result"] = train(
                     goal.dataset_path, goal.algorithm or "coil", goal.output_path or "policy.safetensors",
-                    load_config(goal.config_yaml, ""), resume=goal.resume_from or None,
+                    load_config(goal.config_yaml, ""), resume=goal.resume_from or None, seeds=list(goal.seeds) or None,
                     progress=lambda p: self.on_progress(p, Path(goal.output_path or "policy").stem, goal.algorithm),
                     should_stop=lambda: stop.is_set() or self.stop.is_set())
             except (TrainError, ValueError) as exc:
@@ -195,6 +205,7 @@ class Trainer(Node):
         result = outcome["result"]
         metrics = {k: float(v) for k, v in result["metrics"].items() if isinstance(v, (int, float))}
         reply = Train.Result(success=result["finished"], checkpoint_path=result["checkpoint"],
+                             checkpoint_paths=list(result["checkpoints"]),
                              metric_names=list(metrics), metric_values=list(metrics.values()),
                              message="finished" if result["finished"] else f"stopped; resumable checkpoint {result['checkpoint']}")
         if goal_handle.is_cancel_requested:
