@@ -424,6 +424,26 @@ def evaluate_learners(snap_root: Path, tasks: list[str]) -> dict[str, Any]:
     return out
 
 
+def compare_history(snap_root: Path, task_name: str) -> dict[str, Any]:
+    """Regenerate the learning history (sim.paper_corpora.final_plan) and set
+    its return histogram beside the real one."""
+    from oil_nodes.sim import make_task
+    from oil_nodes.sim.paper_corpora import compare_histories, final_plan, real_history, run_plan
+
+    log = json.loads((snap_root / task_name / "log.json").read_text())
+    plan = final_plan(log)
+    task = make_task(task_name)
+    t0 = time.monotonic()
+    episodes = run_plan(task, snap_root / task_name, log, plan)
+    task.close()
+    real = real_history(log)[: len(plan)]
+    out = compare_histories(real, [e.return_ for e in episodes])
+    out.update({"transitions": [sum(s["lengths_since_previous"] for s in log["snapshots"][1:]),
+                                sum(e.length for e in episodes)],
+                "rollout_s": round(time.monotonic() - t0, 1)})
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("task", nargs="?", choices=sorted(LEARNERS))
@@ -435,10 +455,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--status", action="store_true", help="print where each learner stands and exit")
     ap.add_argument("--evaluate", action="store_true",
                     help="score every committed snapshot (all tasks, or the one given) into --results")
+    ap.add_argument("--compare-history", action="store_true",
+                    help="regenerate the task's learning history from its snapshots and compare the returns")
     ap.add_argument("--results", type=Path, default=ROOT / "benchmarks" / "results" / "learners.json")
     args = ap.parse_args(argv)
     if args.status:
         print(json.dumps(status(args.state, args.snapshots), indent=1))
+        return 0
+    if args.compare_history:
+        if not args.task:
+            ap.error("--compare-history needs a task")
+        results = json.loads(args.results.read_text()) if args.results.exists() else {}
+        comparison = compare_history(args.snapshots, args.task)
+        results.setdefault(args.task, {})["history_comparison"] = comparison
+        args.results.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_write_text(args.results, json.dumps(results, indent=1) + "\n")
+        print(json.dumps({k: comparison[k] for k in ("episodes", "transitions", "mean", "ks_distance")}))
         return 0
     if args.evaluate:
         tasks = [args.task] if args.task else list(LEARNERS)

@@ -92,3 +92,30 @@ def test_a_snapshot_is_the_learners_actor_in_float16(two_chunks, tmp_path):
         want = model.policy.get_distribution(torch.as_tensor(obs, dtype=torch.float32)).distribution.mean.numpy()
     np.testing.assert_allclose(mean, want, atol=2e-2)
     np.testing.assert_allclose(snap["log_std"].astype(np.float32), model.policy.log_std.detach().numpy(), atol=1e-2)
+
+
+def test_the_learning_history_is_regenerated_from_the_snapshots(two_chunks, tmp_path):
+    """final_plan rolls snapshot k out once per episode the learner ran after it
+    (before k + 1), seeded; the two return histories can be set side by side."""
+    from oil_nodes.sim import make_task
+    from oil_nodes.sim.paper_corpora import compare_histories, final_plan, real_history, run_plan
+
+    tmp, *_ = two_chunks
+    log = json.loads((tmp / "snap" / "hopper" / "log.json").read_text())
+    plan = final_plan(log)
+    snaps = log["snapshots"]
+    assert [p.snapshot for p in plan] == [k for k in range(4) for _ in range(snaps[k + 1]["episodes_since_previous"])]
+    assert len({p.seed for p in plan}) == len(plan) and all(p.stochastic for p in plan)
+    task = make_task("hopper")
+    first = run_plan(task, tmp / "snap" / "hopper", log, plan[:12])
+    again = run_plan(task, tmp / "snap" / "hopper", log, plan[:12])
+    task.close()
+    assert [e.return_ for e in first] == [e.return_ for e in again]  # deterministic
+    assert len({round(e.return_, 6) for e in first}) > 1  # stochastic actions, a seed each
+    real = real_history(log)
+    assert len(real) == len(plan)
+    cmp = compare_histories(real, [e.return_ for e in first])
+    assert sum(cmp["real_counts"]) == len(real) and sum(cmp["regenerated_counts"]) == 12
+    assert 0.0 <= cmp["ks_distance"] <= 1.0
+    assert compare_histories([1.0, 2.0], [1.0, 2.0])["ks_distance"] == 0.0
+    assert compare_histories([1.0, 2.0], [5.0, 6.0])["ks_distance"] == 1.0

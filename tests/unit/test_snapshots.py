@@ -73,9 +73,14 @@ def test_a_snapshot_acts_as_stable_baselines3_does(learner):
     w = snap.policy.layers[0].weight.detach().numpy()
     np.testing.assert_array_equal(w, w.astype(np.float16).astype(np.float32))
     # The stochastic actions are the learner's: seeded, in the box, spread by the learned std.
-    a1 = np.array([snap.act_fn(stochastic=True, seed=3)(o) for o in obs])
-    a2 = np.array([snap.act_fn(stochastic=True, seed=3)(o) for o in obs])
-    np.testing.assert_array_equal(a1, a2)
+    actor = snap.act_fn(stochastic=True, seed=3)
+    actor.reset(7)
+    a1 = np.array([actor(o) for o in obs])
+    actor.reset(7)
+    a2 = np.array([actor(o) for o in obs])
+    np.testing.assert_array_equal(a1, a2)  # an episode's noise depends on its seed only
+    actor.reset(8)
+    assert not np.array_equal(np.array([actor(o) for o in obs]), a1)
     assert np.all(np.abs(a1) <= 1.0) and not np.allclose(a1, got)
     with torch.no_grad():
         sb3_log_prob = model.policy.get_distribution(torch.as_tensor(vecnorm.normalize_obs(obs), dtype=torch.float32)

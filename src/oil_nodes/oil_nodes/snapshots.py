@@ -57,20 +57,13 @@ class Snapshot:
     scaler: ActionScaler
     spec: TaskSpec
 
-    def act_fn(self, stochastic: bool = False, seed: int = 0):
+    def act_fn(self, stochastic: bool = False, seed: int = 0) -> "SnapshotActor":
         """obs (spec vector) -> action in the spec's units: the deterministic
-        clip(mean) or, with ``stochastic``, the learner's sampled action
-        (a torch generator seeded with ``seed``)."""
-        gen = torch.Generator().manual_seed(int(seed))
-
-        def act(obs: np.ndarray) -> np.ndarray:
-            x = torch.as_tensor(self.normalizer.normalize(np.asarray(obs, dtype=np.float64).reshape(1, -1)),
-                                dtype=torch.float32)
-            with torch.no_grad():
-                u = self.policy.sample(x, gen) if stochastic else self.policy.act(x)
-            return self.scaler.from_unit(u[0].double().numpy())
-
-        return act
+        clip(mean) or, with ``stochastic``, the learner's sampled action. It
+        has ``reset(episode_seed)`` (``sim.evaluate`` calls it), which reseeds
+        the noise from (``seed``, episode seed): an episode's actions depend on
+        its seed only."""
+        return SnapshotActor(self, stochastic, seed)
 
     def save_checkpoint(self, path: str | Path, policy_id: str | None = None) -> Path:
         """Write this snapshot as an oil checkpoint (``checkpoint.save_checkpoint``)."""
@@ -88,6 +81,29 @@ class Snapshot:
             path, algorithm, dataset, metrics={"env_steps": self.env_steps, "snapshot_index": self.index},
             policy_id=policy_id or f"{self.task}-ppo-snapshot{self.index:04d}-step{self.env_steps}",
         )
+
+
+class SnapshotActor:
+    """A snapshot's policy acting on spec observations (see ``Snapshot.act_fn``)."""
+
+    def __init__(self, snapshot: Snapshot, stochastic: bool, seed: int):
+        self.snapshot, self.stochastic, self.seed = snapshot, bool(stochastic), int(seed)
+        self.generator = torch.Generator()
+        self.reset(0)
+
+    def reset(self, episode_seed: int) -> None:
+        state = np.random.SeedSequence([self.seed, int(episode_seed)]).generate_state(2, dtype=np.uint32)
+        self.generator.manual_seed(int(state[0]) << 32 | int(state[1]))
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        snap = self.snapshot
+        x = torch.as_tensor(snap.normalizer.normalize(np.asarray(obs, dtype=np.float64).reshape(1, -1)),
+                            dtype=torch.float32)
+        with torch.no_grad():
+            u = snap.policy.sample(x, self.generator) if self.stochastic else snap.policy.act(x)
+        return snap.scaler.from_unit(u[0].double().numpy())
+
+    __call__ = act
 
 
 def load_snapshot(path: str | Path, spec: TaskSpec | None = None) -> Snapshot:
