@@ -10,7 +10,9 @@ in the data (mean and best 1% of its episodes), the training time, DWBC's
 time per 1,000 gradient steps as a ratio to BC's, and draws the COIL seed's
 Figure 1 on our data (BC on the top 10/25/50/100% of each history corpus).
 
-Runs are spread over --jobs worker processes (one torch thread each).
+Each (corpus, algorithm) trains all its seeds in one batched run (one
+checkpoint per seed, each the single run of its seed); the runs are spread
+over --jobs worker processes (one torch thread each).
 
 Writes benchmarks/results/algos.json (printed as one JSON line),
 algos.md (the table) and coil_figure1.png.
@@ -77,18 +79,21 @@ def bcnd_quick_config() -> dict:
     return quick
 
 
-def train_and_score(job: dict) -> dict:
-    """One training run and its closed-loop evaluation (in a worker process)."""
+def train_and_score(job: dict) -> list[dict]:
+    """One training run of all the job's seeds (batched) and the closed-loop evaluation of
+    each seed's checkpoint (in a worker process); one record per seed."""
     t0 = time.perf_counter()
-    out = train(job["dataset"], job["algo"], job["out"], job["config"], seed=job["seed"])
+    out = train(job["dataset"], job["algo"], job["out"], job["config"], seeds=job["seeds"])
     seconds = time.perf_counter() - t0
     task = make_task(job["task"])
-    score = evaluate(task, Checkpoint.load(out["checkpoint"]).act,
-                     range(EVAL_SEED0, EVAL_SEED0 + job["episodes"])).normalized_score
-    m = out["metrics"]
-    # training only, not loading or saving
-    ms_per_step = 1000 * m["elapsed_s"] / m["steps"] if m["steps"] else None
-    return {**job, "score": float(score), "train_s": seconds, "ms_per_step": ms_per_step}
+    records = []
+    for seed, path, m in zip(job["seeds"], out["checkpoints"], out["member_metrics"]):
+        score = evaluate(task, Checkpoint.load(path).act, range(EVAL_SEED0, EVAL_SEED0 + job["episodes"])).normalized_score
+        # training only, not loading or saving; per seed: the batch's time over its seeds
+        ms_per_step = 1000 * m["elapsed_s"] / m["steps"] / len(job["seeds"]) if m["steps"] else None
+        records.append({**job, "seed": seed, "score": float(score), "train_s": seconds / len(job["seeds"]),
+                        "ms_per_step": ms_per_step})
+    return records
 
 
 def run(args) -> dict:
@@ -113,16 +118,18 @@ def run(args) -> dict:
                 runs += [(f"top{pct}", {**budgets["bc"], "top_percent": float(pct)}) for pct in (10, 25, 50, 100)]
             for key, config in runs:
                 algo = "bc_topk" if key.startswith("top") else key
-                jobs += [dict(task=task_name, corpus=name, key=key, algo=algo, config=config, seed=seed,
-                              episodes=episodes, dataset=str(path), out=str(work / f"{name}_{key}_{seed}.safetensors"))
-                         for seed in seeds]
+                jobs.append(dict(task=task_name, corpus=name, key=key, algo=algo, config=config, seeds=seeds,
+                                 episodes=episodes, dataset=str(path),
+                                 out=str(work / f"{name}_{key}_{{seed}}.safetensors")))
     done: list[dict] = []
     # One torch thread per worker (oil_nodes.learn's default): runs in parallel scale, one run's threads do not.
     with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        for r in pool.map(train_and_score, jobs):
-            done.append(r)
-            print(f"  [{len(done)}/{len(jobs)}] {r['corpus']:<30} {r['key']:<10} seed {r['seed']}: "
-                  f"{r['score']:7.1f}  ({r['train_s']:.1f} s)", file=sys.stderr, flush=True)
+        for i, records in enumerate(pool.map(train_and_score, jobs), start=1):
+            done += records
+            r = records[0]
+            print(f"  [{i}/{len(jobs)}] {r['corpus']:<30} {r['key']:<10} seeds {r['seeds']}: "
+                  + " ".join(f"{x['score']:.1f}" for x in records) + f"  ({r['train_s'] * len(records):.1f} s)",
+                  file=sys.stderr, flush=True)
     figure: dict = {}
     step_times: dict[str, list[float]] = {"bc": [], "dwbc": []}
     for (name, key), rs in groupby(sorted(done, key=lambda r: (r["corpus"], r["key"], r["seed"])),
@@ -173,7 +180,8 @@ def write_table(results: dict, path: Path) -> None:
         b = row["behaviour"]
         lines.append(f"| {name} | {b['mean']:.1f} | {b['best_1pct']:.1f} | " + " | ".join(cells) + " |")
     lines.append("")
-    lines.append(f"normalized score, mean ± std over seeds {results['seeds']} (training time per run). "
+    lines.append(f"normalized score, mean ± std over seeds {results['seeds']} (training time per seed: its share of "
+                 f"the run that trains all seeds as one batched model). "
                  f"DWBC / BC time per gradient step: {results.get('dwbc_over_bc_time_per_step', 'n/a')}")
     path.write_text("\n".join(lines) + "\n")
 

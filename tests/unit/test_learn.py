@@ -503,3 +503,20 @@ def test_batched_resume_is_bit_for_bit_and_each_seed_resumes_alone(cls, cfg):
         assert torch.equal(v, member_tensors(alone, 0)[name]), name
     with pytest.raises(ValueError, match="seed"):
         cls(ds, cfg, seed=7).load_state_dict(*states[0])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here")
+@pytest.mark.parametrize("cls,cfg", BATCH_CASES, ids=BATCH_IDS)
+def test_batched_seeds_on_cuda_match_the_cpu(cls, cfg):
+    """The same run on a GPU: the seeds' minibatch streams differ between devices (each device's
+    generator), so this compares a GPU batch with GPU single runs, and checks the state moves to CPU."""
+    ds = synthetic(labelled=2, returns=[3, 1, 4, 1, 5, 9, 2, 6, 5])
+    batched = cls(ds, cfg, device="cuda", seeds=[3, 1])
+    batched.run()
+    single = cls(ds, cfg, device="cuda", seed=1)
+    single.run()
+    for name, v in member_tensors(batched, 1).items():
+        assert v.device.type == "cuda"
+        torch.testing.assert_close(v, member_tensors(single, 0)[name], rtol=1e-4, atol=1e-5, msg=name)
+    tensors, meta = batched.member_state_dict(0)
+    assert all(t.device.type == "cpu" for t in tensors.values()) and meta["device_type"] == "cuda"

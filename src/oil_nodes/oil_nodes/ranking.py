@@ -19,11 +19,14 @@ criterion's top pick.
 from __future__ import annotations
 
 import math
+import multiprocessing
+import os
 import shutil
 import time
+from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -32,7 +35,7 @@ from scipy import stats
 from oil_nodes.checkpoint import Checkpoint, CheckpointError
 from oil_nodes.dataset import Dataset
 from oil_nodes.learn.dwbc import Discriminator
-from oil_nodes.train import resumable_path, train
+from oil_nodes.train import resumable_path, seed_output, train
 
 CRITERIA = ("dwbc_discriminator", "expert_nll", "action_mse")
 
@@ -167,17 +170,23 @@ def rank(dataset: str | Path, judge: str | Path, checkpoints: Sequence[str | Pat
     return candidates, compare(candidates) if closed_loop is not None and len(candidates) > 1 else None
 
 
-def train_snapshots(dataset: str | Path, algorithm: str, output: str | Path, config: dict, seed: int,
+def train_snapshots(dataset: str | Path, algorithm: str, output: str | Path, config: dict, seeds: int | Sequence[int],
                     take: Callable[[dict, dict | None], bool], name: str,
-                    progress: Callable[[dict], None] | None = None) -> list[tuple[str, str]]:
-    """Train once, keeping the policy wherever ``take(progress, previous)`` says (a COIL stage
-    ending, a DWBC step count); returns [(label, checkpoint)], the final checkpoint last.
+                    progress: Callable[[dict], None] | None = None,
+                    snapshot_seeds: Sequence[int] | None = None) -> list[tuple[str, str]]:
+    """Train once (several seeds: one batched run), keeping the policy wherever
+    ``take(progress, previous)`` says (a COIL stage ending, a DWBC step count);
+    returns [(label, checkpoint)] seed by seed, each seed's final checkpoint
+    after its snapshots. ``name`` may hold ``{seed}``; snapshots are kept of
+    ``snapshot_seeds`` (default: every seed).
 
     A snapshot is the resumable checkpoint of a run stopped there (it holds the
     policy of that moment), and the run resumes from it; a resumed run ends as
     an uninterrupted one would, so the final policy is the usual one."""
+    seeds = [seeds] if isinstance(seeds, int) else [int(s) for s in seeds]
+    keep = set(seeds if snapshot_seeds is None else snapshot_seeds)
     output = Path(output)
-    taken: list[tuple[str, str]] = []
+    snaps: dict[int, list[tuple[str, str]]] = {s: [] for s in seeds}
     state: dict = {"previous": None, "stop": False, "at": None}
 
     def on_progress(p: dict) -> None:
@@ -190,17 +199,22 @@ def train_snapshots(dataset: str | Path, algorithm: str, output: str | Path, con
     resume = None
     while True:
         state["stop"] = False
-        result = train(dataset, algorithm, output, config, seed=seed, resume=resume, progress=on_progress,
+        result = train(dataset, algorithm, output, config, seeds=seeds, resume=resume, progress=on_progress,
                        should_stop=lambda: state["stop"])
         if result["finished"]:
-            taken.append((f"{name} final", result["checkpoint"]))
-            return taken
+            return [item for s, path in zip(seeds, result["checkpoints"])
+                    for item in snaps[s] + [(f"{name.format(seed=s)} final", path)]]
         at = state["at"]
-        label = f"{name} step {at['step']}" + (f" ({at['stage']})" if "stage " in at.get("stage", "") else "")
-        snapshot = output.with_name(f"{output.stem}.step{at['step']}{output.suffix}")
-        shutil.copyfile(result["checkpoint"], snapshot)
-        taken.append((label, str(snapshot)))
-        resume = resumable_path(output)
+        for s, path in zip(seeds, result["checkpoints"]):
+            if s not in keep:
+                continue
+            label = f"{name.format(seed=s)} step {at['step']}" + (f" ({at['stage']})" if "stage " in at.get("stage", "")
+                                                                  else "")
+            final = seed_output(output, s, seeds)
+            snapshot = final.with_name(f"{final.stem}.step{at['step']}{final.suffix}")
+            shutil.copyfile(path, snapshot)
+            snaps[s].append((label, str(snapshot)))
+        resume = [resumable_path(seed_output(output, s, seeds)) for s in seeds]
 
 
 # The candidates a user ends up with: BC variants, COIL stages, DWBC at several
@@ -211,49 +225,119 @@ QUICK_BUDGET = {"bc_steps": 300, "dwbc_steps": 300,
                 "coil_snapshot_every": 2, "bcnd": {"members": 2, "iterations": 2, "steps_per_iteration": 100}}
 
 
+@dataclass
+class TrainingRun:
+    """One run of the candidate set: ``seeds`` trained together, snapshots of
+    ``snapshot_seeds`` where ``take`` (a rule, as data: it goes to a worker
+    process) says: {"steps": [..]} or {"coil_stage_every": n}."""
+
+    name: str  # with {seed}
+    algorithm: str
+    config: dict
+    seeds: list[int]
+    take: dict = field(default_factory=dict)
+    snapshot_seeds: list[int] = field(default_factory=list)
+
+
+def _take(rule: dict, p: dict, previous: dict | None) -> bool:
+    if "steps" in rule:
+        return p["step"] in rule["steps"]
+    if "coil_stage_every" in rule:
+        return p["stage"].endswith(" done") and p.get("curriculum_stage", 0) % rule["coil_stage_every"] == 0
+    return False
+
+
+def candidate_runs(budget: dict = FULL_BUDGET) -> list[TrainingRun]:
+    """The candidate set's runs, in the order the candidates are listed (the judge first)."""
+    n_bc, n_dwbc = budget["bc_steps"], budget["dwbc_steps"]
+    return [
+        TrainingRun("DWBC seed {seed}", "dwbc", {"steps": n_dwbc, "log_every": max(1, n_dwbc // 10)}, [0, 1],
+                    {"steps": [n_dwbc // 5, n_dwbc // 2]}, [0]),
+        TrainingRun("BC-all seed {seed}", "bc", {"steps": n_bc, "log_every": max(1, n_bc // 10)}, [0, 1],
+                    {"steps": [n_bc // 10]}, [0]),
+        TrainingRun("BC-expert seed {seed}", "bc_expert", {"steps": n_bc}, [0, 1]),
+        TrainingRun("BC-top10% seed {seed}", "bc_topk", {"steps": n_bc, "top_percent": 10.0}, [0]),
+        TrainingRun("COIL seed {seed}", "coil", budget["coil"], [0], {"coil_stage_every": budget["coil_snapshot_every"]},
+                    [0]),
+        TrainingRun("BCND seed {seed}", "bcnd", budget["bcnd"], [0]),
+    ]
+
+
+def _train_run(run: TrainingRun, dataset: str, work: str, messages: Any = None) -> tuple[list[tuple[str, str]], dict]:
+    """One TrainingRun (in this process or a worker): [(label, checkpoint)] and each final's progress history."""
+    history: list[dict] = []
+    label = run.name.format(seed=",".join(map(str, run.seeds)))
+    t0 = last = time.monotonic()
+
+    def report(text: str) -> None:
+        if messages is not None:
+            messages.put(text)
+
+    def progress(p: dict) -> None:
+        nonlocal last
+        history.append(p)
+        if time.monotonic() - last >= 10.0:  # a sign of life on long runs
+            last = time.monotonic()
+            total = f"/{p['total_steps']}" if p["total_steps"] else ""
+            report(f"  {label}: step {p['step']}{total}, {p['stage']}")
+
+    report(f"training {label} ...")
+    stem = run.name.replace(" ", "_").replace("{seed}", "{seed}")
+    taken = train_snapshots(dataset, run.algorithm, Path(work) / f"{stem}.safetensors", run.config, run.seeds,
+                            lambda p, prev: _take(run.take, p, prev), run.name, progress, run.snapshot_seeds)
+    report(f"  {label}: {history[-1]['step'] if history else 0} steps in {time.monotonic() - t0:.0f} s, "
+           f"{len(taken)} checkpoint(s)")
+    curves = {}
+    for s in run.seeds:  # the batch's progress follows its first seed
+        curves[f"{run.name.format(seed=s)} final"] = history if s == run.seeds[0] else []
+    return taken, curves
+
+
 def train_candidates(dataset: str | Path, work: str | Path, budget: dict = FULL_BUDGET,
                      report: Callable[[str], None] = print,
-                     curves: dict[str, list[dict]] | None = None) -> tuple[list[Candidate], str]:
+                     curves: dict[str, list[dict]] | None = None,
+                     workers: int | None = None) -> tuple[list[Candidate], str]:
     """Train the candidate set on ``dataset``; returns (candidates, the judge: DWBC seed 0's final checkpoint).
-    ``curves`` (if given) collects each final run's progress, by candidate name."""
+    ``curves`` (if given) collects each final run's progress, by candidate name (the first seed of a
+    batched run). The runs (seeds of one algorithm batched together) go to ``workers`` processes (default:
+    one per core, at most 2; 1: in this process), and the candidates come out in the same order whatever
+    finishes first."""
     work = Path(work)
-    made: list[tuple[str, str]] = []
+    work.mkdir(parents=True, exist_ok=True)
+    runs = candidate_runs(budget)
+    workers = min(2, os.cpu_count() or 1) if workers is None else int(workers)
+    if workers <= 1:
+        class Direct:
+            @staticmethod
+            def put(text: str) -> None:
+                report(text)
+        results = [_train_run(r, str(dataset), str(work), Direct) for r in runs]
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Manager() as manager, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            messages = manager.Queue()
+            # Longest first, so that the last to start is a short one.
+            order = sorted(range(len(runs)), key=lambda i: -_cost(runs[i]))
+            futures = {i: pool.submit(_train_run, runs[i], str(dataset), str(work), messages) for i in order}
+            pending = set(futures.values())
+            while pending:
+                done, pending = wait(pending, timeout=0.2)
+                while not messages.empty():
+                    report(messages.get())
+                for f in done:
+                    f.result()  # a failed run fails here
+            while not messages.empty():
+                report(messages.get())
+            results = [futures[i].result() for i in range(len(runs))]
+    made = [item for taken, _ in results for item in taken]
+    if curves is not None:
+        for _, c in results:
+            curves.update(c)
+    judge = next(path for label, path in made if label == "DWBC seed 0 final")
+    return [Candidate(name, path) for name, path in made], judge
 
-    def run(name: str, algorithm: str, config: dict, seed: int, take=lambda p, prev: False):
-        history: list[dict] = []
-        t0 = last = time.monotonic()
 
-        def progress(p: dict) -> None:
-            nonlocal last
-            history.append(p)
-            if time.monotonic() - last >= 10.0:  # a sign of life on long runs
-                last = time.monotonic()
-                total = f"/{p['total_steps']}" if p["total_steps"] else ""
-                report(f"  {name}: step {p['step']}{total}, {p['stage']}")
-
-        report(f"training {name} ...")
-        taken = train_snapshots(dataset, algorithm, work / f"{name.replace(' ', '_')}.safetensors", config, seed,
-                                take, name, progress=progress)
-        report(f"  {name}: {history[-1]['step'] if history else 0} steps in {time.monotonic() - t0:.0f} s, "
-               f"{len(taken)} checkpoint(s)")
-        if curves is not None:
-            curves[f"{name} final"] = history
-        made.extend(taken)
-        return taken
-
-    n_bc, n_dwbc = budget["bc_steps"], budget["dwbc_steps"]
-    dwbc = run("DWBC seed 0", "dwbc", {"steps": n_dwbc, "log_every": max(1, n_dwbc // 10)}, 0,
-               lambda p, prev: p["step"] in (n_dwbc // 5, n_dwbc // 2))
-    run("DWBC seed 1", "dwbc", {"steps": n_dwbc}, 1)
-    run("BC-all seed 0", "bc", {"steps": n_bc, "log_every": max(1, n_bc // 10)}, 0,
-        lambda p, prev: p["step"] == n_bc // 10)
-    run("BC-all seed 1", "bc", {"steps": n_bc}, 1)
-    for seed in (0, 1):
-        run(f"BC-expert seed {seed}", "bc_expert", {"steps": n_bc}, seed)
-    run("BC-top10% seed 0", "bc_topk", {"steps": n_bc, "top_percent": 10.0}, 0)
-    # COIL: the policy after every few curriculum stages.
-    every = budget["coil_snapshot_every"]
-    run("COIL seed 0", "coil", budget["coil"], 0,
-        lambda p, prev: p["stage"].endswith(" done") and p.get("curriculum_stage", 0) % every == 0)
-    run("BCND seed 0", "bcnd", budget["bcnd"], 0)
-    return [Candidate(name, path) for name, path in made], dwbc[-1][1]
+def _cost(run: TrainingRun) -> float:
+    """A rough size of a run, for scheduling: seed-steps, DWBC's counted 2.5 times."""
+    steps = run.config.get("steps", 10_000)
+    return steps * len(run.seeds) * (2.5 if run.algorithm == "dwbc" else 1.0)

@@ -18,6 +18,12 @@ stable sort by value, one by trajectory, a gather at each trajectory's
 quantile index): no Python loop over steps or trajectories. We score with
 log-densities (the order is the same as densities').
 
+Several seeds (``seeds=[...]``) train as one batched policy, each with its
+own pool, stage buffer, return filter and curriculum (``self.states[k]``):
+every seed still in its curriculum takes one gradient step per iteration,
+each from its own stage's trajectories, and a seed whose curriculum has ended
+takes none (its rows of the batch are left out of the loss and of Adam).
+
 Where the authors' code (apexrl/COIL; ../shared/notes/algorithms-reference.md
 1.1-1.4) departs from the paper, each difference is an option:
 
