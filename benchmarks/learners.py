@@ -86,18 +86,24 @@ FORMAT = "oil-learner-snapshot/1"
 class Learner:
     task: str
     env_id: str
-    algo: str  # "ppo" (the only one exported to snapshots so far)
+    algo: str  # "ppo" or "sac"
     budget_steps: int
     hyper: dict[str, Any]  # stable-baselines3 constructor arguments
     net: tuple[int, ...] = (256, 256)
     log_std_init: float = -2.0
     activation: str = "relu"  # or "tanh" (stable-baselines3's default)
     ortho_init: bool = False
-    norm_reward: bool = False  # VecNormalize always normalises observations
+    norm_obs: bool = True  # VecNormalize on the observations (PPO; the zoo's SAC runs without)
+    norm_reward: bool = False
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     seed: int = 0
     snapshot_every: int = 50_000
     notes: str = ""
+    name: str = ""  # the learner's folder name under learners/ and out/learners/ (default: task)
+
+    @property
+    def key(self) -> str:
+        return self.name or self.task
 
 
 # rl-baselines3-zoo's tuned PPO values (hyperparams/ppo.yml, the MuJoCo v4
@@ -125,6 +131,11 @@ _ZOO_HALFCHEETAH = dict(
     max_grad_norm=0.8, vf_coef=0.58096,
 )
 
+# rl-baselines3-zoo's SAC values for the MuJoCo tasks (hyperparams/sac.yml):
+# 256x256 ReLU actor and critics, automatic entropy, no normalisation.
+_ZOO_SAC = dict(learning_starts=10_000, buffer_size=1_000_000, batch_size=256, learning_rate=3e-4,
+                gamma=0.99, tau=0.005, train_freq=1, gradient_steps=1, ent_coef="auto")
+
 LEARNERS: dict[str, Learner] = {
     "hopper": Learner("hopper", "Hopper-v5", "ppo", 1_000_000, _ZOO_HOPPER),
     "walker2d": Learner("walker2d", "Walker2d-v5", "ppo", 1_000_000, _ZOO_WALKER),
@@ -136,6 +147,10 @@ LEARNERS: dict[str, Learner] = {
         activation="tanh", ortho_init=True, env_kwargs={"include_cfrc_ext_in_observation": False},
         notes="stable-baselines3's PPO defaults (64x64 tanh, orthogonal init), as the zoo's Ant entry",
     ),
+    # The off-policy alternative, for a task whose PPO expert falls short: SAC, as
+    # the COIL paper's learners; about 31 env steps/s here (1M steps: 8.8 h), so
+    # it runs over several sessions, resuming with its replay buffer.
+    "hopper_sac": Learner("hopper", "Hopper-v5", "sac", 1_000_000, _ZOO_SAC, norm_obs=False, name="hopper_sac"),
 }
 
 
@@ -157,10 +172,22 @@ def _atomic_save(path: Path, save) -> None:
 
 
 def actor_tensors(model) -> dict[str, "np.ndarray"]:
-    """The PPO actor as named arrays: hidden layers ``pi.<i>.weight/bias``, the
-    mean head ``mean.weight/bias`` and the state-independent ``log_std``.
-    The actor is mean = mean(relu(... relu(pi.0(obs)))), action ~ N(mean, exp(log_std)),
-    clipped to the action box by the caller."""
+    """The actor as named arrays: hidden layers ``pi.<i>.weight/bias`` and the
+    mean head ``mean.weight/bias``; then PPO's state-independent ``log_std``
+    (mean = mean(f(... f(pi.0(obs)))), action ~ N(mean, exp(log_std)), clipped
+    to the box) or SAC's log-std head ``log_std.weight/bias`` (action =
+    tanh(N(mean, exp(clamp(log_std, -20, 2)))))."""
+    if hasattr(model, "actor") and hasattr(model.actor, "latent_pi"):  # SAC
+        actor = model.actor
+        out: dict[str, np.ndarray] = {}
+        linears = [m for m in actor.latent_pi if hasattr(m, "weight")]
+        for i, layer in enumerate(linears):
+            out[f"pi.{i}.weight"] = layer.weight.detach().cpu().numpy()
+            out[f"pi.{i}.bias"] = layer.bias.detach().cpu().numpy()
+        for name, layer in (("mean", actor.mu), ("log_std", actor.log_std)):
+            out[f"{name}.weight"] = layer.weight.detach().cpu().numpy()
+            out[f"{name}.bias"] = layer.bias.detach().cpu().numpy()
+        return out
     policy = model.policy
     out: dict[str, np.ndarray] = {}
     linears = [m for m in policy.mlp_extractor.policy_net if hasattr(m, "weight")]
@@ -177,8 +204,12 @@ def write_snapshot(path: Path, model, vecnorm, learner: Learner, index: int, ste
     from safetensors.numpy import save_file
 
     tensors = {k: v.astype(np.float16) for k, v in actor_tensors(model).items()}
-    tensors["obs_mean"] = np.asarray(vecnorm.obs_rms.mean, dtype=np.float64)
-    tensors["obs_var"] = np.asarray(vecnorm.obs_rms.var, dtype=np.float64)
+    if learner.norm_obs:
+        tensors["obs_mean"] = np.asarray(vecnorm.obs_rms.mean, dtype=np.float64)
+        tensors["obs_var"] = np.asarray(vecnorm.obs_rms.var, dtype=np.float64)
+    else:  # the identity: mean 0, variance 1, epsilon 0, no clip
+        tensors["obs_mean"] = np.zeros(model.observation_space.shape, dtype=np.float64)
+        tensors["obs_var"] = np.ones(model.observation_space.shape, dtype=np.float64)
     space = model.action_space
     meta = {
         "format": FORMAT,
@@ -189,8 +220,8 @@ def write_snapshot(path: Path, model, vecnorm, learner: Learner, index: int, ste
         "index": str(index),
         "env_steps": str(steps),
         "activation": learner.activation,
-        "obs_clip": repr(float(vecnorm.clip_obs)),
-        "obs_epsilon": repr(float(vecnorm.epsilon)),
+        "obs_clip": repr(float(vecnorm.clip_obs)) if learner.norm_obs else "none",
+        "obs_epsilon": repr(float(vecnorm.epsilon)) if learner.norm_obs else "0.0",
         "action_low": json.dumps([float(x) for x in space.low]),
         "action_high": json.dumps([float(x) for x in space.high]),
     }
@@ -223,13 +254,14 @@ class _History:
         ln = self.learner
         return {
             "task": ln.task,
+            "learner": ln.key,
             "env_id": ln.env_id,
             "env_kwargs": ln.env_kwargs,
             "algo": ln.algo,
             "library": "stable-baselines3",
             "hyperparameters": {**ln.hyper, "net": list(ln.net), "activation": ln.activation,
                                 "ortho_init": ln.ortho_init, "log_std_init": ln.log_std_init,
-                                "normalize": f"VecNormalize(norm_obs=True, norm_reward={ln.norm_reward})",
+                                "normalize": f"VecNormalize(norm_obs={ln.norm_obs}, norm_reward={ln.norm_reward})",
                                 "seed": ln.seed},
             "budget_steps": ln.budget_steps,
             "snapshot_every": ln.snapshot_every,
@@ -281,13 +313,16 @@ def build_model(learner: Learner, vecnorm, seed: int, **overrides):
     """A fresh stable-baselines3 model for ``learner`` (``overrides``: constructor
     arguments to change, for tests)."""
     import torch
-    from stable_baselines3 import PPO
+    from stable_baselines3 import PPO, SAC
 
+    activation = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}[learner.activation]
+    if learner.algo == "sac":
+        return SAC("MlpPolicy", vecnorm, seed=seed, device="cpu", verbose=0, **{**learner.hyper, **overrides},
+                   policy_kwargs=dict(net_arch=list(learner.net), activation_fn=activation))
     return PPO(
         "MlpPolicy", vecnorm, seed=seed, device="cpu", verbose=0, **{**learner.hyper, **overrides},
         policy_kwargs=dict(log_std_init=learner.log_std_init, ortho_init=learner.ortho_init,
-                           activation_fn={"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}[learner.activation],
-                           net_arch=dict(pi=list(learner.net), vf=list(learner.net))),
+                           activation_fn=activation, net_arch=dict(pi=list(learner.net), vf=list(learner.net))),
     )
 
 
@@ -315,13 +350,11 @@ def _callback(history: _History, vecnorm, chunk_s: float | None, wall0: float, t
 
 def train(learner: Learner, until: int, chunk_s: float | None, state_root: Path, snap_root: Path) -> dict[str, Any]:
     import torch
-    from stable_baselines3 import PPO
+    from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.vec_env import VecNormalize
 
-    if learner.algo != "ppo":
-        raise SystemExit(f"{learner.task}: algo {learner.algo!r} is not supported yet (ppo only)")
     torch.set_num_threads(1)
-    state_dir, snap_dir = state_root / learner.task, snap_root / learner.task
+    state_dir, snap_dir = state_root / learner.key, snap_root / learner.key
     state_dir.mkdir(parents=True, exist_ok=True)
     snap_dir.mkdir(parents=True, exist_ok=True)
     history = _History(learner, state_dir, snap_dir)
@@ -331,10 +364,13 @@ def train(learner: Learner, until: int, chunk_s: float | None, state_root: Path,
     if resumed:
         vecnorm = VecNormalize.load(str(state_dir / "vecnormalize.pkl"), env)
         vecnorm.training, vecnorm.norm_reward = True, learner.norm_reward
-        model = PPO.load(str(state_dir / "model.zip"), env=vecnorm, device="cpu")
+        model = {"ppo": PPO, "sac": SAC}[learner.algo].load(str(state_dir / "model.zip"), env=vecnorm, device="cpu")
+        if (state_dir / "replay_buffer.pkl").exists():
+            model.load_replay_buffer(str(state_dir / "replay_buffer.pkl"))
         model.set_random_seed(seed)
     else:
-        vecnorm = VecNormalize(env, norm_obs=True, norm_reward=learner.norm_reward, gamma=learner.hyper["gamma"])
+        vecnorm = VecNormalize(env, norm_obs=learner.norm_obs, norm_reward=learner.norm_reward,
+                               gamma=learner.hyper["gamma"])
         model = build_model(learner, vecnorm, seed)
     start = int(model.num_timesteps)
     t0, wall0 = time.monotonic(), history.wall_s
@@ -349,7 +385,7 @@ def train(learner: Learner, until: int, chunk_s: float | None, state_root: Path,
     history.save_state(model, vecnorm, wall)
     steps = int(model.num_timesteps)
     rate = (steps - start) / max(time.monotonic() - t0, 1e-9)
-    return {"task": learner.task, "resumed": resumed, "from_steps": start, "env_steps": steps,
+    return {"learner": learner.key, "task": learner.task, "resumed": resumed, "from_steps": start, "env_steps": steps,
             "steps_per_s": round(rate, 1), "snapshots": history.next_index, "wall_s": round(wall, 1)}
 
 
@@ -388,12 +424,12 @@ def evaluate_learners(snap_root: Path, tasks: list[str]) -> dict[str, Any]:
     from oil_nodes.snapshots import load_snapshot
 
     out: dict[str, Any] = {}
-    for task_name in tasks:
+    for task_name in tasks:  # learner names
         log_path = snap_root / task_name / "log.json"
         if not log_path.exists():
             continue
         log = json.loads(log_path.read_text())
-        task = make_task(task_name)
+        task = make_task(log["task"])
         rows = []
         for entry in log["snapshots"]:
             snap = load_snapshot(snap_root / task_name / entry["file"])
@@ -408,7 +444,7 @@ def evaluate_learners(snap_root: Path, tasks: list[str]) -> dict[str, Any]:
         snaps = log["snapshots"]
         wall = snaps[-1]["wall_s"]
         out[task_name] = {
-            "env_id": log["env_id"], "env_kwargs": log["env_kwargs"], "algo": log["algo"],
+            "task": log["task"], "env_id": log["env_id"], "env_kwargs": log["env_kwargs"], "algo": log["algo"],
             "library": log["library"], "hyperparameters": log["hyperparameters"],
             "budget_steps": log["budget_steps"], "env_steps": snaps[-1]["env_steps"],
             "finished": snaps[-1]["env_steps"] >= log["budget_steps"],
@@ -432,7 +468,7 @@ def compare_history(snap_root: Path, task_name: str) -> dict[str, Any]:
 
     log = json.loads((snap_root / task_name / "log.json").read_text())
     plan = final_plan(log)
-    task = make_task(task_name)
+    task = make_task(log["task"])
     t0 = time.monotonic()
     episodes = run_plan(task, snap_root / task_name, log, plan)
     task.close()
@@ -446,7 +482,7 @@ def compare_history(snap_root: Path, task_name: str) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("task", nargs="?", choices=sorted(LEARNERS))
+    ap.add_argument("task", nargs="?", choices=sorted(LEARNERS), help="the learner (a task, or e.g. hopper_sac)")
     ap.add_argument("--until-steps", type=int, help="train until this many env steps in all (default: the budget)")
     ap.add_argument("--chunk-s", type=float, help="stop this chunk after this many seconds of wall clock")
     ap.add_argument("--snapshot-every", type=int, help="env steps between snapshots (default: the task's)")

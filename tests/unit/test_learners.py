@@ -119,3 +119,27 @@ def test_the_learning_history_is_regenerated_from_the_snapshots(two_chunks, tmp_
     assert 0.0 <= cmp["ks_distance"] <= 1.0
     assert compare_histories([1.0, 2.0], [1.0, 2.0])["ks_distance"] == 0.0
     assert compare_histories([1.0, 2.0], [5.0, 6.0])["ks_distance"] == 1.0
+
+
+def test_an_off_policy_learner_resumes_with_its_replay_buffer(tmp_path):
+    """SAC (hopper_sac): the replay buffer is saved with the model and loaded
+    again, so a resumed chunk samples from every transition seen so far."""
+    from stable_baselines3 import SAC
+
+    def run(*args):
+        cmd = [sys.executable, str(SCRIPT), "hopper_sac", "--snapshot-every", "200",
+               "--state", str(tmp_path / "state"), "--snapshots", str(tmp_path / "snap"), *args]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-3000:]
+        return json.loads(done.stdout.strip().splitlines()[-1])
+
+    assert run("--until-steps", "300")["env_steps"] == 300
+    second = run("--until-steps", "600")
+    assert (second["resumed"], second["from_steps"], second["env_steps"]) == (True, 300, 600)
+    state = tmp_path / "state" / "hopper_sac"
+    model = SAC.load(str(state / "model.zip"), device="cpu")
+    model.load_replay_buffer(str(state / "replay_buffer.pkl"))
+    assert model.replay_buffer.size() == 600 and model.num_timesteps == 600
+    log = json.loads((tmp_path / "snap" / "hopper_sac" / "log.json").read_text())
+    assert (log["task"], log["learner"], log["algo"]) == ("hopper", "hopper_sac", "sac")
+    assert [s["env_steps"] for s in log["snapshots"]] == [0, 200, 400, 600]

@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from oil_nodes.checkpoint import Checkpoint
+from oil_nodes.learn import TanhGaussianPolicy
 from oil_nodes.learn.gaussian import GaussianPolicy
 from oil_nodes.sim import make_task
 from oil_nodes.snapshots import SnapshotError, load_snapshot
@@ -32,19 +33,23 @@ def learners_module():
     return module
 
 
-@pytest.fixture(scope="module", params=["hopper", "ant"])
+@pytest.fixture(scope="module", params=["hopper", "ant", "hopper_sac"])
 def learner(request, tmp_path_factory):
     """(sb3 model, VecNormalize, snapshot path) for a PPO built as the learner builds it."""
     from stable_baselines3.common.vec_env import VecNormalize
 
     mod = learners_module()
-    ln = mod.LEARNERS[request.param]  # hopper: 256x256 relu; ant: 64x64 tanh
-    vecnorm = VecNormalize(mod._make_env(ln, 0), gamma=ln.hyper["gamma"])
-    model = mod.build_model(ln, vecnorm, 0, n_steps=256, batch_size=64, n_epochs=2)
-    model.learn(512)  # VecNormalize statistics and one update of the weights
+    ln = mod.LEARNERS[request.param]  # hopper: PPO 256x256 relu; ant: PPO 64x64 tanh; hopper_sac: SAC
+    vecnorm = VecNormalize(mod._make_env(ln, 0), norm_obs=ln.norm_obs, norm_reward=False, gamma=ln.hyper["gamma"])
+    if ln.algo == "sac":
+        model = mod.build_model(ln, vecnorm, 0, learning_starts=100, buffer_size=2000, batch_size=64)
+        model.learn(300)
+    else:
+        model = mod.build_model(ln, vecnorm, 0, n_steps=256, batch_size=64, n_epochs=2)
+        model.learn(512)  # VecNormalize statistics and one update of the weights
     path = tmp_path_factory.mktemp("snap") / "snapshot_0001.safetensors"
     mod.write_snapshot(path, model, vecnorm, ln, 1, int(model.num_timesteps))
-    return model, vecnorm, path, request.param
+    return model, vecnorm, path, ln.task
 
 
 def observations(task_name, n=40, seed=0):
@@ -62,8 +67,11 @@ def observations(task_name, n=40, seed=0):
 def test_a_snapshot_acts_as_stable_baselines3_does(learner):
     model, vecnorm, path, task = learner
     snap = load_snapshot(path)
-    assert isinstance(snap.policy, GaussianPolicy) and snap.task == task and snap.index == 1
-    assert snap.policy.activation == {"hopper": "relu", "ant": "tanh"}[task]
+    sac = snap.meta["algo"] == "sac"
+    assert isinstance(snap.policy, TanhGaussianPolicy if sac else GaussianPolicy)
+    assert snap.task == task and snap.index == 1
+    if not sac:
+        assert snap.policy.activation == {"hopper": "relu", "ant": "tanh"}[task]
     obs = observations(task)
     act = snap.act_fn()
     want, _ = model.predict(vecnorm.normalize_obs(obs), deterministic=True)
@@ -82,12 +90,18 @@ def test_a_snapshot_acts_as_stable_baselines3_does(learner):
     actor.reset(8)
     assert not np.array_equal(np.array([actor(o) for o in obs]), a1)
     assert np.all(np.abs(a1) <= 1.0) and not np.allclose(a1, got)
+    a1 = np.clip(a1, -0.99, 0.99)  # away from the limits, where the two tanh Jacobians' epsilons differ
+    sb3_obs = torch.as_tensor(vecnorm.normalize_obs(obs), dtype=torch.float32)
     with torch.no_grad():
-        sb3_log_prob = model.policy.get_distribution(torch.as_tensor(vecnorm.normalize_obs(obs), dtype=torch.float32)
-                                                     ).log_prob(torch.as_tensor(a1, dtype=torch.float32)).numpy()
+        if sac:
+            mean, log_std, _ = model.actor.get_action_dist_params(sb3_obs)
+            dist = model.actor.action_dist.proba_distribution(mean, log_std)
+        else:
+            dist = model.policy.get_distribution(sb3_obs)
+        sb3_log_prob = dist.log_prob(torch.as_tensor(a1, dtype=torch.float32)).numpy()
         ours = snap.policy.log_prob(torch.as_tensor(snap.normalizer.normalize(obs), dtype=torch.float32),
                                     torch.as_tensor(a1, dtype=torch.float32)).numpy()
-    np.testing.assert_allclose(ours, sb3_log_prob, atol=0.05)
+    np.testing.assert_allclose(ours, sb3_log_prob, rtol=0.02, atol=0.05)
 
 
 def test_a_snapshot_is_a_servable_oil_checkpoint(learner, tmp_path):

@@ -7,11 +7,14 @@ weights in float16, the observation normaliser's running mean and variance in
 float64, JSON metadata; no pickle). This module turns one into what the rest
 of oil uses:
 
-* ``load_snapshot(path)`` -> ``Snapshot``: a ``learn.gaussian.GaussianPolicy``
+* ``load_snapshot(path)`` -> ``Snapshot``: the policy, a
+  ``learn.gaussian.GaussianPolicy`` for a PPO learner or a
+  ``learn.policy.TanhGaussianPolicy`` for a SAC one (SAC's actor is that
+  policy: a log-std head clamped to [-20, 2], tanh-squashed, no mean clip),
   holding the float16-rounded weights (in float32, the rounding kept: every
   rollout uses exactly the committed numbers), the ``Normalizer``
   (std = sqrt(var + epsilon), eps 0, as ``VecNormalize`` divides), the
-  ``ActionScaler`` and the task spec (``config/<task>.yaml``, whose
+  ``ActionScaler`` (identity for a learner that did not normalise), and the task spec (``config/<task>.yaml``, whose
   observation is gymnasium's, so the learner's observation order holds);
 * ``Snapshot.save_checkpoint(path)``: an ordinary oil checkpoint (algorithm
   ``ppo``), which ``policy_server`` serves and ``Checkpoint.load`` reads.
@@ -34,8 +37,10 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.numpy import load_file
 
-from oil_nodes.learn import ActionScaler, Normalizer
+from oil_nodes.learn import ActionScaler, Normalizer, TanhGaussianPolicy
 from oil_nodes.learn.gaussian import GaussianPolicy
+
+SAC_LOG_STD_BOUNDS = (-20.0, 2.0)  # stable-baselines3's SAC actor clamps its log-std head so
 from oil_nodes.spec import TaskSpec
 
 FORMAT = "oil-learner-snapshot/1"
@@ -52,7 +57,7 @@ class Snapshot:
     index: int
     env_steps: int
     meta: dict[str, Any]
-    policy: GaussianPolicy
+    policy: GaussianPolicy | TanhGaussianPolicy
     normalizer: Normalizer
     scaler: ActionScaler
     spec: TaskSpec
@@ -100,7 +105,13 @@ class SnapshotActor:
         x = torch.as_tensor(snap.normalizer.normalize(np.asarray(obs, dtype=np.float64).reshape(1, -1)),
                             dtype=torch.float32)
         with torch.no_grad():
-            u = snap.policy.sample(x, self.generator) if self.stochastic else snap.policy.act(x)
+            if not self.stochastic:
+                u = snap.policy.act(x)
+            elif isinstance(snap.policy, GaussianPolicy):
+                u = snap.policy.sample(x, self.generator)
+            else:  # SAC: tanh of a Gaussian sample
+                mu, log_std = snap.policy(x)
+                u = torch.tanh(mu + torch.exp(log_std) * torch.randn(mu.shape, generator=self.generator))
         return snap.scaler.from_unit(u[0].double().numpy())
 
     __call__ = act
@@ -124,8 +135,9 @@ def load_snapshot(path: str | Path, spec: TaskSpec | None = None) -> Snapshot:
         while f"pi.{len(hidden)}.weight" in arrays:
             hidden.append(int(arrays[f"pi.{len(hidden)}.weight"].shape[0]))
         obs_dim = int(arrays["obs_mean"].shape[0])
-        act_dim = int(arrays["log_std"].shape[0])
-        obs_clip = float(meta["obs_clip"])
+        act_dim = int(arrays["mean.bias"].shape[0])
+        algo = meta.get("algo", "ppo")
+        obs_clip = None if meta["obs_clip"] == "none" else float(meta["obs_clip"])
         activation = meta.get("activation", "relu")
         eps = float(meta["obs_epsilon"])
         low, high = json.loads(meta["action_low"]), json.loads(meta["action_high"])
@@ -144,10 +156,22 @@ def load_snapshot(path: str | Path, spec: TaskSpec | None = None) -> Snapshot:
     if any(lo != -1.0 or hi != 1.0 for lo, hi in zip(low, high)):
         raise SnapshotError(f"{where}: action box {low}..{high}: only [-1, 1] boxes map one to one")
     try:
-        policy = GaussianPolicy(obs_dim, act_dim, hidden, obs_clip=obs_clip, activation=activation)
+        if algo == "sac":
+            if activation != "relu" or obs_clip is not None:
+                raise ValueError(f"a SAC actor is relu on raw observations (got {activation}, obs_clip {obs_clip})")
+            policy = TanhGaussianPolicy(obs_dim, act_dim, hidden, fixed_std=None, log_std_bounds=SAC_LOG_STD_BOUNDS,
+                                        mean_clip=None)
+        elif algo == "ppo":
+            policy = GaussianPolicy(obs_dim, act_dim, hidden, obs_clip=obs_clip, activation=activation)
+        else:
+            raise ValueError(f"unknown algo {algo!r}")
     except ValueError as exc:
         raise SnapshotError(f"{where}: {exc}") from None
-    state = {"mu.weight": arrays["mean.weight"], "mu.bias": arrays["mean.bias"], "log_std": arrays["log_std"]}
+    state = {"mu.weight": arrays["mean.weight"], "mu.bias": arrays["mean.bias"]}
+    if algo == "sac":
+        state.update({"log_std.weight": arrays["log_std.weight"], "log_std.bias": arrays["log_std.bias"]})
+    else:
+        state["log_std"] = arrays["log_std"]
     for i in range(len(hidden)):
         state[f"layers.{i}.weight"] = arrays[f"pi.{i}.weight"]
         state[f"layers.{i}.bias"] = arrays[f"pi.{i}.bias"]
