@@ -78,9 +78,17 @@ class Robot:
                                  lambda _: self.received.append(time.perf_counter_ns()),
                                  QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
 
-    def wired(self) -> bool:
-        return all(p.get_subscription_count() > 0 for p in self.pubs) and \
-            self.node.count_publishers(self.spec.action.topic) > 0
+    def answered(self, executor, proc, timeout_s: float = 60.0) -> None:
+        """Publish an observation every 50 ms until a command answers one: the node under
+        test is up and commanding (a DDS match alone says neither)."""
+        deadline = time.monotonic() + timeout_s
+        self.received.clear()
+        while not self.received:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("the node under test did not answer an observation")
+            for pub, msg in zip(self.pubs, observation_messages(self.spec, self.node.get_clock().now().nanoseconds)):
+                pub.publish(msg)
+            executor.spin_once(timeout_sec=0.05)
 
     def run(self, executor, rate_hz: float, seconds: float) -> dict:
         period = int(1e9 / rate_hz)
@@ -197,11 +205,10 @@ def measure(task: str, args, work: Path) -> dict:
     robot = Robot(node, checkpoint.spec)
 
     def wire(proc):
-        deadline = time.monotonic() + 60
-        while not robot.wired():
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"{task}: the node under test did not come up (logs in {work})")
-            executor.spin_once(timeout_sec=0.05)
+        try:
+            robot.answered(executor, proc)
+        except RuntimeError as exc:
+            raise RuntimeError(f"{task}: {exc} (logs in {work})") from None
         robot.run(executor, RATE_HZ, 0.5)  # warm-up, discarded
 
     try:

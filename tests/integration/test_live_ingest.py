@@ -1,7 +1,6 @@
 """Live ingest of a replayed bag gives the same transitions as offline ingest of the bag."""
 
 import subprocess
-import time
 
 import numpy as np
 
@@ -9,7 +8,6 @@ from conftest import CONFIG, REPO
 from oil_nodes import procs
 from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import ingest
-from rosutil import ros_node
 
 
 def test_offline_and_live_ingest_agree(tmp_path, ros_domain):
@@ -21,11 +19,8 @@ def test_offline_and_live_ingest_agree(tmp_path, ros_domain):
                              str(offline.num_episodes), "-o", tmp_path / "live.oilds", "--keep-bag", tmp_path / "heard",
                              "--ros-args", "-p", "use_sim_time:=true"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    with ros_node("probe", ros_domain) as (node, executor):
-        deadline = time.monotonic() + 30
-        while node.count_subscribers("/joint_states") < 1 or node.count_subscribers("/clock") < 1:
-            assert time.monotonic() < deadline, "live ingest did not subscribe"
-            executor.spin_once(timeout_sec=0.1)
+    # The recorder is a reliable reader that only stores: once replay's writers have
+    # matched it (wait_for_subscribers), it gets every message.
     replay = procs.start("replay", {"bag": str(bag), "rate": 5.0, "clock": True, "wait_for_subscribers": True},
                          tmp_path / "replay.log")
     try:

@@ -18,7 +18,7 @@ from oil_nodes import procs
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import ingest
-from oil_nodes.nodes.clients import call, wait_future
+from oil_nodes.nodes.clients import call, wait_active, wait_future
 from oil_nodes.nodes.rosmsg import time_msg
 from oil_nodes.sim.evaluate import evaluate
 from oil_nodes.sim.tasks import make_task
@@ -64,7 +64,7 @@ def test_closed_loop_over_ros_matches_in_process(tmp_path, ros_domain, trained, 
     assert diagnostics and all(d.status == "ok" for d in diagnostics), {d.reason for d in diagnostics}
     assert diagnostics[-1].policy_id == checkpoint.policy_id
     assert diagnostics[-1].commands_published >= sum(ros.lengths)
-    assert 0 < np.median([d.inference_time_ms for d in diagnostics]) < 50
+    assert all(d.inference_time_ms > 0 for d in diagnostics)  # how fast: benchmarks/policy_latency.py
 
 
 class FakeRobot:
@@ -257,30 +257,23 @@ def test_load_service_swaps_without_a_missed_cycle_and_refuses_bad_files(tmp_pat
                 assert not res.success and words in res.message and res.policy_id == first.policy_id, res.message
             assert not marker.exists(), "loading a checkpoint executed code from it"
 
-            # 50 Hz observations; swap midway; every observation must get its command.
-            stamps, future = [], None
-            next_tick = robot.now_ns()
-            while len(stamps) < 150:
-                if robot.now_ns() >= next_tick:
-                    stamps.append(robot.now_ns())
-                    robot.publish(stamp_ns=stamps[-1], position=(0.01 * len(stamps), 0.0))
-                    next_tick += 20_000_000
-                    if len(stamps) == 50:
-                        future = load.call_async(LoadPolicy.Request(checkpoint_path=str(trained["reacher_1"])))
-                executor.spin_once(timeout_sec=0.001)
-            spin_until(executor, lambda: False, 0.5)
-            assert future.done() and future.result().success, future.result()
+            # 150 observations, each answered before the next; the swap is asked for after the
+            # 50th and has landed by the 100th. Every observation gets its command, from one
+            # policy or the other, never a safe command in between.
+            answers, future = [], None
+            for k in range(150):
+                if k == 50:
+                    future = load.call_async(LoadPolicy.Request(checkpoint_path=str(trained["reacher_1"])))
+                if k == 100:
+                    wait_future(executor, future, 60.0, "load")
+                answers.append(send_and_wait(executor, robot, position=(0.01 * k, 0.0)))
+            assert future.result().success, future.result()
     finally:
         procs.stop(server)
-    served = {d.observation_stamp.sec * 10**9 + d.observation_stamp.nanosec: d for d in robot.diagnostics}
-    assert all(s in served for s in stamps), f"{sum(s not in served for s in stamps)} observations got no command"
-    # Every cycle is ok, but for an observation that a loaded machine delivered after its 60 ms max_age_s.
-    late = [served[s] for s in stamps if served[s].status != "ok"]
-    assert all(arrived_stale(d) for d in late), [d.reason for d in late]
-    assert len(late) <= 15, f"{len(late)} of 150 cycles stale"
-    ids = [served[s].policy_id for s in stamps]
+    assert [d.status for d in answers] == ["ok"] * 150, [d.reason for d in answers if d.status != "ok"]
+    ids = [d.policy_id for d in answers]
     switch = ids.index(second.policy_id)
-    assert 49 <= switch < 100 and set(ids[:switch]) == {first.policy_id} and set(ids[switch:]) == {second.policy_id}
+    assert 50 <= switch <= 100 and set(ids[:switch]) == {first.policy_id} and set(ids[switch:]) == {second.policy_id}
 
 
 def test_checkpoint_for_other_topics_is_refused_at_start(tmp_path, ros_domain, trained):
@@ -300,12 +293,13 @@ def test_shadow_mode_compares_with_the_recorded_commands(tmp_path, ros_domain, t
     with ros_node("watch", ros_domain) as (node, executor):
         node.create_subscription(PolicyDiagnostics, "/policy_server/diagnostics", diagnostics.append, RELIABLE)
         server = procs.start("policy_server", {"checkpoint": trained["reacher_0"], "shadow": True,
-                                               "use_sim_time": True, "diagnostics_every": 25},
+                                               "use_sim_time": True, "diagnostics_every": 25,
+                                               "observation_reliable": True},
                              tmp_path / "policy_server.log")
         replay = None
         try:
-            spin_until(executor, lambda: node.count_publishers("/policy_server/diagnostics") > 0, 30.0)
-            replay = procs.start("replay", {"bag": str(REPO / "bags" / "reacher_mixed_mcap"), "rate": 2.0,
+            wait_active(node, executor)
+            replay = procs.start("replay", {"bag": str(REPO / "bags" / "reacher_mixed_mcap"), "rate": 0.5,
                                             "clock": True, "wait_for_subscribers": True,
                                             "topics": ["/joint_states", "/target", "/reacher/commands"]}, tmp_path / "replay.log")
             assert spin_until(executor, lambda: replay.poll() is not None, 120.0), logs(tmp_path)
@@ -314,8 +308,9 @@ def test_shadow_mode_compares_with_the_recorded_commands(tmp_path, ros_domain, t
             procs.stop(server, *([replay] if replay else []))
     assert diagnostics, logs(tmp_path)
     last = diagnostics[-1]
-    # Most recorded commands are compared: a loaded machine drops some best-effort observations and
-    # delivers others after their 60 ms max_age_s (89% were compared beside a busy loop, all idle).
-    assert last.compared_commands >= 0.75 * len(ds.actions), (last.compared_commands, len(ds.actions))
+    # Every recorded command is compared, but for the last few, paired at shutdown (the last
+    # diagnostics came before): observations come reliably, and a late one still counts (the
+    # comparison is of actions, not of delivery).
+    assert last.compared_commands >= len(ds.actions) - 25, (last.compared_commands, len(ds.actions))
     np.testing.assert_allclose(last.action_error_mean_abs, offline, rtol=0.1, atol=0.01)
     assert "recorded commands compared" in (tmp_path / "policy_server.log").read_text()

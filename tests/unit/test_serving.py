@@ -85,3 +85,53 @@ def test_action_comparison_per_dimension():
     cmp.add([0.0, 0.0], [0.0, 2.0])
     assert cmp.mean_abs.tolist() == [0.5, 1.0] and cmp.rmse.tolist() == pytest.approx([0.5 ** 0.5, 2 ** 0.5])
     assert "2 recorded commands compared" in cmp.table(["a", "b"])
+
+
+def test_shadow_pairing_by_publication_time_survives_reordering_and_drops():
+    """Observation k published at 10k, its recorded command at 10k + 5: each command pairs with
+    the observation just before it, whatever order they arrive in."""
+    cmp = ActionComparison(1)
+    cmp.predicted(10, np.array([1.0]))
+    cmp.recorded(15, np.array([1.0]))
+    cmp.recorded(25, np.array([2.0]))  # command 2 came before observation 2 was seen
+    cmp.predicted(20, np.array([2.0]))
+    cmp.predicted(30, np.array([3.0]))  # pairs 15 -> 10 and 25 -> 20
+    # observation 4 (published at 40) was lost: command 4 must not pair with observation 3's action
+    cmp.recorded(35, np.array([3.0]))
+    cmp.recorded(45, np.array([9.0]))
+    cmp.predicted(50, None)  # observation 5 had no usable action
+    cmp.recorded(55, np.array([9.0]))
+    cmp.flush()
+    assert cmp.count == 3 and cmp.mean_abs.tolist() == [0.0]
+
+
+def test_synchronized_observations_match_parts_by_stamp():
+    """A node that falls behind hears step 2's target before step 1's joints: step 1 is still
+    answered once complete, then step 2; a copy of an answered step is not answered again."""
+    from types import SimpleNamespace
+
+    from oil_nodes.observe import ObservationAssembler
+    from oil_nodes.sim.tasks import config_path
+    from oil_nodes.spec import TaskSpec
+
+    spec = TaskSpec.load(config_path("reacher"))
+    stamp = lambda ns: SimpleNamespace(sec=ns // 10**9, nanosec=ns % 10**9)  # noqa: E731
+
+    def joints(ns, q):
+        return SimpleNamespace(header=SimpleNamespace(stamp=stamp(ns)), name=["joint0", "joint1"],
+                               position=[q, 0.0], velocity=[0.0, 0.0], effort=[])
+
+    def target(ns, x):
+        return SimpleNamespace(header=SimpleNamespace(stamp=stamp(ns)), point=SimpleNamespace(x=x, y=0.0, z=0.0))
+
+    a = ObservationAssembler(spec)
+    assert a.add("/target", target(10, 0.1), 0) is None
+    assert a.add("/target", target(20, 0.2), 0) is None  # step 2's target first
+    first = a.add("/joint_states", joints(10, 1.0), 0)
+    assert first.stamp_ns == 10 and first.vector.tolist() == [1.0, 0.0, 0.0, 0.0, 0.1, 0.0]
+    second = a.add("/joint_states", joints(20, 2.0), 0)
+    assert second.stamp_ns == 20 and second.vector.tolist() == [2.0, 0.0, 0.0, 0.0, 0.2, 0.0]
+    assert a.add("/target", target(20, 0.2), 0) is None and a.add("/joint_states", joints(20, 2.0), 0) is None
+    assert a.add("/joint_states", joints(10, 1.0), 0) is None  # older than what was answered
+    a.emit_again()  # the answer to step 2 was lost: its resent copy is answered
+    assert a.add("/target", target(20, 0.2), 0) is None and a.add("/joint_states", joints(20, 2.0), 0).stamp_ns == 20

@@ -47,25 +47,52 @@ class ObservationAssembler:
         self.stamps: dict[str, int] = {}
         self._stamped = {s.topic for s in spec.observation if s.has_header}
         self._last_emitted: int | None = None
+        self._by_stamp: dict[int, dict[str, Any]] = {}  # synchronized: stamp -> the parts heard so far
 
     def reset(self) -> None:
         self.latest.clear()
         self.stamps.clear()
+        self._by_stamp.clear()
         self._last_emitted = None
 
     def add(self, topic: str, msg: Any, receive_ns: int) -> Observation | None:
         """Take one message; return the observation if this completes one."""
         self.latest[topic] = msg
         self.stamps[topic] = stamp_ns(msg) if topic in self._stamped else receive_ns
+        if self.trigger == "synchronized" and topic in self._stamped:
+            return self._add_synchronized(topic, msg)
         if len(self.latest) < len(self.spec.observation):
             return None
         newest = max(self.stamps.values())
-        if self.trigger == "synchronized":
-            stamped = [self.stamps[t] for t in self._stamped]
-            if any(s != newest for s in stamped) or newest == self._last_emitted:
-                return None
+        if self.trigger == "synchronized" and (any(self.stamps[t] != newest for t in self._stamped)
+                                               or newest == self._last_emitted):
+            return None
         self._last_emitted = newest
         return Observation(self.spec.observation_vector(self.latest), newest)
+
+    def _add_synchronized(self, topic: str, msg: Any, keep: int = 16) -> Observation | None:
+        """Parts are matched by stamp, not just the latest of each topic: a node that falls
+        behind may hear the next step's message on one topic before this step's on another,
+        and this step is still complete once its last part comes. Stamps only go forward."""
+        stamp = self.stamps[topic]
+        if self._last_emitted is not None and stamp <= self._last_emitted:
+            return None
+        parts = self._by_stamp.setdefault(stamp, {})
+        parts[topic] = msg
+        if len(parts) < len(self._stamped) or len(self.latest) < len(self.spec.observation):
+            for old in sorted(self._by_stamp)[:-keep]:
+                del self._by_stamp[old]
+            return None
+        self._last_emitted = stamp
+        for done in [s for s in self._by_stamp if s <= stamp]:
+            del self._by_stamp[done]
+        return Observation(self.spec.observation_vector({**self.latest, **parts}), stamp)
+
+    def emit_again(self) -> None:
+        """The answer to the last observation went nowhere (the command writer had no
+        reader yet): a copy of it with the same stamp, resent by a lock-step
+        simulator, is emitted again."""
+        self._last_emitted = None
 
     def current(self) -> Observation:
         """The latest message of every topic as one observation, whatever the trigger

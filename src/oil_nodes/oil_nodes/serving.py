@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,17 +116,21 @@ class CommandGuard:
         if problem:
             setattr(self.counters, kind, getattr(self.counters, kind) + 1)
             return self.fallback(problem, obs.stamp_ns if obs is not None else stamp_ns)
-        with self._swap:
-            checkpoint = self.checkpoint
         t0 = time.perf_counter()
-        action = checkpoint.act(obs.vector)
+        command = self.policy_command(obs)
         inference_ms = (time.perf_counter() - t0) * 1e3
-        if not np.isfinite(action).all():  # a broken policy: never pass NaN on
+        if command is None:  # a broken policy: never pass NaN on
             return self.fallback("the policy returned non-finite values", obs.stamp_ns, inference_ms)
-        command = np.clip(action, self.low, self.high)
         self.last_command = command
         self.counters.commands_published += 1
         return Decision(command, OK, "", obs.stamp_ns, inference_ms)
+
+    def policy_command(self, obs: Observation) -> np.ndarray | None:
+        """The policy's action for ``obs`` within the limits; None if it is not finite."""
+        with self._swap:
+            checkpoint = self.checkpoint
+        action = checkpoint.act(obs.vector)
+        return np.clip(action, self.low, self.high) if np.isfinite(action).all() else None
 
     def fallback(self, reason: str, stamp_ns: int = 0, inference_ms: float = 0.0) -> Decision:
         """The configured safe command (or none) for a cycle that has no usable action."""
@@ -142,12 +147,41 @@ class CommandGuard:
 
 
 class ActionComparison:
-    """Policy actions against recorded commands (a bag replayed), per dimension."""
+    """Policy actions against recorded commands (a bag replayed), per dimension.
 
-    def __init__(self, dim: int):
+    Pairing: a recorded command answers the observation published just before
+    it. Both come from one player, so their publication times (DDS source
+    timestamps) say which that is, however delivery reorders the two topics
+    or drops an observation. A command waits until a later observation has
+    been seen (or ``flush``), then pairs with the newest prediction published
+    before it, unless that one is paired already (its own observation was lost)
+    or had no usable action."""
+
+    def __init__(self, dim: int, window: int = 64):
         self.count = 0
         self.abs_sum = np.zeros(dim)
         self.sq_sum = np.zeros(dim)
+        self._predictions: deque = deque(maxlen=window)  # [published_ns, action or None, paired]
+        self._recorded: deque = deque()  # (published_ns, action)
+
+    def predicted(self, published_ns: int, action: np.ndarray | None) -> None:
+        """The policy's action (None: the cycle had none) for an observation published at ``published_ns``."""
+        self._predictions.append([published_ns, action, False])
+        while self._recorded and self._recorded[0][0] < published_ns:
+            self._pair(*self._recorded.popleft())
+
+    def recorded(self, published_ns: int, action: np.ndarray) -> None:
+        self._recorded.append((published_ns, action))
+
+    def flush(self) -> None:
+        while self._recorded:
+            self._pair(*self._recorded.popleft())
+
+    def _pair(self, published_ns: int, recorded: np.ndarray) -> None:
+        before = [p for p in self._predictions if p[0] < published_ns]
+        if before and not before[-1][2] and before[-1][1] is not None:
+            before[-1][2] = True
+            self.add(before[-1][1], recorded)
 
     def add(self, predicted: np.ndarray, recorded: np.ndarray) -> None:
         err = np.asarray(predicted, dtype=np.float64) - np.asarray(recorded, dtype=np.float64)

@@ -129,6 +129,25 @@ class SimClient:
         return res.result.normalized_score
 
 
+def wait_active(node, executor, name: str = "/policy_server", timeout_s: float = 60.0) -> None:
+    """Until lifecycle node ``name`` says it is active (its get_state answers only once it spins)."""
+    from lifecycle_msgs.srv import GetState
+
+    client = node.create_client(GetState, f"{name}/get_state")
+    deadline = time.monotonic() + timeout_s
+    try:
+        while True:
+            left = deadline - time.monotonic()
+            state = call(executor, client, GetState.Request(), f"{name}/get_state", max(left, 0.1)).current_state.label
+            if state == "active":
+                return
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{name}: {state}, not active, after {timeout_s:g} s")
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        node.destroy_client(client)
+
+
 def load_policy(node, executor, checkpoint: str, name: str = "/policy_server", timeout_s: float = 60.0) -> str:
     """Swap ``checkpoint`` into a running policy_server; returns its policy id (raises if refused)."""
     client = node.create_client(LoadPolicy, f"{name}/load")

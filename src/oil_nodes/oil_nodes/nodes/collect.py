@@ -28,6 +28,7 @@ from rosbags.rosbag2 import Reader
 from oil_msgs.msg import EpisodeEvent
 from oil_nodes import procs
 from oil_nodes.nodes.clients import SimClient, set_parameter
+from oil_nodes.nodes.rosmsg import EVENT_QOS
 from oil_nodes.sim.corpora import CORPORA, PlannedEpisode, plan
 from oil_nodes.sim.tasks import TASKS, config_path
 from oil_nodes.spec import TaskSpec
@@ -39,34 +40,19 @@ def bag_name(task: str, corpus: str, storage: str) -> str:
     return f"{task}_{corpus}_{STORAGE_SUFFIX[storage]}"
 
 
-class IncompleteBag(RuntimeError):
-    """A recorder or the simulator missed messages: DDS matched it late.
-    Discovery is not symmetric (a node seen in the graph may not yet be matched
-    by every publisher), and a volatile publisher does not resend what it sent
-    before the match."""
-
-
 def collect(task: str, episodes: list[PlannedEpisode], out_dir: Path, name: str,
-            storages=("mcap", "sqlite3"), log=print, episode_timeout_s: float = 120.0, attempts: int = 3) -> dict:
+            storages=("mcap", "sqlite3"), log=print, episode_timeout_s: float = 120.0) -> dict:
     """Record ``episodes`` into bags ``out_dir/<name>_<mcap|db3>``; returns the log.
 
-    Bags that miss messages are recorded again (lock-step and seeded, so the
-    same), up to ``attempts`` times."""
+    No recorder misses a message: the simulator starts an episode, and the
+    demonstrator answers, only once their writers have matched every recorder
+    (``wait_for_subscribers``); for a reliable reader that is readiness."""
     out_dir.mkdir(parents=True, exist_ok=True)
     bags = {s: out_dir / f"{name}_{STORAGE_SUFFIX[s]}" for s in storages}
     for path in bags.values():
         if path.exists():
             raise FileExistsError(f"bag {path} exists; remove it first")
-    for attempt in range(1, attempts + 1):
-        try:
-            record = _record(task, episodes, bags, name, log, episode_timeout_s)
-            break
-        except IncompleteBag as exc:
-            if attempt == attempts:
-                raise
-            log(f"  {name}: {exc}; recording again ({attempt + 1} of {attempts})")
-            for path in bags.values():
-                shutil.rmtree(path, ignore_errors=True)
+    record = _record(task, episodes, bags, name, log, episode_timeout_s)
     manifest = out_dir / f"{name}.json"
     tmp = manifest.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(record, indent=1) + "\n")
@@ -79,8 +65,11 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
     spec = TaskSpec.load(config_path(task))
     logs = Path(tempfile.mkdtemp(prefix=f"oil_collect_{name}_"))
     first = episodes[0].level
-    sim = procs.start("sim_bridge", {"task": task, "mode": "lockstep", "command_timeout_s": 5.0}, logs / "sim_bridge.log")
-    demo = procs.start("demonstrator", {"task": task, "level": first}, logs / "demonstrator.log")
+    n_rec = len(bags)
+    sim = procs.start("sim_bridge", {"task": task, "mode": "lockstep", "wait_for_subscribers": n_rec},
+                      logs / "sim_bridge.log")
+    demo = procs.start("demonstrator", {"task": task, "level": first, "wait_for_subscribers": 1 + n_rec},
+                       logs / "demonstrator.log")
     recorders = [procs.start("record", {"task": task, "output": str(path), "storage": s, "use_sim_time": True,
                               "compression": "zstd" if s == "mcap" else "none"},
                              logs / f"record_{s}.log") for s, path in bags.items()]
@@ -90,35 +79,27 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
     executor = rclpy.executors.SingleThreadedExecutor(context=context)
     executor.add_node(node)
     ends: list[EpisodeEvent] = []
-    node.create_subscription(EpisodeEvent, spec.episodes.topic, lambda m: ends.append(m) if m.event == EpisodeEvent.END else None, 100)
+    node.create_subscription(EpisodeEvent, spec.episodes.topic,
+                             lambda m: ends.append(m) if m.event == EpisodeEvent.END else None, EVENT_QOS)
     record = {"task": task, "name": name, "bags": {s: p.name for s, p in bags.items()}, "episodes": []}
     try:
         sim_client = SimClient(node, executor)
         sim_client.wait_ready()
-        # Every recorder and the demonstrator must hear the first message.
-        listeners = 1 + len(recorders)
-        deadline = time.monotonic() + 30
-        while (node.count_subscribers("/joint_states") < listeners
-               or node.count_subscribers(spec.action.topic) < 1 + len(recorders)
-               or node.count_subscribers(spec.episodes.topic) < 2 + len(recorders)):
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"demonstrator and recorders did not subscribe; logs in {logs}")
-            executor.spin_once(timeout_sec=0.1)
         level = first
         for i, ep in enumerate(episodes):
             if ep.level != level:
                 set_parameter(node, executor, "/demonstrator", "level", ep.level)
                 level = ep.level
             n_before = len(ends)
-            sim_client.reset(ep.seed, ep.label, f"demonstrator:{ep.level}")
+            started = sim_client.reset(ep.seed, ep.label, f"demonstrator:{ep.level}")
+            if not started.success:
+                raise RuntimeError(f"episode {i} (seed {ep.seed}): {started.message}; logs in {logs}")
             deadline = time.monotonic() + episode_timeout_s
             while len(ends) == n_before:
                 if time.monotonic() > deadline:
                     raise TimeoutError(f"episode {i} (seed {ep.seed}) did not end; logs in {logs}")
                 executor.spin_once(timeout_sec=0.05)
             end = ends[-1]
-            if end.outcome == "timeout" and end.steps == 0:  # the first command was lost to a late match
-                raise IncompleteBag(f"episode {i} (seed {ep.seed}): not one command reached the simulator; logs in {logs}")
             if end.seed != ep.seed or end.outcome not in ("terminated", "truncated"):
                 raise RuntimeError(f"episode {i} (seed {ep.seed}) ended as {end.outcome} (seed {end.seed}); logs in {logs}")
             score = 100 * (end.episode_return - TASKS[task].random_return) / (TASKS[task].expert_return - TASKS[task].random_return)
@@ -141,18 +122,18 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
     for path in bags.values():
         if not (path / "metadata.yaml").is_file():
             raise RuntimeError(f"bag {path} was not closed; logs in {logs}")
-        # The bag must hold every message the episodes made: a state per step plus each
-        # episode's first, a reward per step, two markers per episode, and a command for
-        # each step at least (the demonstrator also answers each episode's last state).
+        # The bag must hold every message the episodes made: a reward per step, two markers
+        # per episode, a state per step plus each episode's first, and a command per step
+        # at least (the demonstrator also answers each episode's last state; a state the
+        # simulator sent again is recorded again, and ingest drops such exact duplicates).
         with Reader(path) as reader:
             counts = {c.topic: c.msgcount for c in reader.connections}
-        expected = {spec.reward.topic: steps, spec.episodes.topic: 2 * len(episodes),
-                    **{src.topic: steps + len(episodes) for src in spec.observation}}
-        missing = {t: f"{counts.get(t, 0)} of {n}" for t, n in expected.items() if counts.get(t) != n}
-        if counts.get(spec.action.topic, 0) < steps:
-            missing[spec.action.topic] = f"{counts.get(spec.action.topic, 0)} of at least {steps}"
+        exact = {spec.reward.topic: steps, spec.episodes.topic: 2 * len(episodes)}
+        at_least = {spec.action.topic: steps, **{src.topic: steps + len(episodes) for src in spec.observation}}
+        missing = {t: f"{counts.get(t, 0)} of {n}" for t, n in exact.items() if counts.get(t, 0) != n}
+        missing.update({t: f"{counts.get(t, 0)} of at least {n}" for t, n in at_least.items() if counts.get(t, 0) < n})
         if missing:
-            raise IncompleteBag(f"bag {path}: messages missing {missing}; logs in {logs}")
+            raise RuntimeError(f"bag {path}: messages missing {missing}; logs in {logs}")
     return record
 
 

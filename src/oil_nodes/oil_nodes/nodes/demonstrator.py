@@ -13,6 +13,8 @@ episode is the same every time.
 
 from __future__ import annotations
 
+import time
+
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -33,6 +35,7 @@ class DemonstratorNode(Node):
         self.declare_parameter("task", "reacher")
         self.declare_parameter("level", "expert")
         self.declare_parameter("seed", 0)
+        self.declare_parameter("wait_for_subscribers", 0)  # start answering once the command writer has this many readers
         p = lambda name: self.get_parameter(name).value  # noqa: E731
 
         self.task_name, self.seed = p("task"), int(p("seed"))
@@ -49,7 +52,19 @@ class DemonstratorNode(Node):
             self.create_subscription(message_class(src.type), src.topic,
                                      lambda msg, topic=src.topic: self.on_observation(topic, msg), reliable)
         self.command_pub = self.create_publisher(Float64MultiArray, self.spec.action.topic, reliable)
+        self.wait_for_readers(int(p("wait_for_subscribers")))
         self.get_logger().info(f"{self.task_name} demonstrator at level {self.demonstrator.level}")
+
+    def wait_for_readers(self, wanted: int, timeout_s: float = 60.0) -> None:
+        """Before the node spins: until the command writer has matched ``wanted`` readers
+        (the simulator and the recorders), so that none misses a command. States that
+        come meanwhile wait in the reader's queue."""
+        deadline = time.monotonic() + timeout_s
+        while self.command_pub.get_subscription_count() < wanted:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{self.spec.action.topic}: {self.command_pub.get_subscription_count()} of "
+                                   f"{wanted} readers after {timeout_s:g} s")
+            time.sleep(0.01)
 
     def on_parameters(self, params) -> SetParametersResult:
         for param in params:
@@ -72,6 +87,8 @@ class DemonstratorNode(Node):
         if obs is not None:
             action = self.demonstrator.act(obs.vector)
             self.command_pub.publish(self.spec.action_message(action, Float64MultiArray))
+            if self.command_pub.get_subscription_count() == 0:
+                self.assembler.emit_again()  # the command is lost: answer the state's resent copy
 
 
 def main(args=None):

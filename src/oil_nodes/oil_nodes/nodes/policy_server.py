@@ -32,7 +32,7 @@ import time
 import numpy as np
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
-from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 import rclpy
 
 from oil_msgs.msg import PolicyDiagnostics
@@ -46,6 +46,8 @@ from oil_nodes.serving import (INVALID, MISSING, OK, SAFE_COMMANDS, STALE, Actio
 from oil_nodes.spec import MessageError, SpecError, TaskSpec
 
 MODES = ("observation", "timer")
+# Reliable, and nothing dropped while the node falls behind (the writer is slowed instead).
+KEEP_EVERY = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
 
 
 class PolicyServer(LifecycleNode):
@@ -61,6 +63,9 @@ class PolicyServer(LifecycleNode):
         self.declare_parameter("autostart", True)
         self.declare_parameter("command_reliable", True)  # ros2_control's forward controllers subscribe reliably
         self.declare_parameter("command_depth", 1)
+        # Observations best effort (sensor data QoS: matches any publisher) or reliable, every one
+        # kept until taken (a replayed bag, whose every message counts; matches reliable publishers only).
+        self.declare_parameter("observation_reliable", False)
         self.declare_parameter("diagnostics_every", 1)  # publish diagnostics every n-th cycle (and on every problem)
         self.declare_parameter("shadow", False)
         self.declare_parameter("warn_every_s", 2.0)
@@ -73,7 +78,8 @@ class PolicyServer(LifecycleNode):
         self.loads = 0
         self.last_cycle_ns = 0
         self.comparison: ActionComparison | None = None
-        self.prediction: np.ndarray | None = None  # shadow: the latest action not yet compared
+        # Shadow: header stamp -> when its newest part was published (DDS source timestamp).
+        self.published_ns: dict[int, int] = {}
         self.last_warning: dict[str, float] = {}
         # Shutdown comes from the main thread while cycles run in the executor's: once the safe
         # command is out, no cycle may publish after it.
@@ -136,15 +142,16 @@ class PolicyServer(LifecycleNode):
         self.command_pub = self.create_publisher(self.command_class, "~/shadow_command" if shadow else spec.action.topic,
                                                  command_qos)
         self.diagnostics_pub = self.create_publisher(PolicyDiagnostics, "~/diagnostics", 10)
+        observation_qos = KEEP_EVERY if self.param("observation_reliable") else qos_profile_sensor_data
         for src in spec.observation:
             self.subscriptions_made.append(self.create_subscription(
-                message_class(src.type), src.topic, lambda msg, topic=src.topic: self.on_message(topic, msg),
-                qos_profile_sensor_data))
+                message_class(src.type), src.topic,
+                lambda msg, info, topic=src.topic: self.on_message(topic, msg, info), observation_qos))
         self.comparison = None
         if shadow:  # made last: the executor serves an observation before a command that waits with it
             self.comparison = ActionComparison(spec.action_dim)
-            self.subscriptions_made.append(self.create_subscription(self.command_class, spec.action.topic, self.on_recorded,
-                                                          QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)))
+            self.subscriptions_made.append(self.create_subscription(
+                self.command_class, spec.action.topic, self.on_recorded, KEEP_EVERY))
         log.info(f"configured: policy {checkpoint.policy_id} ({checkpoint.algorithm}) for {spec.task}, "
                  f"{mode} mode, {'shadow: actions on ~/shadow_command' if shadow else 'commands on ' + spec.action.topic}")
         return TransitionCallbackReturn.SUCCESS
@@ -198,17 +205,27 @@ class PolicyServer(LifecycleNode):
             return
         self.stop_commanding("shutting down")
         if self.comparison is not None:
+            self.comparison.flush()
             self.get_logger().info("shadow comparison: " + self.comparison.table(self.spec.action.names()))
 
     # ---- cycles ---------------------------------------------------------------------
 
-    def on_message(self, topic: str, msg) -> None:
+    def on_message(self, topic: str, msg, info) -> None:
         now = self.now_ns()
         try:
             obs = self.assembler.add(topic, msg, now)
         except MessageError as exc:
+            obs, problem = None, str(exc)
+        else:
+            problem = ""
+        if self.comparison is not None:
+            stamp = self.assembler.stamps[topic]
+            self.published_ns[stamp] = max(self.published_ns.get(stamp, 0), info["source_timestamp"])
+            while len(self.published_ns) > 256:
+                del self.published_ns[next(iter(self.published_ns))]
+        if problem:
             if self.active:
-                self.cycle(None, now, str(exc), INVALID, self.assembler.stamps[topic])
+                self.cycle(None, now, problem, INVALID, self.assembler.stamps[topic])
             return
         if obs is not None and self.active and self.mode == "observation":
             self.cycle(obs, now)
@@ -248,8 +265,13 @@ class PolicyServer(LifecycleNode):
         decision = self.guard.decide(obs, now, problem, kind, stamp_ns)
         if decision.command is not None:
             self.command_pub.publish(self.spec.action_message(decision.command, self.command_class))
-        if self.comparison is not None:
-            self.prediction = decision.command if decision.status == OK else None
+            if self.comparison is None and self.command_pub.get_subscription_count() == 0:
+                self.assembler.emit_again()  # the command is lost: answer the state's resent copy
+        if self.comparison is not None and (obs is not None or kind == INVALID):  # not the watchdog's cycles
+            # What the policy would do, late or not: the comparison is of actions, not of delivery.
+            usable = obs is not None and obs.vector.shape == (self.spec.obs_dim,) and np.isfinite(obs.vector).all()
+            action = decision.command if decision.status == OK else (self.guard.policy_command(obs) if usable else None)
+            self.comparison.predicted(self.published_ns.get(obs.stamp_ns if obs is not None else stamp_ns, 0), action)
         self.cycles += 1
         if decision.status != OK:
             self.warn(kind or "policy", f"{decision.status}: {decision.reason}")
@@ -278,17 +300,15 @@ class PolicyServer(LifecycleNode):
             msg.action_error_mean_abs = self.comparison.mean_abs.tolist()
         self.diagnostics_pub.publish(msg)
 
-    def on_recorded(self, msg) -> None:
-        """Shadow mode: a recorded command pairs with the policy's action for the observation before it."""
-        if self.prediction is None:
-            return
+    def on_recorded(self, msg, info) -> None:
+        """Shadow mode: a recorded command pairs with the policy's action for the observation
+        published before it (serving.ActionComparison)."""
         try:
             recorded = self.spec.action_vector(msg)
         except MessageError as exc:
             self.warn("recorded", f"recorded command: {exc}")
             return
-        self.comparison.add(self.prediction, recorded)
-        self.prediction = None
+        self.comparison.recorded(info["source_timestamp"], recorded)
 
     # ---- swapping policies ------------------------------------------------------------
 

@@ -65,7 +65,8 @@ class Replay(Node):
 
     def play(self) -> None:
         try:
-            while self.wait_for_subscribers and any(pub.get_subscription_count() == 0 for pub in self.pubs.values()):
+            writers = [*self.pubs.values(), *([self.clock_pub] if self.clock_pub else [])]
+            while self.wait_for_subscribers and any(pub.get_subscription_count() == 0 for pub in writers):
                 if self.stop.wait(0.05):
                     return
             if self.stop.wait(self.delay):

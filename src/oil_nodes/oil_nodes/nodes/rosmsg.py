@@ -7,6 +7,12 @@ ROS import.
 
 import importlib
 
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+# Episode events: reliable and transient local, so that a reader that matches
+# late (a client waiting for an episode's END) still gets the recent ones.
+EVENT_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
 
 def message_class(type_name: str):
     """'sensor_msgs/msg/JointState' -> the generated class sensor_msgs.msg.JointState."""

@@ -19,6 +19,19 @@ Services: ~/reset (oil_msgs/ResetSim), ~/pause (std_srvs/SetBool),
 ~/step (oil_msgs/StepSim, while paused). Action: ~/evaluate (oil_msgs/Evaluate),
 N seeded episodes against whatever node publishes the commands; an episode
 whose command stops coming for command_timeout_s ends as "timeout".
+
+Handshakes (nothing here takes a DDS match for readiness, except where the
+match is the readiness itself):
+  * lock-step sends the pending state again every resend_after_s until a
+    command answers it, so a policy that was not subscribed or not yet active
+    when it first went out answers the copy;
+  * an evaluation starts with its first state and waits up to start_timeout_s
+    for the first command (a policy still starting up), then command_timeout_s
+    per step;
+  * with wait_for_subscribers:=N, a ~/reset first waits until each state and
+    event writer has matched N readers. For a reliable reader that only
+    stores (a recorder) that match is the readiness: every later sample is
+    delivered to it.
 """
 
 from __future__ import annotations
@@ -41,7 +54,7 @@ from std_srvs.srv import SetBool
 from oil_msgs.action import Evaluate
 from oil_msgs.msg import EpisodeEvent, EvaluationResult
 from oil_msgs.srv import ResetSim, StepSim
-from oil_nodes.nodes.rosmsg import message_class, set_fields, time_msg
+from oil_nodes.nodes.rosmsg import EVENT_QOS, message_class, set_fields, time_msg
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.sim.bridge import BridgeSession, EpisodeEnd, EpisodeStart
 from oil_nodes.sim.tasks import make_task
@@ -58,9 +71,11 @@ class SimBridge(Node):
         self.declare_parameter("mode", "lockstep")
         self.declare_parameter("seed", 0)  # first seed of the bridge's own sequence
         self.declare_parameter("command_timeout_s", 2.0)
+        self.declare_parameter("start_timeout_s", 60.0)  # an evaluation's first state waits this long for a policy
+        self.declare_parameter("wait_for_subscribers", 0)  # a reset waits until each writer has this many readers
         self.declare_parameter("auto_reset", False)  # start the next episode when one ends
         self.declare_parameter("start_paused", False)
-        self.declare_parameter("resend_after_s", 0.5)  # lock-step: resend an unanswered state
+        self.declare_parameter("resend_after_s", 0.25)  # lock-step: resend an unanswered state
         self.declare_parameter("label", "")  # label and source of auto-reset episodes
         self.declare_parameter("source", "")
         p = lambda name: self.get_parameter(name).value  # noqa: E731
@@ -73,6 +88,8 @@ class SimBridge(Node):
         self.session = BridgeSession(task, p("seed"), p("command_timeout_s"))
         self.auto_reset = bool(p("auto_reset"))
         self.resend_after_s = float(p("resend_after_s"))
+        self.start_timeout_s = float(p("start_timeout_s"))
+        self.wait_for_subscribers = int(p("wait_for_subscribers"))
         self.last_state_time = time.monotonic()
         self.paused = bool(p("start_paused"))
         self.auto_label, self.auto_source = p("label"), p("source")
@@ -81,6 +98,7 @@ class SimBridge(Node):
         self.episode_done = threading.Event()
         self.last_end: EpisodeEnd | None = None
         self.evaluating = False
+        self.policy_answered = False  # during an evaluation: a command has driven a step
 
         # Reliable with a deep history: in lock-step a slow subscriber (a
         # recorder) must not lose samples the writer has not yet delivered.
@@ -91,8 +109,7 @@ class SimBridge(Node):
             e.topic: self.create_publisher(message_class(e.type), e.topic, reliable) for e in task.extra_topics
         }
         self.reward_pub = self.create_publisher(Float64, self.spec.reward.topic if self.spec.reward else "/reward", reliable)
-        self.event_pub = self.create_publisher(
-            EpisodeEvent, self.spec.episodes.topic or "/episode", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        self.event_pub = self.create_publisher(EpisodeEvent, self.spec.episodes.topic or "/episode", EVENT_QOS)
 
         self.command_sub = self.create_subscription(Float64MultiArray, self.spec.action.topic, self.on_command, reliable)
         self.create_service(ResetSim, "~/reset", self.on_reset)
@@ -167,8 +184,8 @@ class SimBridge(Node):
             self.session.state_published()
 
     def on_resend_check(self) -> None:
-        """Lock-step: a state published before the policy's subscription matched
-        is lost (volatile topics); send it again if no command came."""
+        """Lock-step: send the pending state again until a command answers it
+        (a policy not yet subscribed or not yet active missed it)."""
         with self.lock:
             if (self.session.running and not self.paused and self.session.unanswered > 0
                     and time.monotonic() - self.last_state_time > self.resend_after_s):
@@ -197,6 +214,7 @@ class SimBridge(Node):
             self.session.note_command()
             latest = self.session.answers_latest_state()
             if self.mode == "lockstep" and latest and self.session.running and not self.paused:
+                self.policy_answered = True
                 self.advance(action)
 
     def on_tick(self) -> None:
@@ -211,10 +229,30 @@ class SimBridge(Node):
             self.advance(self.held_command)
 
     def on_reset(self, request: ResetSim.Request, response: ResetSim.Response):
+        short = self.readers_missing()
+        if short:
+            response.success, response.message = False, f"not started: {short}"
+            self.get_logger().error(response.message)
+            return response
         start = self.start_episode(request.seed if request.use_seed else None, request.label, request.source)
         response.success, response.seed, response.episode = True, start.seed, start.episode
         response.message = f"episode {start.episode} started with seed {start.seed}"
         return response
+
+    def readers_missing(self) -> str:
+        """With wait_for_subscribers: wait (up to start_timeout_s) until every state and event
+        writer has matched that many readers; what is still short, or ''."""
+        writers = [self.clock_pub, self.joint_pub, self.reward_pub, self.event_pub, *self.extra_pubs.values()]
+        deadline = time.monotonic() + self.start_timeout_s
+
+        def short():
+            return [f"{w.topic_name} has {w.get_subscription_count()} of {self.wait_for_subscribers} readers"
+                    for w in writers if w.get_subscription_count() < self.wait_for_subscribers]
+
+        while short() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        missing = short()
+        return "; ".join(missing) + f" after {self.start_timeout_s:g} s" if missing else ""
 
     def on_pause(self, request: SetBool.Request, response: SetBool.Response):
         with self.lock:
@@ -247,13 +285,8 @@ class SimBridge(Node):
         if goal.command_timeout_s > 0:
             self.session.command_timeout_s = goal.command_timeout_s
         timeout_used = self.session.command_timeout_s
-        self.evaluating = True
+        self.evaluating, self.policy_answered = True, False
         ends: list[EpisodeEnd] = []
-        # A policy that is starting up: wait until DDS has matched it here, on both topics (up to the timeout).
-        deadline = time.monotonic() + timeout_used
-        while time.monotonic() < deadline and (
-                self.joint_pub.get_subscription_count() == 0 or self.command_sub.get_publisher_count() == 0):
-            time.sleep(0.01)
         try:
             for i in range(n):
                 if goal_handle.is_cancel_requested:
@@ -261,13 +294,6 @@ class SimBridge(Node):
                     return Evaluate.Result(success=False, message=f"canceled after {len(ends)} episode(s)",
                                            result=self.evaluation_result(goal.policy_id, ends))
                 e = self.evaluate_episode(goal.first_seed + i, f"evaluate:{goal.policy_id}")
-                if e.outcome == "timeout" and e.steps == 0:
-                    # Not one command: the policy's publisher may not have matched us yet
-                    # (each side of a DDS match is discovered on its own), and what it sent
-                    # before the match is gone. Once more, on the same seed.
-                    self.get_logger().warning(f"seed {e.seed}: no command for the first state in "
-                                              f"{timeout_used:g} s; running the episode again")
-                    e = self.evaluate_episode(goal.first_seed + i, f"evaluate:{goal.policy_id}")
                 ends.append(e)
                 goal_handle.publish_feedback(Evaluate.Feedback(
                     episodes_done=len(ends), episodes_total=n, last_seed=e.seed, last_return=e.episode_return,
@@ -280,13 +306,17 @@ class SimBridge(Node):
         goal_handle.succeed()
         message = (f"{n} episode(s): mean return {result.mean_return:.2f}, normalized {result.normalized_score:.1f}"
                    + (f"; {timeouts} timed out: no command for {timeout_used:g} s" if timeouts else ""))
+        if not self.policy_answered:
+            message += f" (no policy answered: not one command in {self.start_timeout_s:g} s)"
         return Evaluate.Result(success=timeouts == 0, message=message, result=result)
 
     def evaluate_episode(self, seed: int, source: str) -> EpisodeEnd:
         self.episode_done.clear()
         self.start_episode(seed, "", source)
         while not self.episode_done.wait(0.005):
-            if self.mode == "lockstep" and self.session.command_overdue():
+            # Until the evaluation's first command, the policy may still be starting up.
+            timeout = None if self.policy_answered else self.start_timeout_s
+            if self.mode == "lockstep" and self.session.command_overdue(timeout):
                 with self.lock:
                     self.end_episode("timeout")
         return self.last_end

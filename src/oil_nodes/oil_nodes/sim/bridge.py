@@ -15,7 +15,10 @@ Lock-step: a policy answers every state it receives with one command. The
 session counts the states published and not yet answered; a command that
 arrives while more than one is outstanding answers an older state (say the
 final state of the previous episode) and is dropped, so the next step is
-always driven by the command for the state just published.
+always driven by the command for the state just published. The node sends
+the pending state again (same stamp, same content) until a command answers
+it; a policy acts once per stamp, so a copy it has already answered costs
+nothing, and one it missed (not yet subscribed, not yet active) is answered.
 """
 
 from __future__ import annotations
@@ -105,9 +108,11 @@ class BridgeSession:
             end = self._end("terminated" if result.terminated else "truncated")
         return result.reward, end
 
-    def command_overdue(self) -> bool:
-        """True when a running episode has waited longer than the timeout for a command."""
-        return self.running and time.monotonic() - self.last_command_time > self.command_timeout_s
+    def command_overdue(self, timeout_s: float | None = None) -> bool:
+        """True when a running episode has waited longer than the timeout
+        (``command_timeout_s`` unless given) for a command."""
+        limit = self.command_timeout_s if timeout_s is None else timeout_s
+        return self.running and time.monotonic() - self.last_command_time > limit
 
     def stop(self, outcome: str) -> EpisodeEnd | None:
         """End the running episode early ("timeout" or "stopped"); None if none runs."""
