@@ -5,7 +5,9 @@ sim_bridge (lock-step) and the expert demonstrator run as separate processes;
 the evaluate action runs N seeded episodes; control steps per second of wall
 time are compared with the same demonstrator stepping the same task
 in-process, in the same run (this machine is shared and noisy: the ratio is
-the figure). Writes benchmarks/results/sim.json and prints it as one JSON line.
+the figure). Also the rate realtime mode holds (states per second of wall
+time against the spec's rate; no command comes, so zeros are held). Writes
+benchmarks/results/sim.json and prints it as one JSON line.
 
     python benchmarks/sim_bench.py [--quick] [--out PATH]
 """
@@ -56,6 +58,36 @@ def over_ros(task: str, episodes: int, logs: Path) -> tuple[float, int]:
     return steps / wall, steps
 
 
+def realtime_rate(task: str, seconds: float, logs: Path) -> float:
+    """States per second that sim_bridge publishes in realtime mode, over ``seconds`` of wall time."""
+    from sensor_msgs.msg import JointState
+
+    sim = procs.start("sim_bridge", {"task": task, "mode": "realtime", "auto_reset": True}, logs / f"{task}_rt.log")
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("sim_bench_rt", context=context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    arrivals: list[float] = []
+    node.create_subscription(JointState, "/joint_states", lambda _: arrivals.append(time.perf_counter()), 100)
+    try:
+        deadline = time.perf_counter() + 60
+        while len(arrivals) < 10 and time.perf_counter() < deadline:  # warm-up
+            executor.spin_once(timeout_sec=0.05)
+        arrivals.clear()
+        end = time.perf_counter() + seconds
+        while time.perf_counter() < end:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+        procs.stop(sim)
+    if len(arrivals) < 2:
+        raise RuntimeError(f"{task}: realtime mode published {len(arrivals)} states in {seconds:g} s")
+    return (len(arrivals) - 1) / (arrivals[-1] - arrivals[0])
+
+
 def in_process(task_name: str, episodes: int) -> tuple[float, int]:
     task, demo = make_task(task_name), make_demonstrator(task_name, "expert")
     evaluate(task, demo, [999])
@@ -78,10 +110,13 @@ def main() -> int:
     for task in BUNDLED:  # the locomotion tasks have no analytic demonstrators
         ros_rate, ros_steps = over_ros(task, episodes[task], logs)
         local_rate, local_steps = in_process(task, episodes[task])
+        spec_rate = make_task(task).spec.rate_hz
+        held = realtime_rate(task, 2.0 if args.quick else 10.0, logs)
         results[task] = {"episodes": episodes[task], "steps": ros_steps,
                          "ros_lockstep_steps_per_s": round(ros_rate, 1),
                          "in_process_steps_per_s": round(local_rate, 1),
-                         "ros_over_in_process": round(ros_rate / local_rate, 4)}
+                         "ros_over_in_process": round(ros_rate / local_rate, 4),
+                         "realtime_hz": round(held, 2), "realtime_over_spec_rate": round(held / spec_rate, 4)}
     emit({"benchmark": "sim", "quick": args.quick, "tasks": results}, args.out)
     return 0
 
