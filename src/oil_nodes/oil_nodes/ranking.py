@@ -338,6 +338,19 @@ def train_candidates(dataset: str | Path, work: str | Path, budget: dict = FULL_
 
 
 def _cost(run: TrainingRun) -> float:
-    """A rough size of a run, for scheduling: seed-steps, DWBC's counted 2.5 times."""
-    steps = run.config.get("steps", 10_000)
-    return steps * len(run.seeds) * (2.5 if run.algorithm == "dwbc" else 1.0)
+    """A rough size of a run, for scheduling: seed-steps of a 2 x 256 policy on 256 samples (DWBC's
+    step counted 2.5 times, a BCND step once per member; COIL by its pre-training and 30 stages)."""
+    c = run.config
+    if run.algorithm == "bcnd":
+        from oil_nodes.learn.bcnd import Config as BCNDConfig
+
+        b = BCNDConfig.from_dict(c)
+        steps = b.iterations * b.steps_per_iteration * b.members
+    elif run.algorithm == "coil":
+        from oil_nodes.learn.coil import Config as COILConfig
+
+        k = COILConfig.from_dict(c)
+        steps = k.pretrain_steps + 30 * k.loops_per_trajectory
+    else:
+        steps = c.get("steps", 10_000) * (2.5 if run.algorithm == "dwbc" else 1.0)
+    return steps * len(run.seeds)
