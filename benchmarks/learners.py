@@ -486,6 +486,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--until-steps", type=int, help="train until this many env steps in all (default: the budget)")
     ap.add_argument("--chunk-s", type=float, help="stop this chunk after this many seconds of wall clock")
     ap.add_argument("--snapshot-every", type=int, help="env steps between snapshots (default: the task's)")
+    ap.add_argument("--hyper", action="append", default=[], metavar="KEY=JSON",
+                    help="override a stable-baselines3 argument (tests, experiments; recorded in log.json)")
     ap.add_argument("--state", type=Path, default=ROOT / "out" / "learners", help="resumable state (not committed)")
     ap.add_argument("--snapshots", type=Path, default=ROOT / "learners", help="committed snapshots and logs")
     ap.add_argument("--status", action="store_true", help="print where each learner stands and exit")
@@ -521,6 +523,11 @@ def main(argv: list[str] | None = None) -> int:
     learner = LEARNERS[args.task]
     if args.snapshot_every:
         learner = replace(learner, snapshot_every=args.snapshot_every)
+    for item in args.hyper:
+        key, _, value = item.partition("=")
+        if key not in learner.hyper:
+            ap.error(f"--hyper {key}: not one of {', '.join(sorted(learner.hyper))}")
+        learner = replace(learner, hyper={**learner.hyper, key: json.loads(value)})
     until = args.until_steps if args.until_steps is not None else learner.budget_steps
     print(json.dumps(train(learner, until, args.chunk_s, args.state, args.snapshots)))
     return 0

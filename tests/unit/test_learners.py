@@ -127,7 +127,8 @@ def test_an_off_policy_learner_resumes_with_its_replay_buffer(tmp_path):
     from stable_baselines3 import SAC
 
     def run(*args):
-        cmd = [sys.executable, str(SCRIPT), "hopper_sac", "--snapshot-every", "200",
+        cmd = [sys.executable, str(SCRIPT), "hopper_sac", "--snapshot-every", "200", "--hyper", "buffer_size=1000",
+               "--hyper", "learning_starts=250",
                "--state", str(tmp_path / "state"), "--snapshots", str(tmp_path / "snap"), *args]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr[-3000:]
@@ -140,6 +141,8 @@ def test_an_off_policy_learner_resumes_with_its_replay_buffer(tmp_path):
     model = SAC.load(str(state / "model.zip"), device="cpu")
     model.load_replay_buffer(str(state / "replay_buffer.pkl"))
     assert model.replay_buffer.size() == 600 and model.num_timesteps == 600
+    assert model._n_updates > 0  # trained after learning_starts, across the stop
     log = json.loads((tmp_path / "snap" / "hopper_sac" / "log.json").read_text())
     assert (log["task"], log["learner"], log["algo"]) == ("hopper", "hopper_sac", "sac")
+    assert log["hyperparameters"]["buffer_size"] == 1000
     assert [s["env_steps"] for s in log["snapshots"]] == [0, 200, 400, 600]
