@@ -3,7 +3,8 @@
 1. Ingest the reacher's mixed-quality bags (30 episodes, a few labelled expert).
 2. Train the candidate set: BC on all data, COIL and DWBC, with the variants a
    user ends up with (BC on expert data and on the top 10%, BCND, COIL stages,
-   DWBC at several steps, two seeds).
+   DWBC at several steps, two seeds). The two seeds of an algorithm train as
+   one batched run, and the runs share two worker processes (one per core).
 3. Start sim_bridge and policy_server as separate processes; for each
    candidate, swap it into the running policy_server (~/load) and score it in
    closed loop over ROS (sim_bridge's evaluate action).
