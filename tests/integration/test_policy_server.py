@@ -3,6 +3,7 @@ sim_bridge, safety on bad input, swapping checkpoints, shadow mode on a bag."""
 
 import math
 import pickle
+import re
 
 import numpy as np
 import pytest
@@ -55,7 +56,7 @@ def test_closed_loop_over_ros_matches_in_process(tmp_path, ros_domain, trained, 
         diagnostics = []
         node.create_subscription(PolicyDiagnostics, "/policy_server/diagnostics", diagnostics.append, RELIABLE)
         res = client.evaluate(episodes, first_seed=300, policy_id=checkpoint.policy_id)
-        spin_until(executor, lambda: False, 0.3)
+        spin_until(executor, lambda: diagnostics and diagnostics[-1].commands_published >= sum(res.result.lengths), 30)
     assert res.success, res.message + logs(tmp_path)
     ros = res.result
     assert abs(ros.normalized_score - local.normalized_score) <= 5.0, (ros.normalized_score, local.normalized_score)
@@ -201,8 +202,8 @@ def test_lifecycle_configure_activate_deactivate(tmp_path, ros_domain, trained):
             assert transition(Transition.TRANSITION_ACTIVATE) == "active"
             assert send_and_wait(executor, robot).status == "ok"
             assert transition(Transition.TRANSITION_DEACTIVATE) == "inactive"
-            spin_until(executor, lambda: False, 0.3)
-            assert robot.commands[-1] == [0.0, 0.0]  # deactivating sends the safe command
+            # deactivating sends the safe command
+            assert spin_until(executor, lambda: robot.commands[-1] == [0.0, 0.0], 30), robot.commands[-3:]
             sent = len(robot.commands)
             for _ in range(5):
                 robot.publish()
@@ -302,15 +303,16 @@ def test_shadow_mode_compares_with_the_recorded_commands(tmp_path, ros_domain, t
             replay = procs.start("replay", {"bag": str(REPO / "bags" / "reacher_mixed_mcap"), "rate": 0.5,
                                             "clock": True, "wait_for_subscribers": True,
                                             "topics": ["/joint_states", "/target", "/reacher/commands"]}, tmp_path / "replay.log")
-            assert spin_until(executor, lambda: replay.poll() is not None, 120.0), logs(tmp_path)
-            spin_until(executor, lambda: False, 0.5)
+            assert spin_until(executor, lambda: replay.poll() is not None, 300.0), logs(tmp_path)
         finally:
             procs.stop(server, *([replay] if replay else []))
-    assert diagnostics, logs(tmp_path)
-    last = diagnostics[-1]
-    # Every recorded command is compared, but for the last few, paired at shutdown (the last
-    # diagnostics came before): observations come reliably, and a late one still counts (the
-    # comparison is of actions, not of delivery).
-    assert last.compared_commands >= len(ds.actions) - 25, (last.compared_commands, len(ds.actions))
-    np.testing.assert_allclose(last.action_error_mean_abs, offline, rtol=0.1, atol=0.01)
-    assert "recorded commands compared" in (tmp_path / "policy_server.log").read_text()
+    assert diagnostics and diagnostics[-1].compared_commands > 0, logs(tmp_path)
+    # The final table, once the server has paired the last commands at shutdown. Every recorded
+    # command is compared: observations come reliably, and one that arrived late still counts
+    # (the comparison is of actions, not of delivery). The bag's commands also answer each
+    # episode's last state, so there are more of them than transitions.
+    text = (tmp_path / "policy_server.log").read_text()
+    compared = int(re.search(r"(\d+) recorded commands compared", text).group(1))
+    errors = [float(e) for e in re.findall(r"mean \|error\| ([0-9.]+)", text)]
+    assert compared >= len(ds.actions), (compared, len(ds.actions))
+    np.testing.assert_allclose(errors, offline, rtol=0.1, atol=0.01)

@@ -66,9 +66,11 @@ def test_dead_command_publisher_ends_episode_with_timeout(tmp_path, ros_domain):
 
     with sim_system(tmp_path, ros_domain, "inverted_double_pendulum") as (node, executor, client, running):
         action = ActionClient(node, Evaluate, "/sim_bridge/evaluate")
+        states = []
+        node.create_subscription(JointState, "/joint_states", states.append, 100)
         handle = send_goal(executor, action, Evaluate.Goal(num_episodes=2, first_seed=0, command_timeout_s=0.5))
         result_future = handle.get_result_async()
-        spin_until(executor, lambda: False, 0.4)  # let the first episode run a little
+        assert spin_until(executor, lambda: len(states) > 5, 60)  # the first episode runs
         procs.stop(running["demonstrator"])  # the policy node dies mid-episode
         res = wait_future(executor, result_future, 60, "evaluate").result
     assert not res.success

@@ -42,7 +42,7 @@ def test_job_publishes_progress_and_saves(tmp_path, ros_domain, dataset):
                                            "config.steps:=400", "config.log_every:=50", "wait_for_subscribers:=true"),
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         spin_until(executor, lambda: job.poll() is not None, 120)
-        spin_until(executor, lambda: False, 0.3)
+        spin_until(executor, lambda: progress and progress[-1].step == 400, 30)  # acknowledged: in our queue
     log = job.stdout.read()
     assert job.returncode == 0, log
     assert f"wrote {out}" in log and Checkpoint.load(out).algorithm == "bc"

@@ -13,15 +13,13 @@ episode is the same every time.
 
 from __future__ import annotations
 
-import time
-
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
 from oil_msgs.msg import EpisodeEvent
-from oil_nodes.nodes.rosmsg import message_class
+from oil_nodes.nodes.rosmsg import message_class, readers_short
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import ObservationAssembler
 from oil_nodes.sim.demonstrators import make_demonstrator
@@ -52,19 +50,11 @@ class DemonstratorNode(Node):
             self.create_subscription(message_class(src.type), src.topic,
                                      lambda msg, topic=src.topic: self.on_observation(topic, msg), reliable)
         self.command_pub = self.create_publisher(Float64MultiArray, self.spec.action.topic, reliable)
-        self.wait_for_readers(int(p("wait_for_subscribers")))
+        # Before the node spins, so that no reader misses a command; states that come meanwhile wait in the queue.
+        short = readers_short([self.command_pub], int(p("wait_for_subscribers")), 60.0)
+        if short:
+            raise TimeoutError(short)
         self.get_logger().info(f"{self.task_name} demonstrator at level {self.demonstrator.level}")
-
-    def wait_for_readers(self, wanted: int, timeout_s: float = 60.0) -> None:
-        """Before the node spins: until the command writer has matched ``wanted`` readers
-        (the simulator and the recorders), so that none misses a command. States that
-        come meanwhile wait in the reader's queue."""
-        deadline = time.monotonic() + timeout_s
-        while self.command_pub.get_subscription_count() < wanted:
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"{self.spec.action.topic}: {self.command_pub.get_subscription_count()} of "
-                                   f"{wanted} readers after {timeout_s:g} s")
-            time.sleep(0.01)
 
     def on_parameters(self, params) -> SetParametersResult:
         for param in params:

@@ -6,12 +6,29 @@ ROS import.
 """
 
 import importlib
+import time
 
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 # Episode events: reliable and transient local, so that a reader that matches
 # late (a client waiting for an episode's END) still gets the recent ones.
 EVENT_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def readers_short(writers, wanted: int, timeout_s: float) -> str:
+    """Wait (up to ``timeout_s``) until each writer has matched ``wanted`` readers; what is still
+    short, or ''. The writer's own match count: for a reliable reader that only stores (a
+    recorder) that match is readiness, since every later sample is delivered to it."""
+    deadline = time.monotonic() + timeout_s
+
+    def short():
+        return [f"{w.topic_name} has {w.get_subscription_count()} of {wanted} readers"
+                for w in writers if w.get_subscription_count() < wanted]
+
+    while short() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    missing = short()
+    return "; ".join(missing) + f" after {timeout_s:g} s" if missing else ""
 
 
 def message_class(type_name: str):

@@ -54,7 +54,7 @@ from std_srvs.srv import SetBool
 from oil_msgs.action import Evaluate
 from oil_msgs.msg import EpisodeEvent, EvaluationResult
 from oil_msgs.srv import ResetSim, StepSim
-from oil_nodes.nodes.rosmsg import EVENT_QOS, message_class, set_fields, time_msg
+from oil_nodes.nodes.rosmsg import EVENT_QOS, message_class, readers_short, set_fields, time_msg
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.sim.bridge import BridgeSession, EpisodeEnd, EpisodeStart
 from oil_nodes.sim.tasks import make_task
@@ -240,19 +240,9 @@ class SimBridge(Node):
         return response
 
     def readers_missing(self) -> str:
-        """With wait_for_subscribers: wait (up to start_timeout_s) until every state and event
-        writer has matched that many readers; what is still short, or ''."""
+        """With wait_for_subscribers: wait until every state and event writer has matched that many readers."""
         writers = [self.clock_pub, self.joint_pub, self.reward_pub, self.event_pub, *self.extra_pubs.values()]
-        deadline = time.monotonic() + self.start_timeout_s
-
-        def short():
-            return [f"{w.topic_name} has {w.get_subscription_count()} of {self.wait_for_subscribers} readers"
-                    for w in writers if w.get_subscription_count() < self.wait_for_subscribers]
-
-        while short() and time.monotonic() < deadline:
-            time.sleep(0.01)
-        missing = short()
-        return "; ".join(missing) + f" after {self.start_timeout_s:g} s" if missing else ""
+        return readers_short(writers, self.wait_for_subscribers, self.start_timeout_s)
 
     def on_pause(self, request: SetBool.Request, response: SetBool.Response):
         with self.lock:
