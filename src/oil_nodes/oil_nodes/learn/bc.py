@@ -1,11 +1,11 @@
 """Behaviour cloning: maximum likelihood of the logged actions.
 
-    min_pi  J_BC(pi) = -1/N sum_k log pi(a_k | s_k)        (DWBC seed, "Behavior Cloning")
+    min_pi  J_BC(pi) = -1/N sum_k log pi(a_k | s_k)        (the DWBC paper, "Behavior Cloning")
 
 with the tanh-Gaussian policy of ``policy.py`` (learned std by default, as the
 BC baseline of the COIL code: std head clamped, Adam lr 3e-4, betas
-(0.9, 0.999), batch 256). Three variants, the baselines both seeds compare
-against and the quantity-quality dilemma of the COIL seed (Figure 1):
+(0.9, 0.999), batch 256). Three variants, the baselines both papers compare
+against and the quantity-quality dilemma of the COIL paper (Figure 1):
 
   * ``variant="all"``     every episode (BC-all);
   * ``variant="expert"``  only episodes labelled expert (BC-exp / BC-pos);

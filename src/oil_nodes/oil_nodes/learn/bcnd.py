@@ -1,5 +1,5 @@
 """BCND: Behavioral Cloning from Noisy Demonstrations (Sasaki & Yamashina,
-ICLR 2021), as the imitation-learning review seed describes it.
+ICLR 2021), as the imitation-learning review describes it.
 
 Idea: if the demonstrations' sub-optimality is bounded, their *mode* is the
 expert; an ensemble estimates it, and BC reweighted by the ensemble's own
@@ -16,7 +16,7 @@ the review:
         R(s, a) = pi_old(a | s) for all (s, a) in D
     return pi_theta
 
-(The DWBC seed writes the same objective as E[log pi_theta(a|s) . pi_old(a|s)].)
+(The DWBC paper writes the same objective as E[log pi_theta(a|s) . pi_old(a|s)].)
 
 What is implemented, and the choices the review leaves open:
   * the K members are one batched network (``EnsembleTanhGaussianPolicy``),
@@ -42,7 +42,7 @@ What is implemented, and the choices the review leaves open:
     the reacher corpora against 74-86 in quick runs) or the member mode the
     mixture finds most likely (``"mode"``, closer to BCND's "the mode is the
     expert" but it switches between members from step to step).
-BCND uses every episode (BCND-all, as the DWBC seed's baseline); labels and
+BCND uses every episode (BCND-all, as the DWBC paper's baseline); labels and
 returns are not used.
 
 Defaults (K=5, M=2, L=2000, act_mode "mean") from quick runs (2 seeds) on the

@@ -1,6 +1,6 @@
 """COIL: Curriculum Offline Imitation Learning (Liu et al., NeurIPS 2021).
 
-Algorithm 1 of the seed, top to bottom:
+Algorithm 1 of the paper, top to bottom:
 
     initialise pi randomly; return filter V = 0
     if D comes from a single policy: pre-train pi with BC for T steps
@@ -24,8 +24,10 @@ every seed still in its curriculum takes one gradient step per iteration,
 each from its own stage's trajectories, and a seed whose curriculum has ended
 takes none (its rows of the batch are left out of the loss and of Adam).
 
-Where the authors' code (apexrl/COIL; ../shared/notes/algorithms-reference.md
-1.1-1.4) departs from the paper, each difference is an option:
+Where the authors' code (apexrl/COIL at ef458de: rlkit/torch/coil/coil.py,
+phase_offline/phase_offline_coil.py, data_management/
+episodic_replay_buffer_coil.py) departs from the paper, each difference is
+an option:
 
   ============================  =====================================  ====================================
   option                        paper                                  code

@@ -9,13 +9,13 @@ Discriminating task (PU learning, class prior eta), on (s, a, log pi(a|s)):
     L_d = eta E_{D_e}[-log d(s,a,log pi)] + E_{D_o}[-log(1 - d(s,a,log pi))]
           - eta E_{D_e}[-log(1 - d(s,a,log pi))]
 
-BC task, weighted by the discriminator (from the seed's Theorem 3.1):
+BC task, weighted by the discriminator (from the paper's Theorem 3.1):
 
     L_pi = alpha E_{D_e}[-log pi] - E_{D_e}[-log pi . eta / (d (1 - d))] + E_{D_o}[-log pi . 1 / (1 - d)]
 
 i.e. behaviour-cloning weights  alpha - eta/(d(1-d))  on D_e and  1/(1-d)  on D_o.
 
-As the code does (ryanxhr/DWBC; ../shared/notes/algorithms-reference.md 2.1-2.3):
+As the code does (ryanxhr/DWBC at a1e9d8a, algos/DWBC.py):
 log pi enters d per action dimension, clipped to [-20, 10], rescaled to [0, 1]
 and detached (no gradient from d reaches pi; pi's influence on d is the
 corrective term above); d is computed once per step and its detached value
@@ -299,7 +299,7 @@ class DWBC(AlgorithmBase):
         return discriminator(obs, act, log_pi)
 
     def policy_score(self, policy: nn.Module | None = None, normalizer: Any = None) -> float:
-        """The seed's offline policy selection: the mean of d over D_e with the
+        """The paper's offline policy selection: the mean of d over D_e with the
         candidate's log pi (higher: closer to the expert)."""
         return float(self.d_values(self.index_e, policy, normalizer).mean())
 
