@@ -20,11 +20,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import rclpy
-
 from common import RESULTS as RESULTS_DIR, emit, ros_environment
 from oil_nodes import procs
-from oil_nodes.nodes.clients import SimClient
+from oil_nodes.nodes.clients import SimClient, client_node
 from oil_nodes.sim.demonstrators import make_demonstrator
 from oil_nodes.sim.evaluate import evaluate
 from oil_nodes.sim.tasks import BUNDLED, make_task
@@ -35,22 +33,15 @@ RESULTS = RESULTS_DIR / "sim.json"
 def over_ros(task: str, episodes: int, logs: Path) -> tuple[float, int]:
     sim = procs.start("sim_bridge", {"task": task, "mode": "lockstep"}, logs / f"{task}_sim.log")
     demo = procs.start("demonstrator", {"task": task, "level": "expert"}, logs / f"{task}_demo.log")
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("sim_bench", context=context)
-    executor = rclpy.executors.SingleThreadedExecutor(context=context)
-    executor.add_node(node)
     try:
-        client = SimClient(node, executor)
-        client.wait_ready()
-        client.evaluate(1, first_seed=999)  # warm-up: discovery, first allocations
-        t0 = time.perf_counter()
-        res = client.evaluate(episodes, first_seed=0)
-        wall = time.perf_counter() - t0
+        with client_node("sim_bench") as (node, executor):
+            client = SimClient(node, executor)
+            client.wait_ready()
+            client.evaluate(1, first_seed=999)  # warm-up: discovery, first allocations
+            t0 = time.perf_counter()
+            res = client.evaluate(episodes, first_seed=0)
+            wall = time.perf_counter() - t0
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.shutdown(context=context)
         procs.stop(demo, sim)
     if not res.success:
         raise RuntimeError(f"{task}: {res.message}")
@@ -63,25 +54,18 @@ def realtime_rate(task: str, seconds: float, logs: Path) -> float:
     from sensor_msgs.msg import JointState
 
     sim = procs.start("sim_bridge", {"task": task, "mode": "realtime", "auto_reset": True}, logs / f"{task}_rt.log")
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("sim_bench_rt", context=context)
-    executor = rclpy.executors.SingleThreadedExecutor(context=context)
-    executor.add_node(node)
     arrivals: list[float] = []
-    node.create_subscription(JointState, "/joint_states", lambda _: arrivals.append(time.perf_counter()), 100)
     try:
-        deadline = time.perf_counter() + 60
-        while len(arrivals) < 10 and time.perf_counter() < deadline:  # warm-up
-            executor.spin_once(timeout_sec=0.05)
-        arrivals.clear()
-        end = time.perf_counter() + seconds
-        while time.perf_counter() < end:
-            executor.spin_once(timeout_sec=0.05)
+        with client_node("sim_bench_rt") as (node, executor):
+            node.create_subscription(JointState, "/joint_states", lambda _: arrivals.append(time.perf_counter()), 100)
+            deadline = time.perf_counter() + 60
+            while len(arrivals) < 10 and time.perf_counter() < deadline:  # warm-up
+                executor.spin_once(timeout_sec=0.05)
+            arrivals.clear()
+            end = time.perf_counter() + seconds
+            while time.perf_counter() < end:
+                executor.spin_once(timeout_sec=0.05)
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.shutdown(context=context)
         procs.stop(sim)
     if len(arrivals) < 2:
         raise RuntimeError(f"{task}: realtime mode published {len(arrivals)} states in {seconds:g} s")

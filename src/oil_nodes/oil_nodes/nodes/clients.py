@@ -15,8 +15,12 @@ trip before a goal is sent, since a goal must not be sent twice.
 
 from __future__ import annotations
 
+import contextlib
 import time
 import uuid
+
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
 
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
@@ -26,6 +30,22 @@ from unique_identifier_msgs.msg import UUID
 
 from oil_msgs.action import Evaluate
 from oil_msgs.srv import LoadPolicy, ResetSim
+
+
+@contextlib.contextmanager
+def client_node(name: str, domain_id: int | None = None):
+    """An rclpy context of its own with one node and its executor: (node, executor), torn down after."""
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    node = rclpy.create_node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        yield node, executor
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
 
 
 def wait_future(executor, future, timeout_s: float, what: str):
