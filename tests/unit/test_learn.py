@@ -520,3 +520,26 @@ def test_batched_seeds_on_cuda_match_the_cpu(cls, cfg):
         torch.testing.assert_close(v, member_tensors(single, 0)[name], rtol=1e-4, atol=1e-5, msg=name)
     tensors, meta = batched.member_state_dict(0)
     assert all(t.device.type == "cpu" for t in tensors.values()) and meta["device_type"] == "cuda"
+
+
+def test_a_state_saved_before_batched_seeds_still_resumes_bit_for_bit():
+    """tests/unit/artifacts/bc_state_before_batched_seeds.safetensors: BC (seed 3, stopped at step 13)
+    saved by the code before batched seeds (torch.optim.Adam's state, one generator)."""
+    from pathlib import Path
+
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    path = Path(__file__).parent / "artifacts" / "bc_state_before_batched_seeds.safetensors"
+    with safe_open(str(path), framework="pt") as f:
+        meta = json.loads(f.metadata()["meta"])
+    assert "param_groups" in meta["optimizers"]["policy"]  # the old format
+    ds = synthetic(labelled=2, returns=[3, 1, 4, 1, 5, 9, 2, 6, 5])
+    cfg = {"steps": 40, "hidden": (16, 16), "batch_size": 32}
+    resumed = bc.BC(ds, cfg, seed=3)
+    resumed.load_state_dict(load_file(str(path)), meta)
+    assert resumed.state["step"] == 13
+    resumed.run()
+    full = bc.BC(ds, cfg, seed=3)
+    full.run()
+    assert_same_weights(full.policy, resumed.policy)
