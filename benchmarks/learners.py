@@ -151,6 +151,12 @@ LEARNERS: dict[str, Learner] = {
     # the COIL paper's learners; about 31 env steps/s here (1M steps: 8.8 h), so
     # it runs over several sessions, resuming with its replay buffer.
     "hopper_sac": Learner("hopper", "Hopper-v5", "sac", 1_000_000, _ZOO_SAC, norm_obs=False, name="hopper_sac"),
+    "walker2d_sac": Learner("walker2d", "Walker2d-v5", "sac", 1_000_000, _ZOO_SAC, norm_obs=False,
+                            name="walker2d_sac"),
+    "halfcheetah_sac": Learner("halfcheetah", "HalfCheetah-v5", "sac", 1_000_000, _ZOO_SAC, norm_obs=False,
+                               name="halfcheetah_sac"),
+    "ant_sac": Learner("ant", "Ant-v5", "sac", 1_000_000, _ZOO_SAC, norm_obs=False, name="ant_sac",
+                       env_kwargs={"include_cfrc_ext_in_observation": False}),
 }
 
 
