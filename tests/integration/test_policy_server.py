@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from geometry_msgs.msg import PointStamped
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -290,20 +291,26 @@ def test_shadow_mode_compares_with_the_recorded_commands(tmp_path, ros_domain, t
     checkpoint = Checkpoint.load(trained["reacher_0"])
     ds = Dataset.load(trained["reacher_dataset"])
     offline = np.abs(checkpoint.act_batch(ds.observations) - ds.actions).mean(axis=0)
+    bag = REPO / "bags" / "reacher_mixed_mcap"
+    with AnyReader([bag]) as reader:
+        last_state_ns = max(t for c, t, _ in reader.messages() if c.topic == "/joint_states")  # log time = stamp
     diagnostics = []
     with ros_node("watch", ros_domain) as (node, executor):
         node.create_subscription(PolicyDiagnostics, "/policy_server/diagnostics", diagnostics.append, RELIABLE)
         server = procs.start("policy_server", {"checkpoint": trained["reacher_0"], "shadow": True,
-                                               "use_sim_time": True, "diagnostics_every": 25,
-                                               "observation_reliable": True},
+                                               "use_sim_time": True, "observation_reliable": True},
                              tmp_path / "policy_server.log")
         replay = None
         try:
             wait_active(node, executor)
-            replay = procs.start("replay", {"bag": str(REPO / "bags" / "reacher_mixed_mcap"), "rate": 0.5,
+            replay = procs.start("replay", {"bag": str(bag), "rate": 0.5,
                                             "clock": True, "wait_for_subscribers": True,
                                             "topics": ["/joint_states", "/target", "/reacher/commands"]}, tmp_path / "replay.log")
             assert spin_until(executor, lambda: replay.poll() is not None, 300.0), logs(tmp_path)
+            # The server may lag behind the replay: stop it once it has taken the last state.
+            served_last = lambda: any(  # noqa: E731
+                d.observation_stamp.sec * 10**9 + d.observation_stamp.nanosec == last_state_ns for d in diagnostics[-5:])
+            assert spin_until(executor, served_last, 120.0), logs(tmp_path)
         finally:
             procs.stop(server, *([replay] if replay else []))
     assert diagnostics and diagnostics[-1].compared_commands > 0, logs(tmp_path)
