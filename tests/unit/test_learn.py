@@ -543,3 +543,13 @@ def test_a_state_saved_before_batched_seeds_still_resumes_bit_for_bit():
     full = bc.BC(ds, cfg, seed=3)
     full.run()
     assert_same_weights(full.policy, resumed.policy)
+
+
+def test_seeds_at_different_steps_do_not_share_a_run():
+    ds = synthetic()
+    cfg = {"steps": 20, "hidden": (8,), "batch_size": 16}
+    a, b = bc.BC(ds, cfg, seed=0), bc.BC(ds, cfg, seed=1)
+    a.run(should_stop=stop_after(a, 5))
+    b.run(should_stop=stop_after(b, 7))
+    with pytest.raises(ValueError, match="different steps"):
+        bc.BC(ds, cfg, seeds=[0, 1]).load_state_dicts([a.state_dict(), b.state_dict()])

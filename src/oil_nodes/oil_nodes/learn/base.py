@@ -107,11 +107,12 @@ class AlgorithmBase:
     optimiser is named after the stack it steps); seed k's loop state lives
     in ``self.states[k]`` (a JSON-able dict). ``member_state_dict`` /
     ``load_member_state_dict`` then cover everything needed to continue bit
-    for bit. ``seed``, ``state``, ``policy`` and ``state_dict`` are those of
+    for bit. ``seed``, ``state``, ``policy`` (a plain copy) and ``state_dict`` are those of
     the first seed (of the only one, in a single run)."""
 
     name = "base"
     Config: type = ConfigBase
+    shared_schedule = True  # every seed steps together (COIL's seeds follow their own curricula: False)
 
     def __init__(self, dataset: Any, config: Any = None, device: str | torch.device = "cpu", seed: int = 0,
                  seeds: Sequence[int] | None = None):
@@ -308,6 +309,10 @@ class AlgorithmBase:
     def load_state_dicts(self, states: Sequence[tuple[dict[str, Tensor], dict[str, Any]]]) -> None:
         if len(states) != self.size:
             raise ValueError(f"{self.name}: {len(states)} states for {self.size} seeds")
+        steps = {int(meta["state"]["step"]) for _, meta in states}
+        if self.shared_schedule and len(steps) > 1:
+            raise ValueError(f"{self.name}: the seeds' states are at different steps ({sorted(steps)}); "
+                             f"resume them in separate runs")
         for k, (tensors, meta) in enumerate(states):
             self.load_member_state_dict(k, tensors, meta)
 

@@ -198,6 +198,7 @@ def neighbouring_scores(policy: torch.nn.Module, data: TransitionData, episode_i
 class COIL(AlgorithmBase):
     name = "coil"
     Config = Config
+    shared_schedule = False
 
     def __init__(self, dataset: Any, config: Config | dict | None = None, device: str | torch.device = "cpu",
                  seed: int = 0, seeds: Sequence[int] | None = None):
