@@ -56,7 +56,8 @@ def test_closed_loop_over_ros_matches_in_process(tmp_path, ros_domain, trained, 
                                                                  "use_sim_time": True}, tmp_path / "policy_server.log")
         diagnostics = []
         node.create_subscription(PolicyDiagnostics, "/policy_server/diagnostics", diagnostics.append, RELIABLE)
-        res = client.evaluate(episodes, first_seed=300, policy_id=checkpoint.policy_id)
+        # A generous step timeout: this asserts the episodes, not how fast a loaded machine runs them.
+        res = client.evaluate(episodes, first_seed=300, policy_id=checkpoint.policy_id, command_timeout_s=30.0)
         spin_until(executor, lambda: diagnostics and diagnostics[-1].commands_published >= sum(res.result.lengths), 30)
     assert res.success, res.message + logs(tmp_path)
     ros = res.result
@@ -186,7 +187,8 @@ def test_lifecycle_configure_activate_deactivate(tmp_path, ros_domain, trained):
             state = node.create_client(GetState, "/policy_server/get_state")
             # A transition must not be sent twice; get_state's answer shows that the server
             # also hears the client made before it (see oil_nodes.nodes.clients).
-            assert call(executor, state, GetState.Request(), "get_state").current_state.label == "unconfigured"
+            started = call(executor, state, GetState.Request(), "get_state", timeout_s=120.0)  # torch takes a while
+            assert started.current_state.label == "unconfigured"
 
             def transition(tid):
                 req = ChangeState.Request()
@@ -196,7 +198,7 @@ def test_lifecycle_configure_activate_deactivate(tmp_path, ros_domain, trained):
 
             robot = FakeRobot(node)
             assert transition(Transition.TRANSITION_CONFIGURE) == "inactive"
-            assert spin_until(executor, robot.wired, 30.0)
+            assert spin_until(executor, robot.wired, 120.0)
             robot.publish()
             spin_until(executor, lambda: False, 0.5)
             assert robot.commands == []  # configured, not active: nothing is commanded
