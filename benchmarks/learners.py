@@ -480,7 +480,7 @@ def compare_history(snap_root: Path, task_name: str) -> dict[str, Any]:
     task.close()
     real = real_history(log)[: len(plan)]
     out = compare_histories(real, [e.return_ for e in episodes])
-    out.update({"transitions": [sum(s["lengths_since_previous"] for s in log["snapshots"][1:]),
+    out.update({"transitions": [sum(sum(s["lengths_since_previous"]) for s in log["snapshots"][1:]),
                                 sum(e.length for e in episodes)],
                 "rollout_s": round(time.monotonic() - t0, 1)})
     return out

@@ -117,6 +117,14 @@ def test_the_learning_history_is_regenerated_from_the_snapshots(two_chunks, tmp_
     cmp = compare_histories(real, [e.return_ for e in first])
     assert sum(cmp["real_counts"]) == len(real) and sum(cmp["regenerated_counts"]) == 12
     assert 0.0 <= cmp["ks_distance"] <= 1.0
+    # The command writes it beside the learner's scores.
+    results = tmp_path / "learners.json"
+    done = subprocess.run([sys.executable, str(SCRIPT), "hopper", "--compare-history", "--snapshots", str(tmp / "snap"),
+                           "--results", str(results)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    written = json.loads(results.read_text())["hopper"]["history_comparison"]
+    assert written["episodes"] == [len(plan), len(plan)]
+    assert written["transitions"][0] == sum(sum(s["lengths_since_previous"]) for s in snaps)
     assert compare_histories([1.0, 2.0], [1.0, 2.0])["ks_distance"] == 0.0
     assert compare_histories([1.0, 2.0], [5.0, 6.0])["ks_distance"] == 1.0
 
