@@ -56,12 +56,12 @@ def test_policy_latency_quick(tmp_path):
     line = run_bench("policy_latency.py", tmp_path)
     assert set(line["tasks"]) == {"reacher", "inverted_double_pendulum"} and line["rate_hz"] == 500
     for figures in line["tasks"].values():
-        assert 0 < figures["inference_ms"] < 50
+        assert figures["inference_ms"] > 0
         for who in ("echo", "policy_server"):
             run = figures[who]
-            # How many cycles get their command in time is the benchmark's figure, and a
-            # loaded machine halves it; here it only has to answer.
-            assert run["cycles"] == 1000 and run["commands"] >= 100, (who, run)
+            # How many cycles get their command, and how fast, are the benchmark's figures (a
+            # machine loaded far beyond two busy loops answered 6% of them); here it only has to answer.
+            assert run["cycles"] == 1000 and run["commands"] > 0, (who, run)
             assert 0 < run["p50_ms"] <= run["p99_ms"]
         assert "500" in figures["sweep"] and figures["p50_over_floor_ms"] is not None
 
