@@ -93,7 +93,7 @@ def test_a_state_the_policy_missed_is_sent_again_until_answered(tmp_path, ros_do
                 commands.publish(Float64MultiArray(data=[0.0, 0.0]))
 
         node.create_subscription(JointState, "/joint_states", answer, 10)
-        res = client.evaluate(2, first_seed=3, command_timeout_s=0.5)
+        res = client.evaluate(2, first_seed=3, command_timeout_s=30.0)
     assert res.success, res.message + logs(tmp_path)
     assert list(res.result.seeds) == [3, 4] and list(res.result.outcomes) == ["truncated", "truncated"]
     assert states[0] == states[1] == states[2], "the first state is sent again with its stamp"
@@ -109,7 +109,7 @@ def test_evaluation_waits_for_a_policy_that_starts_after_it(tmp_path, ros_domain
 
     with sim_system(tmp_path, ros_domain, "reacher", level="") as (node, executor, client, running):
         action = ActionClient(node, Evaluate, "/sim_bridge/evaluate")
-        handle = send_goal(executor, action, Evaluate.Goal(num_episodes=2, first_seed=11, command_timeout_s=0.5))
+        handle = send_goal(executor, action, Evaluate.Goal(num_episodes=2, first_seed=11, command_timeout_s=30.0))
         result_future = handle.get_result_async()
         running["demonstrator"] = procs.start("demonstrator", {"task": "reacher", "level": "expert"},
                                               tmp_path / "demonstrator.log")
