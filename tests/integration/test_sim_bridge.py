@@ -28,7 +28,8 @@ from simsys import logs, sim_system
 def test_expert_reaches_reference_over_ros_and_matches_in_process(tmp_path, ros_domain, task, seeds):
     with sim_system(tmp_path, ros_domain, task) as (node, executor, client, _):
         feedback = []
-        res = client.evaluate(seeds, first_seed=0, policy_id="expert", feedback=feedback.append)
+        res = client.evaluate(seeds, first_seed=0, policy_id="expert", feedback=feedback.append, command_timeout_s=30.0)
+        spin_until(executor, lambda: len(feedback) >= seeds, 30.0)  # the feedback topic may trail the result
     assert res.success, res.message + logs(tmp_path)
     r = res.result
     assert list(r.seeds) == list(range(seeds)) and len(feedback) == seeds

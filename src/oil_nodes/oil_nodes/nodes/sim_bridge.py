@@ -283,7 +283,7 @@ class SimBridge(Node):
                     goal_handle.canceled()
                     return Evaluate.Result(success=False, message=f"canceled after {len(ends)} episode(s)",
                                            result=self.evaluation_result(goal.policy_id, ends))
-                e = self.evaluate_episode(goal.first_seed + i, f"evaluate:{goal.policy_id}")
+                e = self.evaluate_episode(goal.first_seed + i, f"evaluate:{goal.policy_id}", first=i == 0)
                 ends.append(e)
                 goal_handle.publish_feedback(Evaluate.Feedback(
                     episodes_done=len(ends), episodes_total=n, last_seed=e.seed, last_return=e.episode_return,
@@ -300,12 +300,12 @@ class SimBridge(Node):
             message += f" (no policy answered: not one command in {self.start_timeout_s:g} s)"
         return Evaluate.Result(success=timeouts == 0, message=message, result=result)
 
-    def evaluate_episode(self, seed: int, source: str) -> EpisodeEnd:
+    def evaluate_episode(self, seed: int, source: str, first: bool = False) -> EpisodeEnd:
         self.episode_done.clear()
         self.start_episode(seed, "", source)
         while not self.episode_done.wait(0.005):
             # Until the evaluation's first command, the policy may still be starting up.
-            timeout = None if self.policy_answered else self.start_timeout_s
+            timeout = self.start_timeout_s if first and not self.policy_answered else None
             if self.mode == "lockstep" and self.session.command_overdue(timeout):
                 with self.lock:
                     self.end_episode("timeout")
