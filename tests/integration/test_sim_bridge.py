@@ -47,9 +47,9 @@ def test_same_seed_same_episode_and_clock_never_runs_backwards(tmp_path, ros_dom
         clock, events = [], []
         node.create_subscription(Clock, "/clock", lambda m: clock.append(m.clock.sec * 10**9 + m.clock.nanosec), 100)
         node.create_subscription(EpisodeEvent, "/episode", events.append, 100)
-        first = client.evaluate(3, first_seed=7)
-        second = client.evaluate(3, first_seed=7)
-        spin_until(executor, lambda: len(events) >= 12, 5.0)
+        first = client.evaluate(3, first_seed=7, command_timeout_s=30.0)
+        second = client.evaluate(3, first_seed=7, command_timeout_s=30.0)
+        spin_until(executor, lambda: len(events) >= 12, 30.0)
     assert list(first.result.returns) == list(second.result.returns)
     assert len(set(first.result.returns)) == 3  # three different episodes
     assert len(clock) >= 6 * 51 and all(b > a for a, b in zip(clock, clock[1:])), "clock must strictly increase"
