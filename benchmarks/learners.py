@@ -519,7 +519,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.evaluate:
         tasks = [args.task] if args.task else list(LEARNERS)
         results = json.loads(args.results.read_text()) if args.results.exists() else {}
-        results.update(evaluate_learners(args.snapshots, tasks))
+        for name, scores in evaluate_learners(args.snapshots, tasks).items():
+            results[name] = {**results.get(name, {}), **scores}  # keeps a history_comparison
         args.results.parent.mkdir(parents=True, exist_ok=True)
         _atomic_write_text(args.results, json.dumps(results, indent=1) + "\n")
         print(json.dumps({t: {"env_steps": r["env_steps"], "expert": r["expert"]} for t, r in results.items()}))
