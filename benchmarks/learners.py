@@ -255,6 +255,10 @@ class _History:
         snapshots = log["snapshots"] if log else []
         # Snapshots written after the last saved state (a kill in between) are redone.
         self.snapshots: list[dict[str, Any]] = snapshots[: self.next_index]
+        if len(self.snapshots) < self.next_index:
+            raise SystemExit(f"{learner.key}: the state in {state_dir} is at snapshot {self.next_index}, but "
+                             f"{self.log_path} lists {len(self.snapshots)}: the snapshots and the state must "
+                             f"come from the same run (commit learners/ before the state moves on)")
 
     def log_document(self) -> dict[str, Any]:
         ln = self.learner
