@@ -30,7 +30,7 @@ from oil_nodes import procs
 from oil_nodes.nodes.clients import SimClient, set_parameter
 from oil_nodes.nodes.rosmsg import EVENT_QOS
 from oil_nodes.sim.corpora import CORPORA, PlannedEpisode, plan
-from oil_nodes.sim.tasks import TASKS, config_path
+from oil_nodes.sim.tasks import BUNDLED, TASKS, config_path
 from oil_nodes.spec import TaskSpec
 
 STORAGE_SUFFIX = {"mcap": "mcap", "sqlite3": "db3"}
@@ -139,7 +139,7 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="collect", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", action="append", choices=sorted(TASKS), help="task(s); default: all")
+    parser.add_argument("--task", action="append", choices=BUNDLED, help="task(s) with demonstrators; default: all of them")
     parser.add_argument("--corpus", action="append", choices=CORPORA, help="corpus kind(s); default: all")
     parser.add_argument("--scale", type=int, default=1, help="episode count multiplier (1: the bundled corpora)")
     parser.add_argument("--out", type=Path, default=Path("bags"))
@@ -149,7 +149,7 @@ def main(argv=None) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     # A domain of its own, so that a robot or another run on this machine is not disturbed.
     os.environ.setdefault("ROS_DOMAIN_ID", str(110 + os.getpid() % 100))
-    for task in args.task or sorted(TASKS):
+    for task in args.task or BUNDLED:
         for corpus in args.corpus or CORPORA:
             name = f"{task}_{corpus}"
             if args.force:
