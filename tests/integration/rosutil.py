@@ -1,26 +1,11 @@
 """rclpy helpers for integration tests: a node on the test's own domain, and waiting."""
 
-import contextlib
 import time
 
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from oil_nodes.nodes.clients import client_node
 
-
-@contextlib.contextmanager
-def ros_node(name, domain):
-    """An rclpy context and node on ``domain``, torn down afterwards."""
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=domain)
-    node = rclpy.create_node(name, context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    try:
-        yield node, executor
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.shutdown(context=context)
+# An rclpy context and node on the test's domain, torn down afterwards: ros_node(name, domain).
+ros_node = client_node
 
 
 def spin_until(executor, predicate, timeout_s, step=None):
