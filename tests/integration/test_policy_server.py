@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 from geometry_msgs.msg import PointStamped
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -29,6 +29,9 @@ from rosutil import ros_node, spin_until
 from simsys import logs, sim_system
 
 RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+# Diagnostics keep their last few for a late reader: an evaluation can be over
+# before this reader matches (a loaded machine), and sim time then stands still.
+DIAGNOSTICS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +58,7 @@ def test_closed_loop_over_ros_matches_in_process(tmp_path, ros_domain, trained, 
         running["policy_server"] = procs.start("policy_server", {"checkpoint": trained[f"{task}_0"],
                                                                  "use_sim_time": True}, tmp_path / "policy_server.log")
         diagnostics = []
-        node.create_subscription(PolicyDiagnostics, "/policy_server/diagnostics", diagnostics.append, RELIABLE)
+        node.create_subscription(PolicyDiagnostics, "/policy_server/diagnostics", diagnostics.append, DIAGNOSTICS)
         # A generous step timeout: this asserts the episodes, not how fast a loaded machine runs them.
         res = client.evaluate(episodes, first_seed=300, policy_id=checkpoint.policy_id, command_timeout_s=30.0)
         spin_until(executor, lambda: diagnostics and diagnostics[-1].commands_published >= sum(res.result.lengths), 30)
@@ -298,7 +301,7 @@ def test_shadow_mode_compares_with_the_recorded_commands(tmp_path, ros_domain, t
         last_state_ns = max(t for c, t, _ in reader.messages() if c.topic == "/joint_states")  # log time = stamp
     diagnostics = []
     with ros_node("watch", ros_domain) as (node, executor):
-        node.create_subscription(PolicyDiagnostics, "/policy_server/diagnostics", diagnostics.append, RELIABLE)
+        node.create_subscription(PolicyDiagnostics, "/policy_server/diagnostics", diagnostics.append, DIAGNOSTICS)
         server = procs.start("policy_server", {"checkpoint": trained["reacher_0"], "shadow": True,
                                                "use_sim_time": True, "observation_reliable": True},
                              tmp_path / "policy_server.log")

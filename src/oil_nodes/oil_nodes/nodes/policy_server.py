@@ -38,7 +38,7 @@ import rclpy
 from oil_msgs.msg import PolicyDiagnostics
 from oil_msgs.srv import LoadPolicy
 from oil_nodes.checkpoint import Checkpoint, CheckpointError
-from oil_nodes.nodes.rosmsg import message_class, time_msg
+from oil_nodes.nodes.rosmsg import STATUS_QOS, message_class, time_msg
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import TRIGGERS, ObservationAssembler
 from oil_nodes.serving import (INVALID, MISSING, OK, SAFE_COMMANDS, STALE, ActionComparison, CommandGuard,
@@ -141,7 +141,7 @@ class PolicyServer(LifecycleNode):
                                  else ReliabilityPolicy.BEST_EFFORT)
         self.command_pub = self.create_publisher(self.command_class, "~/shadow_command" if shadow else spec.action.topic,
                                                  command_qos)
-        self.diagnostics_pub = self.create_publisher(PolicyDiagnostics, "~/diagnostics", 10)
+        self.diagnostics_pub = self.create_publisher(PolicyDiagnostics, "~/diagnostics", STATUS_QOS)
         observation_qos = KEEP_EVERY if self.param("observation_reliable") else qos_profile_sensor_data
         for src in spec.observation:
             self.subscriptions_made.append(self.create_subscription(

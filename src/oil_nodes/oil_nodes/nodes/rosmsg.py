@@ -13,6 +13,10 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 # Episode events: reliable and transient local, so that a reader that matches
 # late (a client waiting for an episode's END) still gets the recent ones.
 EVENT_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Status reports (policy_server's diagnostics): the last few are kept for a
+# reader that matches late, so it sees the latest state at once, even when the
+# node has gone quiet (sim time stopped at the end of an evaluation).
+STATUS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def readers_short(writers, wanted: int, timeout_s: float) -> str:
