@@ -21,10 +21,10 @@ bench: setup
 
 # The demonstration bags committed in bags/ (deterministic), and larger ones in out/bags/.
 bags: setup
-	@$(RUN) ros2_ws/install/oil_nodes/lib/oil_nodes/collect --out bags --force
+	@$(RUN) ros2 run oil_nodes collect --out bags --force
 
 bags-large: setup
-	@$(RUN) ros2_ws/install/oil_nodes/lib/oil_nodes/collect --out out/bags --scale 10 --force
+	@$(RUN) ros2 run oil_nodes collect --out out/bags --scale 10 --force
 
 # Re-pin constraints.txt from the venv after changing requirements.txt.
 freeze:

@@ -43,4 +43,19 @@ if [ "$(cat "$STAMPS/workspace" 2>/dev/null)" != "$want" ] || [ ! -f ros2_ws/ins
 else
   step "workspace up to date"
 fi
+# 3. The `ros2` command (scripts/ros2_shim): PyPI has no ros2cli, so without
+# it `ros2 run`, `ros2 bag play` and `ros2 topic echo` do not exist here. Never
+# where a real one is on the PATH: then it is left out (and removed if ours).
+shim="$VENV/bin/ros2"
+real=$(PATH="$(tr ':' '\n' <<< "$PATH" | grep -vxF "$VENV/bin" | paste -sd:)" command -v ros2 || true)
+if [ -n "$real" ]; then
+  if grep -qs "ros2_shim" "$shim"; then rm -f "$shim"; fi
+  step "using the ROS 2 command line at $real"
+elif ! grep -qsF "$ROOT/scripts" "$shim"; then
+  step "installing the ros2 command (scripts/ros2_shim) into $VENV/bin"
+  printf '%s\n' "#!$VENV/bin/python" \
+    "# Written by scripts/setup.sh: this environment has no ROS 2 command line (see scripts/ros2_shim)." \
+    "import sys" "sys.path.insert(0, '$ROOT/scripts')" "from ros2_shim.cli import main" "sys.exit(main())" > "$shim"
+  chmod +x "$shim"
+fi
 step "ready: . scripts/env.sh to use it from a shell"

@@ -10,6 +10,6 @@ trainer:
     seed: 0
     device: cpu              # cpu | cuda | auto
     config:
-      steps: 20000
+      steps: 2000            # a first try; the algorithm's default is 10000
       alpha: 7.5
       eta: 0.5

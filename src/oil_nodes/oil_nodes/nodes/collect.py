@@ -66,7 +66,13 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
     logs = Path(tempfile.mkdtemp(prefix=f"oil_collect_{name}_"))
     first = episodes[0].level
     n_rec = len(bags)
-    sim = procs.start("sim_bridge", {"task": task, "mode": "lockstep", "wait_for_subscribers": n_rec},
+    # Every recorder reads every topic; the demonstrator also reads the observation and
+    # event topics, and this node the events. Counting them per topic, no reader that is
+    # not a recorder can stand in for one that has not matched yet.
+    readers = {"/clock": n_rec, spec.reward.topic: n_rec, spec.episodes.topic: n_rec + 2,
+               **{src.topic: n_rec + 1 for src in spec.observation}}
+    sim = procs.start("sim_bridge", {"task": task, "mode": "lockstep", "wait_for_subscribers": n_rec,
+                                     "wait_for_readers": [f"{t}:{n}" for t, n in readers.items()]},
                       logs / "sim_bridge.log")
     demo = procs.start("demonstrator", {"task": task, "level": first, "wait_for_subscribers": 1 + n_rec},
                        logs / "demonstrator.log")

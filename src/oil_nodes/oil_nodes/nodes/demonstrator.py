@@ -51,7 +51,7 @@ class DemonstratorNode(Node):
                                      lambda msg, topic=src.topic: self.on_observation(topic, msg), reliable)
         self.command_pub = self.create_publisher(Float64MultiArray, self.spec.action.topic, reliable)
         # Before the node spins, so that no reader misses a command; states that come meanwhile wait in the queue.
-        short = readers_short([self.command_pub], int(p("wait_for_subscribers")), 60.0)
+        short = readers_short({self.command_pub: int(p("wait_for_subscribers"))}, 60.0)
         if short:
             raise TimeoutError(short)
         self.get_logger().info(f"{self.task_name} demonstrator at level {self.demonstrator.level}")

@@ -56,19 +56,21 @@ class Recorder(Node):
         self.declare_parameter("compression", "none")  # mcap chunks: none, zstd or lz4
         self.declare_parameter("task", "")  # record a task's spec topics ...
         self.declare_parameter("spec", "")  # ... or a spec file's
-        self.declare_parameter("extra_topics", [""])  # and these, as "topic:pkg/msg/Type"
+        self.declare_parameter("extra_topics", [""])  # and/or these, as "topic:pkg/msg/Type"
         p = lambda name: self.get_parameter(name).value  # noqa: E731
 
         if not p("output"):
             raise ValueError("parameter output: the bag directory to write is required")
         spec_file = p("spec") or (config_path(p("task")) if p("task") else "")
-        if not spec_file:
-            raise ValueError("parameter task or spec: which topics to record")
-        topics = spec_topics(TaskSpec.load(spec_file))
+        topics = spec_topics(TaskSpec.load(spec_file)) if spec_file else {}
         for item in p("extra_topics"):
             if item:
                 topic, _, msgtype = item.partition(":")
+                if not msgtype:
+                    raise ValueError(f"parameter extra_topics: {item!r} is not 'topic:pkg/msg/Type'")
                 topics[topic] = msgtype
+        if not topics:
+            raise ValueError("parameter task, spec or extra_topics: which topics to record")
         # One thread owns the bag (sqlite3 handles stay in the thread that made
         # them) and does the disk work, so callbacks only queue.
         self.bag = BagWriter(p("output"), p("storage"), typestore_with(oil_msg_files()), p("compression"))

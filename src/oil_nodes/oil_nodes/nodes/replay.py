@@ -9,6 +9,12 @@ time before each message, so nodes with ``use_sim_time`` see the recording's
 time (as ``ros2 bag play --clock``). ``loop`` starts over at the end, with
 /clock continuing forward. The node exits when the bag is done (unless
 looping). On a full ROS 2 install ``ros2 bag play`` serves the same purpose.
+
+The subscribers already there get the whole bag: after ``start_delay_s`` the
+first message waits until every topic has a subscriber and each writer has
+matched every subscriber the graph shows on its topic, and at the end the node
+waits for reliable readers to acknowledge the last messages before it exits
+(each wait at most 5 s).
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import threading
 import time
 from pathlib import Path
 
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.highlevel import AnyReader
@@ -24,6 +31,10 @@ from rosgraph_msgs.msg import Clock
 
 from oil_nodes.nodes.rosmsg import message_class, time_msg
 from oil_nodes.nodes.runner import run_node
+
+
+MATCH_TIMEOUT_S = 5.0  # the longest the start waits for subscribers to appear and match
+ACK_TIMEOUT_S = 5.0  # the longest the end waits for readers to acknowledge the last messages
 
 
 class Replay(Node):
@@ -69,7 +80,7 @@ class Replay(Node):
             while self.wait_for_subscribers and any(pub.get_subscription_count() == 0 for pub in writers):
                 if self.stop.wait(0.05):
                     return
-            if self.stop.wait(self.delay):
+            if self.stop.wait(self.delay) or not self.match_known_readers(writers):
                 return
             offset = 0
             while not self.stop.is_set():
@@ -88,9 +99,32 @@ class Replay(Node):
                 if not self.loop or first is None:
                     break
                 offset += last - first + 1  # /clock keeps going forward across loops
+            # A reader that fell behind still gets the rest: a reliable writer resends
+            # until acknowledged, but only while this process lives.
+            for pub in writers if not self.stop.is_set() else []:
+                pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
         finally:
             self.get_logger().info(f"replayed {self.published} message(s)")
             self.finished = True
+
+    def match_known_readers(self, writers) -> bool:
+        """Wait (up to MATCH_TIMEOUT_S) until every topic has a subscriber in the graph and
+        each writer has matched every subscriber the graph shows on its topic; False if
+        stopped meanwhile.
+
+        A reliable writer delivers every later sample to a reader it has matched, so this
+        is readiness for the subscribers that are there or starting when the replay starts
+        (a shadow policy server, live ingest). A topic nobody reads, or a reader that never
+        matches (one asking for transient-local durability), holds the start back only
+        that long."""
+        deadline = time.monotonic() + MATCH_TIMEOUT_S
+        while any(not self.count_subscribers(pub.topic_name) or
+                  pub.get_subscription_count() < self.count_subscribers(pub.topic_name) for pub in writers):
+            if time.monotonic() > deadline:
+                break
+            if self.stop.wait(0.01):
+                return False
+        return True
 
     def shutdown(self) -> None:
         self.stop.set()

@@ -19,15 +19,16 @@ EVENT_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durabi
 STATUS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
-def readers_short(writers, wanted: int, timeout_s: float) -> str:
-    """Wait (up to ``timeout_s``) until each writer has matched ``wanted`` readers; what is still
-    short, or ''. The writer's own match count: for a reliable reader that only stores (a
-    recorder) that match is readiness, since every later sample is delivered to it."""
+def readers_short(wanted: dict, timeout_s: float) -> str:
+    """Wait (up to ``timeout_s``) until each writer has matched its wanted number of readers
+    ({writer: n}); what is still short, or ''. The writer's own match count: for a reliable
+    reader that only stores (a recorder) that match is readiness, since every later sample
+    is delivered to it."""
     deadline = time.monotonic() + timeout_s
 
     def short():
-        return [f"{w.topic_name} has {w.get_subscription_count()} of {wanted} readers"
-                for w in writers if w.get_subscription_count() < wanted]
+        return [f"{w.topic_name} has {w.get_subscription_count()} of {n} readers"
+                for w, n in wanted.items() if w.get_subscription_count() < n]
 
     while short() and time.monotonic() < deadline:
         time.sleep(0.01)

@@ -29,9 +29,10 @@ match is the readiness itself):
     for the first command (a policy still starting up), then command_timeout_s
     per step;
   * with wait_for_subscribers:=N, a ~/reset first waits until each state and
-    event writer has matched N readers. For a reliable reader that only
-    stores (a recorder) that match is the readiness: every later sample is
-    delivered to it.
+    event writer has matched N readers (wait_for_readers: per topic, as
+    "topic:N", where the topics have different readers). For a reliable
+    reader that only stores (a recorder) that match is the readiness: every
+    later sample is delivered to it.
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ class SimBridge(Node):
         self.declare_parameter("command_timeout_s", 2.0)
         self.declare_parameter("start_timeout_s", 60.0)  # an evaluation's first state waits this long for a policy
         self.declare_parameter("wait_for_subscribers", 0)  # a reset waits until each writer has this many readers
+        self.declare_parameter("wait_for_readers", [""])  # ... or per topic, "topic:N"
         self.declare_parameter("auto_reset", False)  # start the next episode when one ends
         self.declare_parameter("start_paused", False)
         self.declare_parameter("resend_after_s", 0.25)  # lock-step: resend an unanswered state
@@ -90,6 +92,7 @@ class SimBridge(Node):
         self.resend_after_s = float(p("resend_after_s"))
         self.start_timeout_s = float(p("start_timeout_s"))
         self.wait_for_subscribers = int(p("wait_for_subscribers"))
+        self.wait_for_readers = {t: int(n) for t, _, n in (item.rpartition(":") for item in p("wait_for_readers") if item)}
         self.last_state_time = time.monotonic()
         self.paused = bool(p("start_paused"))
         self.auto_label, self.auto_source = p("label"), p("source")
@@ -240,9 +243,11 @@ class SimBridge(Node):
         return response
 
     def readers_missing(self) -> str:
-        """With wait_for_subscribers: wait until every state and event writer has matched that many readers."""
+        """Wait until every state and event writer has matched its wanted readers (wait_for_subscribers,
+        or its topic's wait_for_readers); what is short."""
         writers = [self.clock_pub, self.joint_pub, self.reward_pub, self.event_pub, *self.extra_pubs.values()]
-        return readers_short(writers, self.wait_for_subscribers, self.start_timeout_s)
+        wanted = {w: self.wait_for_readers.get(w.topic_name, self.wait_for_subscribers) for w in writers}
+        return readers_short(wanted, self.start_timeout_s)
 
     def on_pause(self, request: SetBool.Request, response: SetBool.Response):
         with self.lock:
