@@ -63,12 +63,12 @@ def add_qos_arguments(parser) -> None:
                         help="Quality of service durability setting to subscribe with (overrides the publishers')")
 
 
-def choose_qos(node, args):
+def choose_qos(node, topic: str, args):
     """As ros2cli: the profile, made reliable or transient local where every publisher offers it."""
     from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSPresetProfiles, ReliabilityPolicy)
 
     qos = QoSPresetProfiles.get_from_short_key(args.qos_profile)
-    publishers = node.get_publishers_info_by_topic(args.topic_name)
+    publishers = node.get_publishers_info_by_topic(topic)
     if publishers:
         offered = [p.qos_profile for p in publishers]
         if all(q.reliability == ReliabilityPolicy.RELIABLE for q in offered):
@@ -143,7 +143,6 @@ def echo(args) -> int:
     from oil_nodes.nodes.rosmsg import message_class
 
     topic = absolute_name(args.topic_name)
-    args.topic_name = topic
     field = [f for f in (args.field or "").split(".") if f]
     if args.field is not None and not field:
         raise ValueError(f"Invalid field value '{args.field}'")
@@ -171,7 +170,7 @@ def echo(args) -> int:
             if args.once:
                 done.set_result(True)
 
-        node.create_subscription(msg_class, topic, on_message, choose_qos(node, args))
+        node.create_subscription(msg_class, topic, on_message, choose_qos(node, topic, args))
         deadline = None if args.timeout is None else time.monotonic() + args.timeout
         while not done.done() and (deadline is None or time.monotonic() < deadline):
             executor.spin_once(timeout_sec=0.1)

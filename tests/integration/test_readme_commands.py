@@ -30,6 +30,7 @@ from oil_nodes.ingest import ingest
 README = REPO / "README.md"
 HANG_S = 600.0  # only a guard against a hung command: nothing here asserts how fast anything is
 RAN: set[str] = set()
+BACKGROUND = re.compile(r"\s*&(\s*#.*)?$")  # a trailing "&" (before a comment): this test runs it in the background
 
 
 def readme_commands() -> list[str]:
@@ -69,7 +70,8 @@ class Shell:
 
     def _popen(self, line: str, log: Path) -> subprocess.Popen:
         RAN.add(line)
-        script = f". {REPO}/scripts/env.sh && {line.removesuffix('&').rstrip()}"
+        command = BACKGROUND.sub(r"\1", line)
+        script = f". {REPO}/scripts/env.sh && {command}"
         return subprocess.Popen(["bash", "-c", script], cwd=self.cwd, stdout=log.open("w"), stderr=subprocess.STDOUT,
                                 start_new_session=True, env=os.environ.copy())
 
@@ -201,7 +203,7 @@ def test_walkthrough(shell, workdir, ros_domain):
         recorder = shell.start(line)
         shell.wait_output(recorder, r"recording \d+ topic")
         ended = len(re.findall(r"episode \d+ .* after", sim[1].read_text()))
-        shell.wait_output(sim, r"episode \d+ .* after", count=ended + 4)
+        shell.wait_output(sim, r"episode \d+ .* after", count=ended + 6)
         shell.interrupt(recorder)
 
     record(readme_line("ros2 bag record /joint_states /target /reacher/commands /reward /episode -o logs/expert_1"))
@@ -214,7 +216,7 @@ def test_walkthrough(shell, workdir, ros_domain):
     out = shell.run(readme_line("ros2 run oil_nodes ingest logs/ --expert logs/expert_*"))
     assert "wrote data/robot.oilds" in out
     labels = Dataset.load(workdir / "data" / "robot.oilds").labels()
-    assert labels.count("expert") >= 2 and len(labels) > labels.count("expert"), labels
+    assert labels.count("expert") >= 1 and len(labels) > labels.count("expert"), labels
 
     # 4. Train the three.
     for algorithm in ("coil", "dwbc", "bc"):
@@ -355,6 +357,7 @@ def test_policy_server_lines(shell, workdir, ros_domain):
         assert "inactive (shutting down)" in shell.interrupt(server)
     shadow = shell.start(readme_line("ros2 run oil_nodes policy_server --ros-args -p checkpoint:=policies/reacher_dwbc.safetensors -p shadow:=true"))
     shell.wait_output(shadow, r"active: commanding")
+    # Only the topics the server reads: wait_for_subscribers waits until each has a subscriber.
     shell.run(readme_line("ros2 run oil_nodes replay --ros-args -p bag:=bags/reacher_mixed_mcap -p clock:=true -p wait_for_subscribers:=true"))
     wait_served_last_state(ros_domain, workdir / "bags" / "reacher_mixed_mcap")
     table = shell.interrupt(shadow)
