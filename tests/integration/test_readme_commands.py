@@ -9,6 +9,7 @@ was not run, so a new line needs a check here.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -298,8 +299,8 @@ def test_collect_ingest_and_replay_lines(shell, workdir, ros_domain):
     out = shell.run(readme_line("ros2 run oil_nodes ingest 'logs/*.mcap' logs/old_run/"))
     assert "from 3 bag(s)" in out, out
     out = shell.run(readme_line("ros2 run oil_nodes ingest logs/ --expert logs/alice_*.mcap"))
-    alice = Dataset.load(workdir / "data" / "robot.oilds").labels().count("expert")
-    assert alice >= Dataset.load(offline_of(bag.parent / "reacher_history_mcap", workdir)).num_episodes, out
+    alice_episodes = len(json.loads((workdir / "bags" / "reacher_history.json").read_text())["episodes"])
+    assert Dataset.load(workdir / "data" / "robot.oilds").labels().count("expert") >= alice_episodes, out
 
     # Live ingest of `ros2 bag play --clock`: the offline dataset again, to the bit.
     live = shell.start(readme_line("ros2 run oil_nodes ingest --live --task reacher --episodes 30"))
@@ -312,12 +313,6 @@ def test_collect_ingest_and_replay_lines(shell, workdir, ros_domain):
         np.testing.assert_array_equal(getattr(on, field), getattr(offline, field), err_msg=field)
 
     assert "replayed 6150 message(s)" in shell.run(readme_line("ros2 run oil_nodes replay --ros-args -p bag:=bags/reacher_mixed_mcap -p clock:=true -p rate:=5.0"))
-
-
-def offline_of(bag: Path, workdir: Path) -> Path:
-    out = workdir / "data" / f"{bag.name}.oilds"
-    ingest([bag], CONFIG / "reacher.yaml", out)
-    return out
 
 
 def wait_subscribed(domain: int, topics: list[str]) -> None:
