@@ -48,7 +48,7 @@ fi
 # where a real one is on the PATH: then it is left out (and removed if ours).
 shim="$VENV/bin/ros2"
 real=$(PATH="$(tr ':' '\n' <<< "$PATH" | grep -vxF "$VENV/bin" | paste -sd:)" command -v ros2 || true)
-if [ -n "$real" ]; then
+if [ -n "$real" ] && ! grep -qs "ros2_shim" "$real"; then
   if grep -qs "ros2_shim" "$shim"; then rm -f "$shim"; fi
   step "using the ROS 2 command line at $real"
 elif ! grep -qsF "$ROOT/scripts" "$shim"; then

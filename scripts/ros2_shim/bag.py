@@ -6,7 +6,7 @@ import os
 import time
 from pathlib import Path
 
-from ros2_shim.cli import add_verbs, executable_path, graph_node, run_executable, wait_for
+from ros2_shim.cli import absolute_name, add_verbs, executable_path, graph_node, run_executable, wait_for
 
 
 def add_commands(commands) -> None:
@@ -91,7 +91,7 @@ def record(args) -> int:
     """Waits until every named topic is published (its type is needed), then records them."""
     if args.all == bool(args.topics):
         raise ValueError("name the topics to record, or --all")
-    from ros2_shim.topic import discover
+    from ros2_shim.topic import discover, hidden
 
     with graph_node("bag") as (node, executor):
         if args.all:  # what the graph has now, not just this node's own /rosout
@@ -100,8 +100,8 @@ def record(args) -> int:
         def types():
             known = {name: kinds[0] for name, kinds in node.get_topic_names_and_types() if node.count_publishers(name)}
             if args.all:
-                return {t: k for t, k in known.items() if not any(p.startswith("_") for p in t.split("/"))} or None
-            wanted = {t if t.startswith("/") else "/" + t for t in args.topics}
+                return {t: k for t, k in known.items() if not hidden(t)} or None
+            wanted = {absolute_name(t) for t in args.topics}
             return {t: known[t] for t in wanted} if wanted <= known.keys() else None
 
         topics = wait_for(executor, types, None, "waiting for the topics to be published: " + " ".join(args.topics))

@@ -47,7 +47,7 @@ def add_commands(commands) -> None:
     p = verbs.add_parser("send_goal", help="Send an action goal")
     p.add_argument("action_name", help="Name of the ROS action (e.g. '/fibonacci')")
     p.add_argument("action_type", help="Type of the ROS action (e.g. 'example_interfaces/action/Fibonacci')")
-    p.add_argument("goal", help="Goal request values in YAML format")
+    p.add_argument("goal", nargs="?", default="{}", help="Goal request values in YAML format")
     p.add_argument("-f", "--feedback", action="store_true", help="Echo feedback messages for the goal")
     p.set_defaults(main=send_goal)
 
@@ -72,7 +72,36 @@ def _node_call(node, executor, node_name: str, service: str, srv_type, request, 
                           f"within {NODE_TIMEOUT_S:g} s)") from None
     if resend:
         return call(executor, client, request, name, NODE_TIMEOUT_S)
+    settle(executor)
     return wait_future(executor, client.call_async(request), NODE_TIMEOUT_S, name)
+
+
+def settle(executor) -> None:
+    """Before a request that is sent only once, from a fresh client.
+
+    "Ready" is this client's view. The server must also have matched this client's
+    response reader, which Fast DDS announces separately; a server that has not
+    within 100 ms of the request drops the response (ros2/rmw_fastrtps#467), and a
+    request that need not be idempotent cannot be sent again. So discovery gets a
+    moment to settle first."""
+    until = time.monotonic() + SETTLE_S
+    while time.monotonic() < until:
+        executor.spin_once(timeout_sec=0.05)
+
+
+def interface(name: str, kind: str, part: str):
+    """The class of 'pkg/kind/Name' (or 'pkg/Name'), checked to be a service or action."""
+    from oil_nodes.nodes.rosmsg import message_class
+
+    if name.count("/") == 1:
+        name = name.replace("/", f"/{kind}/")
+    try:
+        found = message_class(name)
+    except (LookupError, ValueError):
+        raise ValueError(f"The passed {kind} type is invalid: {name}") from None
+    if not hasattr(found, part):
+        raise ValueError(f"The passed type is not a {'service' if kind == 'srv' else 'action'}: {name}")
+    return found
 
 
 # --------------------------------------------------------------------------
@@ -156,22 +185,13 @@ def lifecycle_set(args) -> int:
 # service, action
 
 def service_call(args) -> int:
-    from oil_nodes.nodes.rosmsg import message_class
-
-    srv_type = message_class(args.service_type)
+    srv_type = interface(args.service_type, "srv", "Request")
     request = fill(srv_type.Request(), _values(args.values, "values"))
     name = absolute_name(args.service_name)
     with graph_node("service") as (node, executor):
         client = node.create_client(srv_type, name)
         wait_for(executor, client.service_is_ready, None, "waiting for service to become available...")
-        # "Ready" is this client's view. The server must also have matched this client's
-        # response reader, which Fast DDS announces separately; a server that has not
-        # within 100 ms of the request drops the response (ros2/rmw_fastrtps#467), and
-        # the request cannot be sent again (it need not be idempotent). So a fresh client
-        # lets discovery settle a moment first.
-        settle = time.monotonic() + SETTLE_S
-        while time.monotonic() < settle:
-            executor.spin_once(timeout_sec=0.05)
+        settle(executor)
         print("requester: making request: %r\n" % request)
         future = client.call_async(request)
         wait_for(executor, lambda: future.done() or None, None)
@@ -183,11 +203,12 @@ _STATUS = {0: "UNKNOWN", 1: "ACCEPTED", 2: "EXECUTING", 3: "CANCELING", 4: "SUCC
 
 
 def send_goal(args) -> int:
-    from oil_nodes.nodes.clients import wait_action_server, wait_future
-    from oil_nodes.nodes.rosmsg import message_class
+    from action_msgs.msg import GoalStatus
     from rclpy.action import ActionClient
 
-    action_type = message_class(args.action_type)
+    from oil_nodes.nodes.clients import wait_action_server, wait_future
+
+    action_type = interface(args.action_type, "action", "Goal")
     goal = fill(action_type.Goal(), _values(args.goal, "goal"))
     name = absolute_name(args.action_name)
     with graph_node("action") as (node, executor):
@@ -210,4 +231,4 @@ def send_goal(args) -> int:
             raise
         print("Result:\n    {}".format(to_yaml(result.result)))
         print("Goal finished with status: {}".format(_STATUS.get(result.status, result.status)))
-    return 0 if result.status == 4 else 1
+    return 0 if result.status == GoalStatus.STATUS_SUCCEEDED else 1

@@ -13,20 +13,31 @@ from contextlib import contextmanager
 
 
 def real_ros2() -> str | None:
-    """Another `ros2` on the PATH (a sourced ROS 2 install), or None."""
-    me = os.path.realpath(sys.argv[0])
+    """A `ros2` on the PATH that is not one of these shims (a sourced ROS 2 install), or None."""
     for folder in os.environ.get("PATH", "").split(os.pathsep):
         found = shutil.which("ros2", path=folder)
-        if found and os.path.realpath(found) != me:
+        if found and not is_shim(found):
             return found
     return None
+
+
+def is_shim(path: str) -> bool:
+    """This repo's launcher (in any clone's venv), which scripts/setup.sh writes."""
+    with open(path, "rb") as f:
+        return b"ros2_shim" in f.read(1024)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if (other := real_ros2()) is not None:
         os.execv(other, [other, *argv])
-    from ros2_shim import bag, calls, topic  # after the hand-over check: these import rclpy
+    # Ctrl-C ends a verb even where SIGINT came in ignored (a shell's background
+    # jobs, nohup): Python only raises KeyboardInterrupt if it owns the signal.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    from rclpy.exceptions import NameValidationException
+    from yaml import YAMLError
+
+    from ros2_shim import bag, calls, topic
 
     parser = argparse.ArgumentParser(prog="ros2", description="ros2 is an extensible command-line tool for ROS 2 "
                                      "(here: the verbs the oil suite uses, without ros2cli installed).")
@@ -40,9 +51,11 @@ def main(argv: list[str] | None = None) -> int:
         return args.main(args) or 0
     except KeyboardInterrupt:
         return signal.SIGINT  # as ros2cli: Ctrl-C ends a command quietly
-    except BrokenPipeError:  # output piped into `head`
+    except BrokenPipeError:  # output piped into `head`: no second error when Python flushes at exit
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    except (LookupError, RuntimeError, TimeoutError, ValueError, OSError) as exc:
+    except (LookupError, RuntimeError, TimeoutError, ValueError, OSError, NameValidationException,
+            YAMLError) as exc:
         print(exc, file=sys.stderr)
         return 1
 

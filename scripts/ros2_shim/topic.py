@@ -122,18 +122,19 @@ def discover(node, executor, spin_time: float) -> None:
         executor.spin_once(timeout_sec=0.05)
 
 
-def _hidden(name: str) -> bool:
+def hidden(name: str) -> bool:
     return any(part.startswith("_") for part in name.split("/"))
 
 
 def list_topics(args) -> int:
     with graph_node("topic") as (node, executor):
         discover(node, executor, args.spin_time)
-        topics = [(n, t) for n, t in node.get_topic_names_and_types() if args.include_hidden_topics or not _hidden(n)]
+        topics = [(n, t) for n, t in node.get_topic_names_and_types() if args.include_hidden_topics or not hidden(n)]
     if args.count_topics:
         print(len(topics))
-    for name, types in [] if args.count_topics else topics:
-        print(f"{name} [{', '.join(types)}]" if args.show_types else name)
+    else:
+        for name, types in topics:
+            print(f"{name} [{', '.join(types)}]" if args.show_types else name)
     return 0
 
 
@@ -153,6 +154,7 @@ def echo(args) -> int:
                 msg_class = message_class(args.message_type)
             except (LookupError, ValueError):
                 raise ValueError("The passed message type is invalid") from None
+            discover(node, executor, 0.5)  # the publishers' QoS, if there are any yet
         else:
             msg_class = topic_class(node, executor, topic, args.timeout)
         done = Future()
@@ -202,7 +204,7 @@ def hz(args) -> int:
             mean = sum(gaps) / len(gaps)
             std_dev = math.sqrt(sum((g - mean) ** 2 for g in gaps) / len(gaps))
             print("average rate: %.3f\n\tmin: %.3fs max: %.3fs std dev: %.5fs window: %s"
-                  % (1.0 / mean if mean > 0 else 0.0, min(gaps), max(gaps), std_dev, len(gaps) + 1), flush=True)
+                  % (1.0 / mean if mean > 0 else 0.0, min(gaps), max(gaps), std_dev, len(gaps)), flush=True)
 
 
 def info(args) -> int:
