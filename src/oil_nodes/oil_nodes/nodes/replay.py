@@ -117,9 +117,12 @@ class Replay(Node):
         (a shadow policy server, live ingest). A topic nobody reads, or a reader that never
         matches (one asking for transient-local durability), holds the start back only
         that long."""
+        def unready(pub) -> bool:
+            in_graph = self.count_subscribers(pub.topic_name)
+            return not in_graph or pub.get_subscription_count() < in_graph
+
         deadline = time.monotonic() + MATCH_TIMEOUT_S
-        while any(not self.count_subscribers(pub.topic_name) or
-                  pub.get_subscription_count() < self.count_subscribers(pub.topic_name) for pub in writers):
+        while any(unready(pub) for pub in writers):
             if time.monotonic() > deadline:
                 break
             if self.stop.wait(0.01):
