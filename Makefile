@@ -3,7 +3,7 @@
 SHELL := /bin/bash
 RUN := . scripts/env.sh &&
 
-.PHONY: setup test demo bench bags bags-large freeze clean
+.PHONY: setup test demo bench bags bags-large corpora freeze clean
 
 setup:
 	@bash scripts/setup.sh
@@ -25,6 +25,13 @@ bags: setup
 
 bags-large: setup
 	@$(RUN) ros2 run oil_nodes collect --out out/bags --scale 10 --force
+
+# The locomotion corpora at the papers' scale, from the committed learner snapshots, into
+# out/corpora/ (deterministic; figures into benchmarks/results/corpora.json).
+# TASKS=hopper CORPORA=final picks; JOBS=2 tasks in parallel.
+corpora: setup
+	@$(RUN) time ros2 run oil_nodes corpora --out out/corpora --force --jobs $(or $(JOBS),2) \
+	  $(foreach t,$(TASKS),--task $(t)) $(foreach c,$(CORPORA),--corpus $(c))
 
 # Re-pin constraints.txt from the venv after changing requirements.txt.
 freeze:

@@ -471,16 +471,16 @@ def evaluate_learners(snap_root: Path, tasks: list[str]) -> dict[str, Any]:
 
 
 def compare_history(snap_root: Path, task_name: str) -> dict[str, Any]:
-    """Regenerate the learning history (sim.paper_corpora.final_plan) and set
+    """Regenerate the learning history (sim.paper_corpora.history_plan) and set
     its return histogram beside the real one."""
     from oil_nodes.sim import make_task
-    from oil_nodes.sim.paper_corpora import compare_histories, final_plan, real_history, run_plan
+    from oil_nodes.sim.paper_corpora import compare_histories, history_plan, real_history, run_plan
 
     log = json.loads((snap_root / task_name / "log.json").read_text())
-    plan = final_plan(log)
+    plan = history_plan(log, task_name)
     task = make_task(log["task"])
     t0 = time.monotonic()
-    episodes = run_plan(task, snap_root / task_name, log, plan)
+    episodes = run_plan(task, snap_root, plan)
     task.close()
     real = real_history(log)[: len(plan)]
     out = compare_histories(real, [e.return_ for e in episodes])

@@ -22,6 +22,7 @@ setup(
     entry_points={
         "console_scripts": [
             "collect = oil_nodes.nodes.collect:main",
+            "corpora = oil_nodes.nodes.corpora:main",
             "demonstrator = oil_nodes.nodes.demonstrator:main",
             "ingest = oil_nodes.nodes.ingest:main",
             "policy_server = oil_nodes.nodes.policy_server:main",

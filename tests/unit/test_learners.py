@@ -95,20 +95,21 @@ def test_a_snapshot_is_the_learners_actor_in_float16(two_chunks, tmp_path):
 
 
 def test_the_learning_history_is_regenerated_from_the_snapshots(two_chunks, tmp_path):
-    """final_plan rolls snapshot k out once per episode the learner ran after it
+    """history_plan rolls snapshot k out once per episode the learner ran after it
     (before k + 1), seeded; the two return histories can be set side by side."""
     from oil_nodes.sim import make_task
-    from oil_nodes.sim.paper_corpora import compare_histories, final_plan, real_history, run_plan
+    from oil_nodes.sim.paper_corpora import compare_histories, history_plan, real_history, run_plan
 
     tmp, *_ = two_chunks
     log = json.loads((tmp / "snap" / "hopper" / "log.json").read_text())
-    plan = final_plan(log)
+    plan = history_plan(log, "hopper")
     snaps = log["snapshots"]
-    assert [p.snapshot for p in plan] == [k for k in range(4) for _ in range(snaps[k + 1]["episodes_since_previous"])]
-    assert len({p.seed for p in plan}) == len(plan) and all(p.stochastic for p in plan)
+    assert [p.level for p in plan] == [f"snapshot:hopper/{snaps[k]['file']}" for k in range(4)
+                                       for _ in range(snaps[k + 1]["episodes_since_previous"])]
+    assert len({p.seed for p in plan}) == len(plan)
     task = make_task("hopper")
-    first = run_plan(task, tmp / "snap" / "hopper", log, plan[:12])
-    again = run_plan(task, tmp / "snap" / "hopper", log, plan[:12])
+    first = run_plan(task, tmp / "snap", plan[:12])
+    again = run_plan(task, tmp / "snap", plan[:12])
     task.close()
     assert [e.return_ for e in first] == [e.return_ for e in again]  # deterministic
     assert len({round(e.return_, 6) for e in first}) > 1  # stochastic actions, a seed each

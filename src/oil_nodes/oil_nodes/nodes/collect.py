@@ -30,7 +30,7 @@ from oil_nodes import procs
 from oil_nodes.nodes.clients import SimClient, set_parameter
 from oil_nodes.nodes.rosmsg import EVENT_QOS
 from oil_nodes.sim.corpora import CORPORA, PlannedEpisode, plan
-from oil_nodes.sim.tasks import BUNDLED, TASKS, config_path
+from oil_nodes.sim.tasks import BUNDLED, TASKS, config_path, normalized_score
 from oil_nodes.spec import TaskSpec
 
 STORAGE_SUFFIX = {"mcap": "mcap", "sqlite3": "db3"}
@@ -41,18 +41,20 @@ def bag_name(task: str, corpus: str, storage: str) -> str:
 
 
 def collect(task: str, episodes: list[PlannedEpisode], out_dir: Path, name: str,
-            storages=("mcap", "sqlite3"), log=print, episode_timeout_s: float = 120.0) -> dict:
+            storages=("mcap", "sqlite3"), log=print, episode_timeout_s: float = 120.0,
+            snapshots: Path | None = None) -> dict:
     """Record ``episodes`` into bags ``out_dir/<name>_<mcap|db3>``; returns the log.
 
     No recorder misses a message: the simulator starts an episode, and the
     demonstrator answers, only once their writers have matched every recorder
-    (``wait_for_subscribers``); for a reliable reader that is readiness."""
+    (``wait_for_subscribers``); for a reliable reader that is readiness.
+    ``snapshots``: where the demonstrator finds ``snapshot:<learner>/<file>`` levels."""
     out_dir.mkdir(parents=True, exist_ok=True)
     bags = {s: out_dir / f"{name}_{STORAGE_SUFFIX[s]}" for s in storages}
     for path in bags.values():
         if path.exists():
             raise FileExistsError(f"bag {path} exists; remove it first")
-    record = _record(task, episodes, bags, name, log, episode_timeout_s)
+    record = _record(task, episodes, bags, name, log, episode_timeout_s, snapshots)
     manifest = out_dir / f"{name}.json"
     tmp = manifest.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(record, indent=1) + "\n")
@@ -60,8 +62,16 @@ def collect(task: str, episodes: list[PlannedEpisode], out_dir: Path, name: str,
     return record
 
 
+def episode_row(task: str, episode: int, seed: int, level: str, label: str, steps: int, episode_return: float,
+                outcome: str) -> dict:
+    """One episode of a bag's manifest (``<name>.json``)."""
+    return {"episode": int(episode), "seed": int(seed), "level": level, "label": label, "steps": int(steps),
+            "return": float(episode_return), "normalized": round(float(normalized_score(TASKS[task], episode_return)), 3),
+            "outcome": outcome}
+
+
 def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], name: str, log,
-            episode_timeout_s: float) -> dict:
+            episode_timeout_s: float, snapshots: Path | None) -> dict:
     spec = TaskSpec.load(config_path(task))
     logs = Path(tempfile.mkdtemp(prefix=f"oil_collect_{name}_"))
     first = episodes[0].level
@@ -74,7 +84,8 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
     sim = procs.start("sim_bridge", {"task": task, "mode": "lockstep", "wait_for_subscribers": n_rec,
                                      "wait_for_readers": [f"{t}:{n}" for t, n in readers.items()]},
                       logs / "sim_bridge.log")
-    demo = procs.start("demonstrator", {"task": task, "level": first, "wait_for_subscribers": 1 + n_rec},
+    demo = procs.start("demonstrator", {"task": task, "level": first, "wait_for_subscribers": 1 + n_rec,
+                                        **({"snapshots": str(Path(snapshots).resolve())} if snapshots else {})},
                        logs / "demonstrator.log")
     recorders = [procs.start("record", {"task": task, "output": str(path), "storage": s, "use_sim_time": True,
                               "compression": "zstd" if s == "mcap" else "none"},
@@ -108,12 +119,10 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
             end = ends[-1]
             if end.seed != ep.seed or end.outcome not in ("terminated", "truncated"):
                 raise RuntimeError(f"episode {i} (seed {ep.seed}) ended as {end.outcome} (seed {end.seed}); logs in {logs}")
-            score = 100 * (end.episode_return - TASKS[task].random_return) / (TASKS[task].expert_return - TASKS[task].random_return)
-            record["episodes"].append({"episode": int(end.episode), "seed": ep.seed, "level": ep.level, "label": ep.label,
-                                       "steps": int(end.steps), "return": float(end.episode_return),
-                                       "normalized": round(float(score), 3), "outcome": end.outcome})
+            row = episode_row(task, end.episode, ep.seed, ep.level, ep.label, end.steps, end.episode_return, end.outcome)
+            record["episodes"].append(row)
             log(f"  {name}: episode {i + 1}/{len(episodes)} {ep.level:<12} {ep.label:<10} "
-                f"{end.steps:5d} steps, return {end.episode_return:9.2f} ({score:6.1f})")
+                f"{end.steps:5d} steps, return {end.episode_return:9.2f} ({row['normalized']:6.1f})")
         # Let the last messages reach the recorders before they close.
         executor.spin_once(timeout_sec=0.5)
     finally:

@@ -1,12 +1,17 @@
-"""demonstrator: an analytic controller of known quality, acting like a policy node.
+"""demonstrator: a controller of known quality, acting like a policy node.
 
     ros2 run oil_nodes demonstrator --ros-args -p task:=reacher -p level:=expert
+    ros2 run oil_nodes demonstrator --ros-args -p task:=hopper -p level:=snapshot:hopper_sac/snapshot_0003.safetensors
 
 Builds each observation from the task spec's topics (the same code the policy
 server uses), computes a command and publishes it on the spec's action topic.
-``level`` is one of expert, biased, low_gain, delayed, noisy, random, or
-``skill:<0..1>`` (a learning-history knob from about random to the expert);
-it can be changed while running (``ros2 param set /demonstrator level ...``).
+``level``: for the bundled tasks' analytic demonstrators one of expert,
+biased, low_gain, delayed, noisy, random, or ``skill:<0..1>`` (a
+learning-history knob from about random to the expert); for any task
+``random`` (uniform in the actuator box) or ``snapshot:<learner>/<file>``, a
+learner snapshot under the ``snapshots`` directory acting with its sampled
+actions (what the locomotion corpora hold, sim/paper_corpora.py). It can be
+changed while running (``ros2 param set /demonstrator level ...``).
 Each episode START event on the episodes topic reseeds it, so a seeded
 episode is the same every time.
 """
@@ -22,7 +27,7 @@ from oil_msgs.msg import EpisodeEvent
 from oil_nodes.nodes.rosmsg import message_class, readers_short
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import ObservationAssembler
-from oil_nodes.sim.demonstrators import make_demonstrator
+from oil_nodes.sim.paper_corpora import make_actor
 from oil_nodes.sim.tasks import config_path
 from oil_nodes.spec import TaskSpec
 
@@ -33,12 +38,13 @@ class DemonstratorNode(Node):
         self.declare_parameter("task", "reacher")
         self.declare_parameter("level", "expert")
         self.declare_parameter("seed", 0)
+        self.declare_parameter("snapshots", "learners")  # where snapshot:<learner>/<file> levels are
         self.declare_parameter("wait_for_subscribers", 0)  # start answering once the command writer has this many readers
         p = lambda name: self.get_parameter(name).value  # noqa: E731
 
-        self.task_name, self.seed = p("task"), int(p("seed"))
+        self.task_name, self.seed, self.snapshots = p("task"), int(p("seed")), p("snapshots")
         self.spec = TaskSpec.load(config_path(self.task_name))
-        self.demonstrator = make_demonstrator(self.task_name, p("level"), self.seed)
+        self.demonstrator = self.make(p("level"))
         self.assembler = ObservationAssembler(self.spec, "synchronized")
         self.add_on_set_parameters_callback(self.on_parameters)
 
@@ -54,17 +60,20 @@ class DemonstratorNode(Node):
         short = readers_short({self.command_pub: int(p("wait_for_subscribers"))}, 60.0)
         if short:
             raise TimeoutError(short)
-        self.get_logger().info(f"{self.task_name} demonstrator at level {self.demonstrator.level}")
+        self.get_logger().info(f"{self.task_name} demonstrator at level {p('level')}")
+
+    def make(self, level: str):
+        return make_actor(self.task_name, level, self.spec, self.seed, self.snapshots)
 
     def on_parameters(self, params) -> SetParametersResult:
         for param in params:
             if param.name == "level":
                 try:
-                    self.demonstrator = make_demonstrator(self.task_name, param.value, self.seed)
+                    self.demonstrator = self.make(param.value)
                 except (KeyError, ValueError) as exc:
                     return SetParametersResult(successful=False, reason=str(exc))
                 self.get_logger().info(f"level {param.value}")
-            elif param.name in ("task", "seed"):
+            elif param.name in ("task", "seed", "snapshots"):
                 return SetParametersResult(successful=False, reason=f"{param.name} is fixed at start")
         return SetParametersResult(successful=True)
 

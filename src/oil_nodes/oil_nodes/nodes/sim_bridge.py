@@ -55,7 +55,8 @@ from std_srvs.srv import SetBool
 from oil_msgs.action import Evaluate
 from oil_msgs.msg import EpisodeEvent, EvaluationResult
 from oil_msgs.srv import ResetSim, StepSim
-from oil_nodes.nodes.rosmsg import EVENT_QOS, message_class, readers_short, set_fields, time_msg
+from oil_nodes.nodes.rosmsg import EVENT_QOS, message_class, readers_short
+from oil_nodes.nodes.simmsgs import event_message, state_messages
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.sim.bridge import BridgeSession, EpisodeEnd, EpisodeStart
 from oil_nodes.sim.tasks import make_task
@@ -113,6 +114,8 @@ class SimBridge(Node):
         }
         self.reward_pub = self.create_publisher(Float64, self.spec.reward.topic if self.spec.reward else "/reward", reliable)
         self.event_pub = self.create_publisher(EpisodeEvent, self.spec.episodes.topic or "/episode", EVENT_QOS)
+        self.publishers_by_topic = {pub.topic_name: pub for pub in
+                                    (self.clock_pub, self.joint_pub, self.reward_pub, *self.extra_pubs.values())}
 
         self.command_sub = self.create_subscription(Float64MultiArray, self.spec.action.topic, self.on_command, reliable)
         self.create_service(ResetSim, "~/reset", self.on_reset)
@@ -168,20 +171,9 @@ class SimBridge(Node):
     def publish_state(self, reward: float | None = None, resend: bool = False) -> None:
         """Publish the state of this control step (``resend``: the observation
         topics again, same stamp, for a policy that never got them)."""
-        task = self.session.task
-        stamp = time_msg(self.session.stamp_ns)
-        if not resend:
-            self.clock_pub.publish(Clock(clock=stamp))
-        if reward is not None:
-            self.reward_pub.publish(Float64(data=reward))
-        for extra in task.extra_topics:
-            msg = set_fields(self.extra_pubs[extra.topic].msg_type(), task.extra_messages()[extra.topic])
-            msg.header.stamp, msg.header.frame_id = stamp, extra.frame_id
-            self.extra_pubs[extra.topic].publish(msg)
-        names, pos, vel, eff = task.joint_state()
-        js = JointState(name=list(names), position=pos.tolist(), velocity=vel.tolist(), effort=eff.tolist())
-        js.header.stamp = stamp
-        self.joint_pub.publish(js)  # last: a complete step once this arrives
+        for topic, msg in state_messages(self.session.task, self.session.stamp_ns, reward,
+                                         self.reward_pub.topic_name, with_clock=not resend):
+            self.publishers_by_topic[topic].publish(msg)
         self.last_state_time = time.monotonic()
         if not resend:
             self.session.state_published()
@@ -195,14 +187,10 @@ class SimBridge(Node):
                 self.publish_state(resend=True)
 
     def publish_event(self, kind: int, ep: EpisodeStart | EpisodeEnd) -> None:
-        msg = EpisodeEvent(event=kind, episode=ep.episode, task=self.spec.task, label=ep.label,
-                           source=ep.source, seed=ep.seed)
-        msg.header.stamp = time_msg(ep.stamp_ns)
         if kind == EpisodeEvent.END:
-            msg.outcome, msg.steps, msg.episode_return = ep.outcome, ep.steps, ep.episode_return
             self.get_logger().info(
                 f"episode {ep.episode} (seed {ep.seed}) {ep.outcome} after {ep.steps} steps, return {ep.episode_return:.2f}")
-        self.event_pub.publish(msg)
+        self.event_pub.publish(event_message(kind, ep, self.spec.task))
 
     # ---- callbacks ---------------------------------------------------------------
 

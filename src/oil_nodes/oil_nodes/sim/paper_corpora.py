@@ -1,72 +1,206 @@
-"""Paper-scale corpora of the locomotion tasks, regenerated from committed
-learner snapshots (``learners/<task>/``, see ``oil_nodes.snapshots``).
+"""Paper-scale corpora of the locomotion tasks, regenerated from the committed
+learner snapshots (``learners/<learner>/``, see ``oil_nodes.snapshots``).
 
-So far: the ``final`` corpus (COIL's setting), the learning history. The
-learner's own replay cannot be regenerated, so each committed snapshot is
-rolled out in training order, with its stochastic actions, for as many
-episodes as the learner finished between that snapshot and the next
-(``log.json`` lists those under the next snapshot). ``compare_histories``
-says how close the regenerated history is to the real one: the two return
-histograms on shared bins, their means, and the Kolmogorov-Smirnov distance.
+Every corpus is drawn from four seeded pools of episodes per task:
 
-Every rollout is seeded: episode i of a corpus has seed ``SEED_BASE[corpus] + i``
-(apart from the evaluation seeds, 0..999 and 1000..1019), and its action
-noise depends on that seed only. This module does not import rclpy.
+* ``history``: the learning history. The learner's own replay cannot be
+  regenerated, so each committed snapshot is rolled out in training order,
+  with its stochastic actions, once per episode the learner finished between
+  that snapshot and the next (``log.json`` lists those under the next one).
+  ``compare_histories`` says how close this is to the real history.
+* ``expert``: the expert snapshot (the best on the selection seeds, in
+  ``benchmarks/results/learners.json``), stochastic actions;
+* ``medium``: the snapshot before the expert whose return is nearest a third
+  of the expert's held-out return, stochastic actions;
+* ``random``: uniform random actions in the actuator box.
+
+Episode i of a pool always has seed ``SEED_BASE[pool] + i`` (apart from the
+evaluation seeds, 0..999 and 1000..1019), and its action noise depends on
+that seed only, so a pool is the same sequence of episodes every time, and
+corpora that share a pool share its first episodes.
+
+A corpus takes the first episodes of one or more pools (``Take``):
+
+* ``final`` (COIL's setting): the whole history, unlabelled;
+* ``expert_random_K`` for K in 1, 4, 7 (DWBC's Setting 1): the first 10 expert
+  episodes, of which the first K are labelled expert (D_e) and the other 10 - K
+  unlabelled, and 1000 random episodes, unlabelled (D_o);
+* ``expert_medium_K``: the same with 1000 medium episodes in place of random;
+* ``random``, ``medium``, ``medium_expert`` in the manner of D4RL: episodes of
+  the pool until ``transitions`` (default 200k; D4RL has 1M) transitions, and
+  for ``medium_expert`` that many of medium and of expert. Random and medium
+  hold at least the 1000 episodes the DWBC corpora use, so they contain them.
+
+Levels (what acts in an episode), shared with the ``demonstrator`` node so a
+corpus recorded over DDS acts the same: ``snapshot:<learner>/<file>`` (a
+snapshot's sampled actions), a bundled task's demonstrator level, or for the
+other tasks ``random`` (uniform in the actuator box).
+
+This module does not import rclpy.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from types import SimpleNamespace
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from oil_nodes.sim.evaluate import EpisodeResult, run_episode
+from oil_nodes.sim.corpora import PlannedEpisode
+from oil_nodes.sim.evaluate import EpisodeResult, random_policy, run_episode
+from oil_nodes.sim.tasks import BUNDLED
 
-SEED_BASE = {"final": 30_000}
+LEARNER = {"hopper": "hopper_sac", "walker2d": "walker2d_sac", "halfcheetah": "halfcheetah_sac", "ant": "ant"}
+POOLS = ("history", "expert", "medium", "random")
+SEED_BASE = {"history": 30_000, "expert": 40_000, "medium": 50_000, "random": 60_000}
+EXPERT_EPISODES = 10  # DWBC's Setting 1: the first 10 expert trajectories ...
+DE_SIZES = (1, 4, 7)  # ... of which these many form D_e (X = 90, 60, 30 % into D_o)
+OTHER_EPISODES = 1000  # ... and the first 1000 random (or medium) ones in D_o
+TRANSITIONS = 200_000  # the D4RL-manner corpora, per pool (D4RL: 1M)
 
 
 @dataclass(frozen=True)
-class PlannedRollout:
-    snapshot: int  # index in learners/<task>/log.json
-    stochastic: bool
-    seed: int
-    label: str  # "expert" or "unlabelled"
+class Take:
+    """A corpus's share of a pool: its first episodes, at least ``episodes`` of
+    them and at least ``transitions`` transitions (all of a finite pool with
+    ``episodes=-1``); the first ``labelled`` are labelled expert."""
+
+    pool: str
+    episodes: int = 0
+    transitions: int = 0
+    labelled: int = 0
+
+    def wants(self, taken_episodes: int, taken_transitions: int, pool_size: int | None) -> bool:
+        if self.episodes < 0:
+            return pool_size is None or taken_episodes < pool_size
+        return taken_episodes < self.episodes or taken_transitions < self.transitions
 
 
-def final_plan(log: dict[str, Any]) -> list[PlannedRollout]:
+def compositions(transitions: int = TRANSITIONS) -> dict[str, tuple[Take, ...]]:
+    """Corpus name -> what it takes from which pool."""
+    out: dict[str, tuple[Take, ...]] = {"final": (Take("history", episodes=-1),)}
+    for other in ("random", "medium"):
+        for k in DE_SIZES:
+            out[f"expert_{other}_{k}"] = (Take("expert", EXPERT_EPISODES, labelled=k), Take(other, OTHER_EPISODES))
+    for pool in ("random", "medium"):
+        out[pool] = (Take(pool, OTHER_EPISODES, transitions),)
+    out["medium_expert"] = (Take("medium", OTHER_EPISODES, transitions), Take("expert", 0, transitions))
+    return out
+
+
+CORPORA = tuple(compositions())
+
+
+# ---- which snapshots ---------------------------------------------------------
+
+
+def read_log(snapshots: Path, learner: str) -> dict[str, Any]:
+    path = Path(snapshots) / learner / "log.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise FileNotFoundError(f"learner log {path}: {exc}") from None
+
+
+def choose_snapshots(scores: dict[str, Any]) -> dict[str, int]:
+    """{"expert": index, "medium": index} from a learner's row of learners.json:
+    the expert it names, and the snapshot before it whose return is nearest a
+    third of the expert's held-out return."""
+    expert = int(scores["expert"]["index"])
+    target = scores["expert"]["return"] / 3.0
+    before = [s for s in scores["snapshots"] if s["index"] < expert]
+    if not before:
+        raise ValueError(f"learner of {scores['task']}: no snapshot before the expert ({expert}) to be the medium one")
+    medium = min(before, key=lambda s: (abs(s["return"] - target), s["index"]))
+    return {"expert": expert, "medium": int(medium["index"])}
+
+
+def snapshot_level(learner: str, log: dict[str, Any], index: int) -> str:
+    return f"snapshot:{learner}/{log['snapshots'][index]['file']}"
+
+
+def history_plan(log: dict[str, Any], learner: str) -> list[PlannedEpisode]:
     """Snapshot k, once per episode the learner finished after it and before
     snapshot k + 1; in training order. The episodes after the last snapshot
     (the learner ran on, or stopped) are not in the plan."""
     snaps = log["snapshots"]
-    plan: list[PlannedRollout] = []
+    plan: list[PlannedEpisode] = []
     for k in range(len(snaps) - 1):
+        level = snapshot_level(learner, log, k)
         for _ in range(int(snaps[k + 1]["episodes_since_previous"])):
-            plan.append(PlannedRollout(int(snaps[k]["index"]), True, SEED_BASE["final"] + len(plan), "unlabelled"))
+            plan.append(PlannedEpisode(SEED_BASE["history"] + len(plan), level, "unlabelled"))
     return plan
 
 
 def real_history(log: dict[str, Any]) -> list[float]:
-    """The training-episode returns that ``final_plan`` stands in for, in order."""
+    """The training-episode returns that ``history_plan`` stands in for, in order."""
     return [float(r) for s in log["snapshots"][1:] for r in s["returns_since_previous"]]
 
 
-def run_plan(task: Any, snapshot_dir: Path, log: dict[str, Any], plan: Sequence[PlannedRollout],
-             progress: Callable[[int, int], None] | None = None) -> list[EpisodeResult]:
-    """Run ``plan`` in-process on ``task`` (a SimTask), each snapshot loaded once."""
-    from oil_nodes.snapshots import load_snapshot
+class Pools:
+    """The four pools of one task, as planned episodes (finite: the history;
+    endless: the others)."""
 
-    files = {int(s["index"]): s["file"] for s in log["snapshots"]}
-    actors: dict[tuple[int, bool], Any] = {}
+    def __init__(self, task_name: str, snapshots: Path, scores: dict[str, Any]):
+        self.learner = LEARNER[task_name]
+        self.log = read_log(snapshots, self.learner)
+        self.chosen = choose_snapshots(scores)
+        self.history = history_plan(self.log, self.learner)
+        self.levels = {pool: snapshot_level(self.learner, self.log, i) for pool, i in self.chosen.items()}
+        self.levels["random"] = "random"
+
+    def size(self, pool: str) -> int | None:
+        return len(self.history) if pool == "history" else None
+
+    def episode(self, pool: str, i: int) -> PlannedEpisode:
+        if pool == "history":
+            return self.history[i]
+        return PlannedEpisode(SEED_BASE[pool] + i, self.levels[pool], "unlabelled")
+
+
+# ---- acting ------------------------------------------------------------------
+
+
+def make_actor(task_name: str, level: str, spec: Any, seed: int = 0, snapshots: Path | None = None):
+    """What acts at ``level`` (see the module docstring): an object with
+    ``reset(episode_seed)`` and ``act(obs)``, whose actions depend on the
+    episode's seed only."""
+    if level.startswith("snapshot:"):
+        from oil_nodes.snapshots import load_snapshot
+
+        if snapshots is None:
+            raise ValueError(f"level {level!r}: no snapshots directory given")
+        return load_snapshot(Path(snapshots) / level.partition(":")[2], spec=spec).act_fn(stochastic=True, seed=seed)
+    if task_name in BUNDLED:  # an analytic demonstrator's level (its own "random" among them)
+        from oil_nodes.sim.demonstrators import make_demonstrator
+
+        return make_demonstrator(task_name, level, seed)
+    if level == "random":
+        box = SimpleNamespace(action_low=np.asarray(spec.action.low, dtype=np.float64),
+                              action_high=np.asarray(spec.action.high, dtype=np.float64))
+        return random_policy(box, seed)
+    raise ValueError(f"task {task_name}: level {level!r} is not 'random' or 'snapshot:<learner>/<file>'")
+
+
+def rollouts(task: Any, plan: Sequence[PlannedEpisode], snapshots: Path) -> Iterator[tuple[PlannedEpisode, Any]]:
+    """(planned episode, its actor) in plan order, each level's actor made once
+    while consecutive episodes share it."""
+    level, actor = None, None
+    for ep in plan:
+        if ep.level != level:
+            level, actor = ep.level, make_actor(task.name, ep.level, task.spec, snapshots=snapshots)
+        yield ep, actor
+
+
+def run_plan(task: Any, snapshots: Path, plan: Sequence[PlannedEpisode],
+             progress: Callable[[int, int], None] | None = None) -> list[EpisodeResult]:
+    """Run ``plan`` in-process on ``task`` (a SimTask), without writing anything."""
     out = []
-    for i, p in enumerate(plan):
-        key = (p.snapshot, p.stochastic)
-        if key not in actors:
-            actors.clear()  # the plan is in snapshot order: keep one loaded
-            actors[key] = load_snapshot(Path(snapshot_dir) / files[p.snapshot], spec=task.spec).act_fn(
-                stochastic=p.stochastic)  # the noise: from each episode's seed
-        out.append(run_episode(task, actors[key], p.seed))
+    for i, (ep, actor) in enumerate(rollouts(task, plan, snapshots)):
+        out.append(run_episode(task, actor, ep.seed))
         if progress is not None:
             progress(i + 1, len(plan))
     return out

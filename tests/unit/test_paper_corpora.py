@@ -1,0 +1,67 @@
+"""The locomotion corpora's compositions, snapshot choice and actors (no rollouts of any length)."""
+
+import numpy as np
+import pytest
+
+from conftest import REPO
+from oil_nodes.sim.paper_corpora import (CORPORA, DE_SIZES, LEARNER, Pools, Take, choose_snapshots, compositions,
+                                         make_actor)
+from oil_nodes.sim.tasks import make_task
+from oil_nodes.spec import TaskSpec
+
+
+def test_the_compositions_are_the_papers():
+    comp = compositions(transitions=5000)
+    assert set(comp) == set(CORPORA)
+    assert comp["final"] == (Take("history", episodes=-1),)
+    for other in ("random", "medium"):
+        for k in DE_SIZES:  # DWBC Setting 1: 10 expert, the first k labelled, plus 1000 others
+            assert comp[f"expert_{other}_{k}"] == (Take("expert", 10, labelled=k), Take(other, 1000))
+        assert comp[other] == (Take(other, 1000, 5000),)
+    assert comp["medium_expert"] == (Take("medium", 1000, 5000), Take("expert", 0, 5000))
+
+
+def test_a_take_wants_episodes_until_both_counts_are_reached():
+    t = Take("random", episodes=3, transitions=100)
+    assert t.wants(0, 0, None) and t.wants(3, 99, None) and t.wants(2, 500, None)
+    assert not t.wants(3, 100, None)
+    whole = Take("history", episodes=-1)
+    assert whole.wants(4, 10**9, 5) and not whole.wants(5, 0, 5)
+
+
+def test_the_medium_snapshot_is_the_one_before_the_expert_nearest_a_third_of_its_return():
+    row = {"task": "t", "expert": {"index": 5, "return": 3000.0},
+           "snapshots": [{"index": i, "return": r} for i, r in enumerate([10, 400, 900, 1200, 2000, 3100, 980])]}
+    assert choose_snapshots(row) == {"expert": 5, "medium": 2}  # 900 beats 1200; the 980 after the expert is not a candidate
+    with pytest.raises(ValueError, match="no snapshot before the expert"):
+        choose_snapshots({"task": "t", "expert": {"index": 0, "return": 1.0}, "snapshots": [{"index": 0, "return": 1.0}]})
+
+
+def test_pools_seed_every_episode_apart_and_name_the_committed_snapshots():
+    import json
+
+    scores = json.loads((REPO / "benchmarks/results/learners.json").read_text())
+    pools = Pools("hopper", REPO / "learners", scores[LEARNER["hopper"]])
+    seeds = [pools.episode(p, i).seed for p in ("expert", "medium", "random") for i in range(1000)]
+    seeds += [e.seed for e in pools.history]
+    assert len(set(seeds)) == len(seeds) and min(seeds) >= 1020  # apart from the evaluation seeds
+    for pool in ("expert", "medium"):
+        level = pools.episode(pool, 0).level
+        assert level.startswith("snapshot:hopper_sac/") and (REPO / "learners" / level.partition(":")[2]).is_file()
+    assert pools.episode("random", 7).level == "random"
+
+
+def test_actors_act_by_the_episode_seed():
+    spec = TaskSpec.load(REPO / "src/oil_nodes/config/hopper.yaml")
+    task = make_task("hopper")
+    task.reset(3)
+    obs = task.observation()
+    for level in ("random", "snapshot:hopper_sac/snapshot_0001.safetensors"):
+        a, b = (make_actor("hopper", level, spec, snapshots=REPO / "learners") for _ in range(2))
+        a.reset(11), b.reset(11)
+        first = [a.act(obs) for _ in range(3)]
+        assert all(np.array_equal(x, b.act(obs)) for x in first)
+        assert not np.array_equal(first[0], first[1])  # sampled, not the mean
+        assert all(np.all(np.abs(x) <= 1.0) for x in first)
+    with pytest.raises(ValueError, match="no snapshots directory"):
+        make_actor("hopper", "snapshot:hopper_sac/snapshot_0001.safetensors", spec)
