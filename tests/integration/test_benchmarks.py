@@ -89,3 +89,41 @@ def test_train_bench_quick(tmp_path):
             assert figures["cpu_ms_per_seed_step"] > 0
     assert cpu["step_gflop"]["dwbc"] > cpu["step_gflop"]["bc"] > 0
     assert cpu["ratios"]["dwbc_over_bc_K1"] > 0 and cpu["ratios"]["floor_dwbc_over_bc"] > 1
+
+
+def test_paper_bench_quick_resumes(tmp_path):
+    """On two tiny hopper corpora written like `make corpora`'s: every planned algorithm runs,
+    is scored beside the behaviour and the paper's numbers, and a second run has nothing left."""
+    from oil_nodes.ingest import ingest
+    from oil_nodes.nodes.corpora import write_bag
+    from oil_nodes.sim.corpora import PlannedEpisode
+    from oil_nodes.sim.tasks import config_path
+
+    expert, early = "snapshot:hopper_sac/snapshot_0003.safetensors", "snapshot:hopper_sac/snapshot_0001.safetensors"
+    plans = {"final": [PlannedEpisode(30_000 + i, early if i < 6 else expert, "unlabelled") for i in range(8)],
+             "expert_random_4": [PlannedEpisode(40_000 + i, expert, "expert" if i < 2 else "unlabelled") for i in range(3)]
+             + [PlannedEpisode(60_000 + i, "random", "unlabelled") for i in range(20)]}
+    corpora = tmp_path / "corpora"
+    for corpus, plan in plans.items():
+        write_bag("hopper", plan, corpora, f"hopper_{corpus}", REPO / "learners")
+        ingest([corpora / f"hopper_{corpus}_mcap"], config_path("hopper"), corpora / f"hopper_{corpus}.oilds")
+    out = tmp_path / "paper.json"
+    command = [sys.executable, REPO / "benchmarks" / "paper_bench.py", "--quick", "--tasks", "hopper", "--corpora",
+               "final", "expert_random_4", "--corpora-dir", corpora, "--out", out]
+    runs = []
+    for _ in range(2):
+        proc = subprocess.run(command, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    assert (runs[0]["parts_run"], runs[1]["parts_run"], runs[1]["parts_skipped"]) == (8, 0, 8)
+    doc = json.loads(out.read_text())
+    final, er = doc["corpora"]["hopper/final"], doc["corpora"]["hopper/expert_random_4"]
+    assert set(final["algorithms"]) == {"bc", "bc_topk", "coil", "bcnd"}
+    assert set(er["algorithms"]) == {"bc", "bc_expert", "dwbc", "bcnd"}
+    assert er["behaviour"]["expert_episodes"] == 2 and final["behaviour"]["episodes"] == 8
+    assert final["behaviour"]["return_mean"] <= final["behaviour"]["return_best_1pct"]
+    for row in (final, er):
+        for r in row["algorithms"].values():
+            assert len(r["per_seed"]) == 1 and len(r["per_seed"][0]["returns"]) == 2 and r["train_s"] > 0
+    assert doc["paper"]["hopper/final"]["coil"][0] == 2872.5
+    assert "hopper/final" in (tmp_path / "paper.md").read_text()

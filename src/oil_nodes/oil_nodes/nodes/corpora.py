@@ -179,7 +179,7 @@ def write_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshot
                        transitions: int = TRANSITIONS, log=print) -> dict[str, dict]:
     """Every corpus in ``names`` of one task, in one pass over the pools; returns
     {corpus: manifest}."""
-    t0 = time.monotonic()
+    t0 = last_log = time.monotonic()
     task = make_task(task_name)
     pools = Pools(task_name, snapshots, scores)
     takes = {n: compositions(transitions)[n] for n in names}
@@ -207,8 +207,9 @@ def write_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshot
                     taken[n][0] += 1
                     taken[n][1] += rolled.end.steps
                 i += 1
-                if i % 100 == 0:
-                    log(f"  {task_name}: {pool} pool, {i} episodes ({time.monotonic() - t0:.0f} s)")
+                if time.monotonic() - last_log > 30:
+                    last_log = time.monotonic()
+                    log(f"  {task_name}: {pool} pool, {i} episodes ({last_log - t0:.0f} s)")
             log(f"  {task_name}: {pool} pool done, {i} episodes ({time.monotonic() - t0:.0f} s)")
     except BaseException:
         for bag in bags.values():

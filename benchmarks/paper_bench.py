@@ -1,0 +1,220 @@
+#!/usr/bin/env python3
+"""The papers' tables on the locomotion corpora: BC-all, BC-expert, BC top-10%,
+COIL, DWBC and BCND, each trained with several seeds and scored in closed loop.
+
+The corpora come from ``make corpora`` (``out/corpora/<task>_<corpus>.oilds``).
+Which algorithms run on which corpus (``PLAN``): the COIL setting (``final``,
+and the D4RL-manner ``random``, ``medium``, ``medium_expert``) gets BC-all,
+BC top-10%, COIL and BCND; the DWBC setting (``expert_random_K``,
+``expert_medium_K``) gets BC-all, BC-expert, DWBC and BCND.
+
+Budgets (``budget``) follow the papers where they say: COIL's curriculum per
+dataset (N, alpha, L, lr, pre-training of the COIL code's spec for the D4RL
+dataset of that kind: ``final`` is a learning history, so it takes the
+medium-replay spec; ant has no COIL spec and takes walker2d's), BC 100k
+gradient steps (the COIL code's BC baseline), DWBC ``--dwbc-steps`` (the
+code's 5e5 by default; less is allowed and recorded), BCND 5 members x 2
+iterations. Each final policy is scored on 10 held-out episodes (seeds 5000..)
+of up to 1000 steps, D4RL-normalized, beside the behaviour in the data.
+
+A run is a list of parts, one per (task, corpus, algorithm), all seeds of a
+part trained as one batched model. Every finished part is written to
+``--out`` (``benchmarks/results/paper.json``) at once and skipped by the next
+run, so the benchmark resumes where it was stopped: run it again with the
+same arguments. ``paper.md`` is the table, with the papers' numbers beside.
+
+    python benchmarks/paper_bench.py [--tasks hopper ...] [--corpora final ...] [--algos coil ...]
+                                     [--seeds 5] [--jobs 1] [--dwbc-steps 500000] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import os
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+from common import RESULTS
+from oil_nodes.checkpoint import Checkpoint
+from oil_nodes.dataset import Dataset
+from oil_nodes.sim import evaluate, make_task
+from oil_nodes.train import train
+
+REPO = Path(__file__).resolve().parents[1]
+TASKS = ("hopper", "walker2d", "halfcheetah", "ant")
+ALGOS = ("bc", "bc_expert", "bc_topk", "coil", "dwbc", "bcnd")
+COIL_SETTING = ("final", "random", "medium", "medium_expert")
+DWBC_SETTING = tuple(f"expert_{o}_{k}" for o in ("random", "medium") for k in (1, 4, 7))
+PLAN = {**{c: ("bc", "bc_topk", "coil", "bcnd") for c in COIL_SETTING},
+        **{c: ("bc", "bc_expert", "dwbc", "bcnd") for c in DWBC_SETTING}}
+EVAL_SEED0, EVAL_EPISODES = 5000, 10
+
+# The COIL code's specs (N = bc_traj_limit, alpha = 1 - filter_tau, L, lr, pre-training steps):
+# rd/md/mr/me are D4RL's random / medium / medium-replay / medium-expert.
+COIL_SPECS = {
+    ("hopper", "rd"): (1, 0.15, 50, 3e-5, 0), ("hopper", "md"): (2, 0.10, 200, 3e-5, 20000),
+    ("hopper", "mr"): (2, 0.10, 100, 3e-5, 0), ("hopper", "me"): (2, 0.10, 200, 1e-4, 20000),
+    ("walker2d", "rd"): (400, 0.15, 100, 3e-5, 0), ("walker2d", "md"): (2, 0.15, 200, 1e-4, 40000),
+    ("walker2d", "mr"): (1, 0.15, 50, 3e-5, 0), ("walker2d", "me"): (10, 0.10, 200, 1e-4, 40000),
+    ("halfcheetah", "rd"): (1, 0.15, 100, 3e-5, 0), ("halfcheetah", "md"): (1, 0.15, 200, 1e-4, 40000),
+    ("halfcheetah", "mr"): (1, 0.15, 400, 1e-4, 0), ("halfcheetah", "me"): (4, 0.20, 800, 1e-4, 20000),
+}
+COIL_KIND = {"final": "mr", "random": "rd", "medium": "md", "medium_expert": "me"}
+
+# The papers' numbers, raw returns, mean (std) over 5 seeds: the COIL poster's Table 1
+# (NIPS-Poster-COIL.png in apexrl/COIL, read by eye). DWBC's Setting-1 table is in the
+# paper (arXiv 2207.10050, Table 1) only; no public source read here gives it.
+PAPER = {
+    "hopper/final": {"source": "COIL poster, Table 1", "expert": 3163.3, "behaviour": 974.5,
+                     "bc": [1480.4, 800.2], "coil": [2872.5, 133.9]},
+    "walker2d/final": {"source": "COIL poster, Table 1", "expert": 4866.03, "behaviour": 2684.9,
+                       "bc": [2099.6, 2101.3], "coil": [4391.3, 697.8]},
+    "halfcheetah/final": {"source": "COIL poster, Table 1", "expert": 9739.1, "behaviour": 7122.4,
+                          "bc": [6125.6, 3910.9], "coil": [9328.5, 1940.6]},
+}
+
+
+def budget(task: str, corpus: str, algo: str, dwbc_steps: int, quick: bool) -> dict:
+    if quick:
+        return {"bc": {"steps": 100}, "bc_expert": {"steps": 100}, "bc_topk": {"steps": 100, "top_percent": 10.0},
+                "coil": {"num_trajectories": 2, "loops_per_trajectory": 10, "pretrain_steps": 20, "max_stages": 4},
+                "dwbc": {"steps": 100}, "bcnd": {"members": 2, "steps_per_iteration": 50}}[algo]
+    if algo == "coil":
+        n, alpha, loops, lr, pretrain = COIL_SPECS[("walker2d" if task == "ant" else task, COIL_KIND[corpus])]
+        return {"num_trajectories": n, "alpha": alpha, "loops_per_trajectory": loops, "lr": lr,
+                "pretrain_steps": pretrain}
+    return {"bc": {"steps": 100_000}, "bc_expert": {"steps": 100_000},
+            "bc_topk": {"steps": 100_000, "top_percent": 10.0}, "dwbc": {"steps": dwbc_steps},
+            "bcnd": {"members": 5, "iterations": 2, "steps_per_iteration": 20_000}}[algo]
+
+
+def behaviour(task, ds: Dataset) -> dict:
+    """The behaviour in the data: episode returns, mean and mean of the best 1 %, raw and normalized."""
+    returns = np.sort(np.asarray(ds.returns(), dtype=np.float64))[::-1]
+    best = returns[: max(1, math.ceil(0.01 * returns.size))]
+    return {"episodes": int(returns.size), "transitions": len(ds), "expert_episodes": ds.labels().count("expert"),
+            "return_mean": round(float(returns.mean()), 2), "return_best_1pct": round(float(best.mean()), 2),
+            "normalized_mean": round(float(task.normalized_score(returns.mean())), 2),
+            "normalized_best_1pct": round(float(task.normalized_score(best.mean())), 2)}
+
+
+def run_part(part: dict) -> dict:
+    """Train one part's seeds (batched) and score each seed's policy in closed loop (a worker process)."""
+    t0 = time.perf_counter()
+    out = train(part["dataset"], part["algo"], part["out"], part["config"], seeds=part["seeds"])
+    train_s = time.perf_counter() - t0
+    task = make_task(part["task"])
+    seeds = range(EVAL_SEED0, EVAL_SEED0 + part["episodes"])
+    per_seed = []
+    for seed, path in zip(part["seeds"], out["checkpoints"]):
+        s = evaluate(task, Checkpoint.load(path).act, seeds)
+        per_seed.append({"seed": seed, "return": round(s.mean, 2), "normalized": round(s.normalized_score, 2),
+                         "returns": [round(r, 2) for r in s.returns]})
+    returns = [p["return"] for p in per_seed]
+    normalized = [p["normalized"] for p in per_seed]
+    return {"key": part["key"], "config": part["config"], "seeds": part["seeds"], "per_seed": per_seed,
+            "return_mean": round(float(np.mean(returns)), 2), "return_std": round(float(np.std(returns)), 2),
+            "normalized_mean": round(float(np.mean(normalized)), 2), "normalized_std": round(float(np.std(normalized)), 2),
+            "train_s": round(train_s, 1), "eval_episodes": part["episodes"]}
+
+
+def atomic_json(path: Path, doc: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def write_table(doc: dict, path: Path) -> None:
+    rows = ["| task / corpus | data mean | data best 1% | " + " | ".join(ALGOS) + " | paper |",
+            "|---|---|---|" + "---|" * len(ALGOS) + "---|"]
+    for name, row in sorted(doc["corpora"].items()):
+        b = row["behaviour"]
+        cells = []
+        for algo in ALGOS:
+            r = row["algorithms"].get(algo)
+            cells.append(f"{r['return_mean']:.0f} ± {r['return_std']:.0f} ({r['normalized_mean']:.1f})" if r else "")
+        paper = PAPER.get(name)
+        ref = (f"{paper['source']}: BC {paper['bc'][0]:.0f}, COIL {paper['coil'][0]:.0f}, "
+               f"behaviour {paper['behaviour']:.0f}, expert {paper['expert']:.0f}") if paper else ""
+        rows.append(f"| {name} | {b['return_mean']:.0f} ({b['normalized_mean']:.1f}) | "
+                    f"{b['return_best_1pct']:.0f} ({b['normalized_best_1pct']:.1f}) | " + " | ".join(cells) + f" | {ref} |")
+    rows += ["", "Raw return, mean ± std over seeds (D4RL-normalized mean in brackets), each seed scored on "
+             f"{EVAL_EPISODES} held-out episodes. Budgets and per-seed scores: paper.json. "
+             "DWBC's own Setting-1 numbers are in its paper (arXiv 2207.10050, Table 1) only."]
+    path.write_text("\n".join(rows) + "\n")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    ap.add_argument("--corpora", nargs="+", default=list(PLAN), choices=list(PLAN))
+    ap.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--jobs", type=int, default=1, help="parts trained in parallel (one torch thread each)")
+    ap.add_argument("--dwbc-steps", type=int, default=500_000, help="DWBC's gradient steps (the code's 5e5)")
+    ap.add_argument("--corpora-dir", type=Path, default=REPO / "out" / "corpora", help="where make corpora wrote them")
+    ap.add_argument("--out", type=Path, default=RESULTS / "paper.json")
+    ap.add_argument("--quick", action="store_true", help="tiny budgets, one seed, two episodes (what the tests run)")
+    ap.add_argument("--force", action="store_true", help="rerun parts that are done")
+    args = ap.parse_args(argv)
+    seeds = [0] if args.quick else list(range(args.seeds))
+    episodes = 2 if args.quick else EVAL_EPISODES
+    doc = json.loads(args.out.read_text()) if args.out.is_file() else {"benchmark": "paper", "corpora": {}}
+    work = Path(tempfile.mkdtemp(prefix="oil_paper_bench_"))
+    parts, skipped = [], 0
+    for task_name in args.tasks:
+        task = make_task(task_name)
+        for corpus in args.corpora:
+            path = args.corpora_dir / f"{task_name}_{corpus}.oilds"
+            if not path.exists():
+                print(f"  {task_name}/{corpus}: no dataset at {path} (make corpora TASKS={task_name}); skipped",
+                      file=sys.stderr)
+                continue
+            name = f"{task_name}/{corpus}"
+            row = doc["corpora"].setdefault(name, {"algorithms": {}})
+            row["behaviour"] = behaviour(task, Dataset.load(path))
+            row["dataset_sha256"] = Dataset.load(path).sha256
+            for algo in PLAN[corpus]:
+                if algo not in args.algos:
+                    continue
+                done = row["algorithms"].get(algo)
+                if done and done["seeds"] == seeds and not args.force:
+                    skipped += 1
+                    continue
+                parts.append({"key": name, "task": task_name, "algo": algo, "seeds": seeds, "episodes": episodes,
+                              "config": budget(task_name, corpus, algo, args.dwbc_steps, args.quick),
+                              "dataset": str(path), "out": str(work / f"{task_name}_{corpus}_{algo}_{{seed}}.safetensors")})
+    print(f"paper_bench: {len(parts)} part(s) to run, {skipped} done before", file=sys.stderr, flush=True)
+    t0 = time.monotonic()
+    with ProcessPoolExecutor(max(1, args.jobs), mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(run_part, p): p for p in parts}
+        for i, future in enumerate(as_completed(futures), start=1):
+            p, r = futures[future], future.result()
+            doc["corpora"][p["key"]]["algorithms"][p["algo"]] = r
+            doc["corpora"][p["key"]]["algorithms"] = {a: doc["corpora"][p["key"]]["algorithms"][a] for a in ALGOS
+                                                       if a in doc["corpora"][p["key"]]["algorithms"]}
+            doc.update(quick=args.quick, eval_seeds=[EVAL_SEED0, EVAL_SEED0 + episodes - 1], paper=PAPER)
+            atomic_json(args.out, doc)  # every finished part at once: a stopped run loses at most the parts running
+            write_table(doc, args.out.with_suffix(".md"))
+            print(f"  [{i}/{len(parts)}] {p['key']:<28} {p['algo']:<9} return {r['return_mean']:.1f} ± "
+                  f"{r['return_std']:.1f} (normalized {r['normalized_mean']:.1f}), {r['train_s']:.0f} s",
+                  file=sys.stderr, flush=True)
+    doc.update(quick=args.quick, paper=PAPER)
+    atomic_json(args.out, doc)
+    write_table(doc, args.out.with_suffix(".md"))
+    print(json.dumps({"benchmark": "paper", "parts_run": len(parts), "parts_skipped": skipped,
+                      "wall_s": round(time.monotonic() - t0, 1), "out": str(args.out)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
