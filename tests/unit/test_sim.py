@@ -69,9 +69,9 @@ def test_task_shape_matches_model_and_spec(task):
     # The observation is the joint state (field-major) plus the extra topics.
     names, pos, vel, eff = task.joint_state()
     assert names == task.joint_names and pos.shape == vel.shape == eff.shape == (len(names),)
-    extras = [v for src in spec.observation if not src.is_joint_state
+    extras = [v for src in spec.observation if not src.is_named
               for v in (task.extra_messages()[src.topic][f] for f in src.fields)]
-    joints = [j for src in spec.observation if src.is_joint_state for j in src.joints]
+    joints = [j for src in spec.observation if src.is_named for j in src.joints]
     idx = [names.index(j) for j in joints]
     np.testing.assert_array_equal(obs, np.concatenate([pos[idx], vel[idx], extras]))
 

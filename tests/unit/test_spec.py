@@ -205,7 +205,7 @@ BAD_SPECS = [
     ("observation.0.omit", {"effort": ["elbow"]}, "observation[0].omit.effort: unknown key"),
     ("observation.0.omit", {"position": ["shoulder", "elbow"], "velocity": ["shoulder", "elbow"]},
      "observation[0].omit: leaves nothing of the topic"),
-    ("observation.1.omit", {"point.x": ["a"]}, "observation[1].omit: omit applies to JointState joints only"),
+    ("observation.1.omit", {"point.x": ["a"]}, "observation[1].omit: omit applies to joints picked by name"),
     ("observation.0.clip", {"velocity": [1.0, -1.0]}, "observation[0].clip.velocity: low must be < high"),
     ("observation.0.clip", {"velocity": 10}, "observation[0].clip.velocity: expected [low, high]"),
     ("observation.1.clip", {"point.z": [0, 1]}, "observation[1].clip.point.z: unknown key"),

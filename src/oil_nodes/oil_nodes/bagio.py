@@ -115,7 +115,8 @@ class BagWriter:
         """Declare a topic (before ``open``); True when its type starts with a
         std_msgs/Header (see header_stamp_ns)."""
         if msgtype not in self.typestore.fielddefs:
-            raise KeyError(f"topic {topic}: type {msgtype} has no definition to embed in the bag")
+            raise KeyError(f"topic {topic}: type {msgtype} has no definition to embed in the bag (not a Jazzy type, "
+                           f"not in the spec's types, and no installed package {msgtype.split('/')[0]} has it)")
         self.topics[topic] = msgtype
         self.counts[topic] = 0
         fields = self.typestore.fielddefs[msgtype][1]

@@ -233,3 +233,34 @@ class SqliteBag:
 
     def close(self) -> None:
         pass
+
+
+def custom_definitions(bag: Path, known) -> dict[str, str]:
+    """{type: ros2msg text} of the bag's topic types that ``known(type)`` is not:
+    from the mcap schemas or the db3 ``message_definitions`` table (the text
+    carries the type's dependencies after lines of '=')."""
+    out: dict[str, str] = {}
+    try:
+        storage, files = storage_files(bag)
+    except UnsupportedBag:
+        storage, files = "", []
+    if storage == "sqlite3":
+        for path in files:
+            con = _connect(path)
+            try:
+                tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+                if "message_definitions" in tables:
+                    for msgtype, encoding, text in con.execute(
+                            "SELECT topic_type, encoding, encoded_message_definition FROM message_definitions"):
+                        if encoding == "ros2msg" and text and not known(msgtype):
+                            out[msgtype] = text
+            finally:
+                con.close()
+        return out
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        for c in reader.connections:
+            if not known(c.msgtype) and c.msgdef and c.msgdef.data:
+                out[c.msgtype] = c.msgdef.data
+    return out

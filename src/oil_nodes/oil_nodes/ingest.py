@@ -36,9 +36,8 @@ from typing import Callable, Iterable
 
 import numpy as np
 from rosbags.highlevel import AnyReader
-from rosbags.typesys import Stores, get_typestore
 
-from oil_nodes import bagread
+from oil_nodes import bagread, msgtypes
 from oil_nodes.cdr import BatchDecoder, CdrDecodeError, RaggedFieldError
 from oil_nodes.dataset import EpisodeInfo, write_dataset
 from oil_nodes.spec import EPISODE_EVENT, MessageError, TaskSpec, TopicFields
@@ -85,6 +84,19 @@ def resolve_bags(inputs: Iterable[str | Path]) -> list[Path]:
                 raise IngestError(f"bag {p}: not a rosbag2 bag (expected a folder, .mcap or .db3)")
     unique = list(dict.fromkeys(found))
     return unique
+
+
+def bag_definitions(bags: list[Path]) -> dict[str, str]:
+    """The definitions the bags carry of types that are not Jazzy's (the first bag's, per type)."""
+    out: dict[str, str] = {}
+    for bag in bags:
+        try:
+            found = bagread.custom_definitions(bag, msgtypes.is_known)
+        except Exception:  # an unreadable bag fails later, with the reader's error naming it
+            continue
+        for name, text in found.items():
+            out.setdefault(name, text)
+    return out
 
 
 def sha256_file(path: Path) -> str:
@@ -188,10 +200,12 @@ class TopicBuffer:
 
     def __init__(self, src: TopicFields, typestore, fail: Callable[[str], IngestError]):
         self.src, self.typestore, self.fail = src, typestore, fail
-        if src.is_joint_state:
-            fields = ["name", *src.fields]
-        else:
+        if src.is_named:
+            fields = [src.names_field, *src.fields]
+        elif src.is_array:
             fields = list(src.fields)
+        else:  # an element q[2] is read as its whole array, then indexed
+            fields = list(dict.fromkeys(msgtypes.split_index(f)[0] for f in src.fields))
         self.decoder = BatchDecoder(typestore, src.type, fields)
         self.log_times: list[int] = []
         self.raws: list[bytes] = []
@@ -233,9 +247,9 @@ class TopicBuffer:
 
     def _vectors(self, out: dict) -> np.ndarray:
         src, n = self.src, len(self.raws)
-        if src.is_joint_state:
+        if src.is_named:
             values = np.empty((n, src.raw_dim))
-            names = out["name"]
+            names = out[src.names_field]
             groups: dict[tuple, list[int]] = {}
             for i, key in enumerate(names):
                 groups.setdefault(key, []).append(i)
@@ -254,13 +268,19 @@ class TopicBuffer:
                                         f"{arr.shape[1]} values for {len(key)} joint names")
                     values[rows_a, f * len(cols):(f + 1) * len(cols)] = arr[rows_a][:, cols]
             return src.finish(values)
+        columns = []
+        for f in src.fields:
+            base, index = (f, None) if src.is_array else msgtypes.split_index(f)
+            arr = np.asarray(out[base], dtype=np.float64)
+            want = src.size if src.is_array else (None if index is None else index + 1)
+            if want is not None and (arr.ndim != 2 or (arr.shape[1] != want if src.is_array else arr.shape[1] < want)):
+                raise self.fail(f"message {self.offset}: topic {src.topic}: field {base} has "
+                                f"{arr.shape[1] if arr.ndim == 2 else 1} values, the spec expects "
+                                f"{'' if src.is_array else 'at least '}{want}")
+            columns.append(arr if src.is_array else arr[:, index] if index is not None else arr)
         if src.is_array:
-            arr = out[src.fields[0]]
-            if arr.shape[1] != src.size:
-                raise self.fail(f"message {self.offset}: topic {src.topic}: field {src.fields[0]} has "
-                                f"{arr.shape[1]} values, the spec expects {src.size}")
-            return src.finish(np.asarray(arr, dtype=np.float64))
-        return src.finish(np.stack([np.asarray(out[f], dtype=np.float64) for f in src.fields], axis=1))
+            return src.finish(np.concatenate(columns, axis=1))
+        return src.finish(np.stack(columns, axis=1))
 
     def _vectors_one_by_one(self, log_times: np.ndarray) -> np.ndarray:
         values = np.empty((len(self.raws), self.src.dim))
@@ -527,13 +547,14 @@ def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: st
     Every episode of the ``expert`` bags is labelled expert (the user vouches
     for them), whatever their episode events say; the other bags' labels come
     from their START events or the spec's default."""
-    spec = spec if isinstance(spec, TaskSpec) else TaskSpec.load(spec)
     inputs, expert = list(inputs), list(expert)
     expert_bags = resolve_bags(expert) if expert else []
     bags = resolve_bags(inputs) if inputs else []
     bags += [b for b in expert_bags if b not in bags]
     if not bags:
         raise IngestError("no bags given")
+    if not isinstance(spec, TaskSpec):  # custom types the spec does not define come from the bags
+        spec = TaskSpec.load(spec, bag_definitions=bag_definitions(bags))
     say = progress or (lambda _: None)
     columns: dict[str, list[np.ndarray]] = {k: [] for k in
                                             ("observations", "actions", "rewards", "terminals", "timeouts", "stale", "timestamps")}
@@ -543,7 +564,7 @@ def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: st
     for b, path in enumerate(bags):
         # Bags without embedded definitions (older sqlite3) fall back to Jazzy's, pinned.
         with _gc_paused():
-            bag = BagReader(path, spec, get_typestore(Stores.ROS2_JAZZY)).read()
+            bag = BagReader(path, spec, msgtypes.store_with(spec.custom_types())).read()
         counts.add(bag.counts)
         for src, stream in zip(spec.observation, bag.observations):
             rates.setdefault(src.topic, []).append(stream.rate_hz)

@@ -78,29 +78,40 @@ def _set_path(msg: Any, path: tuple[str, ...], value: Any) -> None:
     setattr(msg, path[-1], value)
 
 
+def _split(path: str) -> tuple[tuple[str, ...], int | None]:
+    """'pose.position.x' -> (('pose', 'position', 'x'), None); 'q[2]' -> (('q',), 2)."""
+    base, index = msgtypes.split_index(path)
+    return tuple(base.split(".")), index
+
+
 @dataclass(frozen=True)
 class TopicFields:
     """Which numbers a topic contributes to a vector, and in which order.
 
-    Three layouts, chosen by the message type:
-      * sensor_msgs/msg/JointState: ``joints`` picked by name (the message's
-        order is not guaranteed), for each of ``fields`` (position, velocity,
-        effort); field-major: all positions, then all velocities.
-      * a numeric array field (std_msgs Float64MultiArray ``data``): ``size``
-        values, in message order.
-      * any other type: ``fields`` are dotted paths to numeric scalars
-        (``point.x``, ``pose.orientation.w``, ``twist.angular.z``, ``data``).
+    Three layouts:
+      * named (sensor_msgs/msg/JointState, or any type with a string array of
+        names, ``names``): ``joints`` picked by name (the message's order is not
+        guaranteed), for each of ``fields`` (numeric arrays with one value per
+        name: JointState's position, velocity, effort); field-major: all the
+        first field's values, then the second's.
+      * arrays: ``fields`` are numeric arrays of ``size`` values each (the
+        type's fixed length, or ``size``; std_msgs Float64MultiArray's
+        ``data``), in message order, field-major; ``joints`` label them.
+      * scalars: ``fields`` are dotted paths to numeric scalars (``point.x``,
+        ``pose.orientation.w``, ``data``) or elements of numeric arrays (``q[2]``).
     """
 
     topic: str
     type: str
     fields: tuple[str, ...]
     joints: tuple[str, ...] = ()
-    size: int | None = None  # array layout only
+    size: int | None = None  # arrays layout only
+    names_field: str = ""  # named layout: the field that holds the names ("name" of JointState)
+    stamped: bool | None = None  # the type starts with a std_msgs/Header (None: look it up in Jazzy's types)
 
     @property
-    def is_joint_state(self) -> bool:
-        return self.type == JOINT_STATE
+    def is_named(self) -> bool:
+        return bool(self.names_field)
 
     @property
     def is_array(self) -> bool:
@@ -109,10 +120,10 @@ class TopicFields:
     @property
     def raw_dim(self) -> int:
         """How many numbers are read from one message (before ``finish``)."""
-        if self.is_joint_state:
+        if self.is_named:
             return len(self.joints) * len(self.fields)
         if self.is_array:
-            return self.size
+            return self.size * len(self.fields)
         return len(self.fields)
 
     @property
@@ -124,11 +135,11 @@ class TopicFields:
         return raw
 
     def raw_fields(self) -> list[str]:
-        """The field (JointState field, array field or dotted path) of each raw number."""
-        if self.is_joint_state:
+        """The field (named or array field, or dotted path) of each raw number."""
+        if self.is_named:
             return [f for f in self.fields for _ in self.joints]
         if self.is_array:
-            return [self.fields[0]] * self.size
+            return [f for f in self.fields for _ in range(self.size)]
         return list(self.fields)
 
     def names(self) -> list[str]:
@@ -136,16 +147,16 @@ class TopicFields:
 
     def raw_names(self) -> list[str]:
         """A label per raw number, e.g. ``/joint_states/position/elbow``."""
-        if self.is_joint_state:
+        if self.is_named:
             return [f"{self.topic}/{f}/{j}" for f in self.fields for j in self.joints]
         if self.is_array:
             labels = self.joints or tuple(str(i) for i in range(self.size))
-            return [f"{self.topic}/{self.fields[0]}/{j}" for j in labels]
+            return [f"{self.topic}/{f}/{j}" for f in self.fields for j in labels]
         return [f"{self.topic}/{f}" for f in self.fields]
 
     @property
     def has_header(self) -> bool:
-        return msgtypes.has_header(self.type)
+        return msgtypes.has_header(self.type) if self.stamped is None else self.stamped
 
     def to_vector(self, msg: Any) -> np.ndarray:
         """The numbers of one message, in spec order (float64)."""
@@ -153,23 +164,30 @@ class TopicFields:
 
     def read_raw(self, msg: Any) -> np.ndarray:
         """The raw numbers of one message (``raw_dim``), before ``finish``."""
-        if self.is_joint_state:
-            return self._joint_state_to_vector(msg)
+        if self.is_named:
+            return self._named_to_vector(msg)
         if self.is_array:
-            data = np.asarray(getattr(msg, self.fields[0]), dtype=np.float64)
-            if data.shape != (self.size,):
-                raise MessageError(
-                    f"topic {self.topic}: field {self.fields[0]} has {data.size} values, "
-                    f"the spec expects {self.size}"
-                )
-            return data.copy()
+            out = np.empty((len(self.fields), self.size), dtype=np.float64)
+            for k, f in enumerate(self.fields):
+                data = np.asarray(_get_path(msg, _split(f)[0]), dtype=np.float64)
+                if data.shape != (self.size,):
+                    raise MessageError(
+                        f"topic {self.topic}: field {f} has {data.size} values, the spec expects {self.size}")
+                out[k] = data
+            return out.reshape(-1)
         out = np.empty(len(self.fields), dtype=np.float64)
         for i, path in enumerate(self.fields):
-            out[i] = _get_path(msg, tuple(path.split(".")))
+            parts, index = _split(path)
+            value = _get_path(msg, parts)
+            if index is not None:
+                if index >= len(value):
+                    raise MessageError(f"topic {self.topic}: field {path}: {parts[-1]} has {len(value)} values")
+                value = value[index]
+            out[i] = value
         return out
 
-    def _joint_state_to_vector(self, msg: Any) -> np.ndarray:
-        names = list(msg.name)
+    def _named_to_vector(self, msg: Any) -> np.ndarray:
+        names = list(getattr(msg, self.names_field))
         index = {n: i for i, n in enumerate(names)}
         missing = [j for j in self.joints if j not in index]
         if missing:
@@ -179,7 +197,7 @@ class TopicFields:
         rows = [index[j] for j in self.joints]
         out = np.empty((len(self.fields), len(rows)), dtype=np.float64)
         for k, fname in enumerate(self.fields):
-            values = np.asarray(getattr(msg, fname), dtype=np.float64)
+            values = np.asarray(_get_path(msg, _split(fname)[0]), dtype=np.float64)
             if values.size != len(names):
                 raise MessageError(
                     f"topic {self.topic}: field {fname} has {values.size} values "
@@ -197,16 +215,22 @@ class TopicFields:
             raise MessageError(
                 f"topic {self.topic}: vector of shape {vector.shape}, the spec expects ({self.dim},)"
             )
-        if self.is_joint_state:
-            msg.name = list(self.joints)
-            per_field = vector.reshape(len(self.fields), len(self.joints))
+        if self.is_named or self.is_array:
+            if self.is_named:
+                _set_path(msg, (self.names_field,), list(self.joints))
+            per_field = vector.reshape(len(self.fields), -1)
             for fname, values in zip(self.fields, per_field):
-                setattr(msg, fname, [float(v) for v in values])
-        elif self.is_array:
-            setattr(msg, self.fields[0], [float(v) for v in vector])
-        else:
-            for path, value in zip(self.fields, vector):
-                _set_path(msg, tuple(path.split(".")), float(value))
+                _set_path(msg, _split(fname)[0], [float(v) for v in values])
+            return msg
+        elements: dict[tuple[str, ...], dict[int, float]] = {}
+        for path, value in zip(self.fields, vector):
+            parts, index = _split(path)
+            if index is None:
+                _set_path(msg, parts, float(value))
+            else:
+                elements.setdefault(parts, {})[index] = float(value)
+        for parts, values in elements.items():  # an array's unnamed elements are 0
+            _set_path(msg, parts, [values.get(i, 0.0) for i in range(max(values) + 1)])
         return msg
 
 
@@ -302,25 +326,33 @@ class TaskSpec:
     # ---- loading ------------------------------------------------------
 
     @classmethod
-    def load(cls, path: str | Path) -> "TaskSpec":
+    def load(cls, path: str | Path, bag_definitions: Mapping[str, str] | None = None) -> "TaskSpec":
+        """Read a spec file. ``bag_definitions`` ({type: .msg text}, as a bag carries
+        them) define the custom types the spec names and does not define itself."""
         path = Path(path)
         try:
             text = path.read_text()
         except OSError as exc:
             raise SpecError(f"task spec {path}: cannot read: {exc.strerror}") from None
-        return cls.from_yaml(text, source=str(path))
+        return cls.from_yaml(text, source=str(path), base_dir=path.parent, bag_definitions=bag_definitions)
 
     @classmethod
-    def from_yaml(cls, text: str, source: str = "<string>") -> "TaskSpec":
+    def from_yaml(cls, text: str, source: str = "<string>", base_dir: Path | None = None,
+                  bag_definitions: Mapping[str, str] | None = None) -> "TaskSpec":
         try:
             data = load_yaml(text)
         except yaml.YAMLError as exc:
             raise SpecError(f"task spec {source}: not valid YAML: {exc}") from None
-        return cls.from_dict(data, source=source)
+        return cls.from_dict(data, source=source, base_dir=base_dir, bag_definitions=bag_definitions)
 
     @classmethod
-    def from_dict(cls, data: Any, source: str = "<dict>") -> "TaskSpec":
-        return _SpecParser(source).parse(data)
+    def from_dict(cls, data: Any, source: str = "<dict>", base_dir: Path | None = None,
+                  bag_definitions: Mapping[str, str] | None = None) -> "TaskSpec":
+        return _SpecParser(source, base_dir, bag_definitions).parse(data)
+
+    def custom_types(self) -> dict[str, str]:
+        """The non-Jazzy types the spec uses: {name: .msg text} (stored with it)."""
+        return {name: item["msg"] for name, item in (self.raw.get("types") or {}).items()}
 
     def to_dict(self) -> dict[str, Any]:
         """The spec as plain data, as stored in datasets and checkpoints."""
@@ -410,11 +442,13 @@ class TaskSpec:
 class _SpecParser:
     TOP_KEYS = {
         "version", "task", "description", "rate_hz", "observation", "action",
-        "reward", "episodes", "labels", "on_stale", "on_nonfinite", "observation_order",
+        "reward", "episodes", "labels", "on_stale", "on_nonfinite", "observation_order", "types",
     }
 
-    def __init__(self, source: str):
-        self.source = source
+    def __init__(self, source: str, base_dir: Path | None = None, bag_definitions: Mapping[str, str] | None = None):
+        self.source, self.base_dir = source, base_dir
+        self.bag_definitions = dict(bag_definitions or {})
+        self.store = msgtypes.typestore()
 
     def fail(self, key: str, why: str) -> SpecError:
         return SpecError(f"task spec {self.source}: {key}: {why}")
@@ -467,48 +501,115 @@ class _SpecParser:
 
     def msg_type(self, value: Any, key: str) -> str:
         name = msgtypes.normalize(self.string(value, key))
-        if not msgtypes.is_known(name):
+        if not msgtypes.is_known(name, self.store):
             raise self.fail(
                 key,
-                f"unknown message type {value!r}: not a ROS 2 Jazzy standard type "
-                f"(sensor_msgs, std_msgs, geometry_msgs, ...)",
+                f"unknown message type {value!r}: not a ROS 2 Jazzy standard type, and no definition of it "
+                f"(give one under 'types', a .msg file; ingest and spec_check --bag take it from the bag)",
             )
         return name
+
+    def types(self, value: Any) -> tuple[dict[str, str], dict[str, str]]:
+        """The spec's custom types and the bags' definitions of those it does not
+        define: ({name: .msg text}, {name: .msg text}). The spec's are .msg files
+        (relative to its folder) or ``{msg: text}`` (as stored in datasets and
+        checkpoints). A type that both define, or a bag's definition carries as a
+        dependency, must have the same fields in both."""
+        own: dict[str, str] = {}
+        for name, item in self.mapping(value if value is not None else {}, "types", set(value or {}), []).items():
+            key, name = f"types.{name}", msgtypes.normalize(name)
+            if isinstance(item, dict) and set(item) == {"msg"}:
+                own[name] = self.string(item["msg"], f"{key}.msg")
+            else:
+                path = Path(self.string(item, key))
+                path = path if path.is_absolute() or self.base_dir is None else self.base_dir / path
+                try:
+                    own[name] = path.read_text()
+                except OSError as exc:
+                    raise self.fail(key, f"cannot read {path}: {exc.strerror}") from None
+        defined = {}
+        for name, text in own.items():
+            defined.update(self._parsed(name, text, f"types.{name}"))
+        from_bags = {}
+        for name, text in self.bag_definitions.items():
+            for dep, fields in self._parsed(name, text, f"the bag's {name}").items():
+                if dep in defined and defined[dep] != fields:
+                    raise self.fail(f"types.{dep}", "the bag's definition of it has other fields than the spec's")
+            if name not in own:
+                from_bags[name] = text
+        return own, from_bags
+
+    def _parsed(self, name: str, text: str, key: str) -> dict:
+        """{type: its fields} of a .msg text and the dependencies it carries."""
+        from rosbags.typesys import get_types_from_msg
+
+        try:
+            return {k: v[1] for k, v in get_types_from_msg(text, name).items()}
+        except Exception as exc:  # rosbags' parser raises its own error types
+            raise self.fail(key, f"not a valid .msg definition: {exc}") from None
 
     def topic_fields(self, item: dict, key: str, kind: type, **extra: Any) -> TopicFields:
         topic = self.topic(item["topic"], f"{key}.topic")
         mtype = self.msg_type(item["type"], f"{key}.type")
         joints = self.string_list(item["joints"], f"{key}.joints") if "joints" in item else ()
-        size = None
-        if mtype == JOINT_STATE:
+        arrays = msgtypes.numeric_arrays(mtype, self.store)
+        stamped = msgtypes.has_header(mtype, self.store)
+        names_field = "name" if mtype == JOINT_STATE else item.get("names", "")
+        if names_field:
+            if "names" in item and mtype == JOINT_STATE:
+                raise self.fail(f"{key}.names", "JointState's names are its 'name' field")
+            strings = msgtypes.string_sequences(mtype, self.store)
+            if names_field not in strings:
+                raise self.fail(f"{key}.names", f"{names_field!r} is not a string array of {mtype} "
+                                                f"(string arrays: {', '.join(strings) or 'none'})")
             if not joints:
-                raise self.fail(f"{key}.joints", "JointState needs the joint names, in order")
+                what = "JointState" if mtype == JOINT_STATE else f"{mtype} (names: {names_field})"
+                raise self.fail(f"{key}.joints", f"{what} needs the joint names, in order")
+            if "fields" not in item and mtype != JOINT_STATE:
+                raise self.fail(f"{key}.fields", "missing required key")
             fields = self.string_list(item.get("fields", ["position"]), f"{key}.fields")
             for i, f in enumerate(fields):
-                self.choice(f, f"{key}.fields[{i}]", JOINT_STATE_FIELDS)
-        else:
-            fields = self.string_list(item["fields"], f"{key}.fields") if "fields" in item else None
-            array_field = msgtypes.numeric_array_field(mtype)
-            if array_field is not None and (fields is None or fields == (array_field,)):
-                fields = (array_field,)
-                if "size" in item:
-                    size = int(self.number(item["size"], f"{key}.size", positive=True))
-                    if joints and len(joints) != size:
-                        raise self.fail(f"{key}.size", f"{size} != {len(joints)} joints")
-                elif joints:
-                    size = len(joints)
-                else:
-                    raise self.fail(f"{key}.size", f"{mtype} needs 'size' (or 'joints')")
+                if mtype == JOINT_STATE:
+                    self.choice(f, f"{key}.fields[{i}]", JOINT_STATE_FIELDS)
+                elif arrays.get(f, -1) != 0:
+                    raise self.fail(f"{key}.fields[{i}]", f"{f!r} is not a numeric sequence of {mtype} "
+                                                          f"(one value per name; sequences: "
+                                                          f"{', '.join(a for a, n in arrays.items() if n == 0) or 'none'})")
+            return kind(topic=topic, type=mtype, fields=fields, joints=joints, names_field=names_field,
+                        stamped=stamped, **extra)
+        fields = self.string_list(item["fields"], f"{key}.fields") if "fields" in item else None
+        if fields is None:
+            only = msgtypes.numeric_array_field(mtype, self.store)
+            if only is None:
+                raise self.fail(f"{key}.fields", "missing required key")
+            fields = (only,)
+        if all(f in arrays for f in fields):  # whole arrays
+            fixed = {f: arrays[f] for f in fields if arrays[f]}
+            if len(set(fixed.values())) > 1:
+                raise self.fail(f"{key}.fields", f"arrays of different lengths {[arrays[f] for f in fields]}")
+            if "size" in item:
+                size = int(self.number(item["size"], f"{key}.size", positive=True))
+                for f, n in fixed.items():
+                    if n != size:
+                        raise self.fail(f"{key}.size", f"{size}, but {f} has {n} elements")
+            elif fixed:
+                size = next(iter(fixed.values()))
+            elif joints:
+                size = len(joints)
             else:
-                if fields is None:
-                    raise self.fail(f"{key}.fields", "missing required key")
-                if joints:
-                    raise self.fail(f"{key}.joints", f"joints only apply to JointState or arrays, not {mtype}")
-                for i, f in enumerate(fields):
-                    why = msgtypes.check_scalar_path(mtype, f)
-                    if why:
-                        raise self.fail(f"{key}.fields[{i}]", why)
-        return kind(topic=topic, type=mtype, fields=fields, joints=joints, size=size, **extra)
+                raise self.fail(f"{key}.size", f"{mtype} needs 'size' (or 'joints'): how many values each of "
+                                               f"{list(fields)} holds")
+            if joints and len(joints) != size:
+                raise self.fail(f"{key}.joints", f"{len(joints)} joints for {size} values")
+            return kind(topic=topic, type=mtype, fields=fields, joints=joints, size=size, stamped=stamped, **extra)
+        if joints:
+            raise self.fail(f"{key}.joints", f"joints only apply to entries picked by name or to whole arrays, "
+                                             f"not to {mtype}'s scalars")
+        for i, f in enumerate(fields):
+            why = msgtypes.check_scalar_path(mtype, f, self.store)
+            if why:
+                raise self.fail(f"{key}.fields[{i}]", why + (" (or list whole arrays only)" if f in arrays else ""))
+        return kind(topic=topic, type=mtype, fields=fields, joints=joints, stamped=stamped, **extra)
 
     def parse(self, data: Any) -> TaskSpec:
         d = self.mapping(data, "", self.TOP_KEYS, ["task", "rate_hz", "observation", "action", "episodes"])
@@ -516,6 +617,9 @@ class _SpecParser:
             raise self.fail("version", f"unsupported spec version {d['version']!r} (this oil reads {SPEC_VERSION})")
         task = self.string(d["task"], "task")
         rate = self.number(d["rate_hz"], "rate_hz", positive=True)
+        own_types, bag_types = self.types(d.get("types"))
+        if own_types or bag_types:
+            self.store = msgtypes.store_with({**own_types, **bag_types})
 
         obs_items = d["observation"]
         if not isinstance(obs_items, list) or not obs_items:
@@ -523,8 +627,8 @@ class _SpecParser:
         observation = []
         for i, item in enumerate(obs_items):
             key = f"observation[{i}]"
-            item = self.mapping(item, key, {"topic", "type", "joints", "fields", "size", "max_age_s", "omit", "clip"},
-                                ["topic", "type"])
+            item = self.mapping(item, key, {"topic", "type", "joints", "names", "fields", "size", "max_age_s", "omit",
+                                            "clip"}, ["topic", "type"])
             if "max_age_s" not in item:
                 max_age = DEFAULT_STALE_PERIODS / rate
             elif item["max_age_s"] is None:
@@ -545,7 +649,8 @@ class _SpecParser:
 
         order = self.order(d.get("observation_order"), "observation_order", observation)
 
-        a = self.mapping(d["action"], "action", {"topic", "type", "joints", "fields", "size", "low", "high"}, ["topic", "type", "low", "high"])
+        a = self.mapping(d["action"], "action", {"topic", "type", "joints", "names", "fields", "size", "low", "high"},
+                         ["topic", "type", "low", "high"])
         action = self.topic_fields(a, "action", ActionSpec, low=(), high=())
         low = self.bounds(a["low"], "action.low", action.dim)
         high = self.bounds(a["high"], "action.high", action.dim)
@@ -561,7 +666,7 @@ class _SpecParser:
             r = self.mapping(d["reward"], "reward", {"topic", "type", "field"}, ["topic", "type"])
             rtype = self.msg_type(r["type"], "reward.type")
             rfield = self.string(r.get("field", "data"), "reward.field")
-            why = msgtypes.check_scalar_path(rtype, rfield)
+            why = msgtypes.check_scalar_path(rtype, rfield, self.store)
             if why:
                 raise self.fail("reward.field", why)
             reward = RewardSpec(self.topic(r["topic"], "reward.topic"), rtype, rfield)
@@ -581,6 +686,11 @@ class _SpecParser:
         labels = self.mapping(d.get("labels", {}), "labels", {"default"}, [])
         default_label = self.choice(labels.get("default", "unlabelled"), "labels.default", LABELS)
 
+        # Stored with the spec (datasets, checkpoints): its own types, and the bags' it uses.
+        used = msgtypes.referenced({src.type for src in observation} | {action.type} |
+                                   ({reward.type} if reward else set()), self.store)
+        kept = {**own_types, **{name: text for name, text in bag_types.items() if name in used}}
+        raw = {**data, "types": {name: {"msg": text} for name, text in kept.items()}} if kept else data
         return TaskSpec(
             task=task,
             rate_hz=rate,
@@ -593,7 +703,7 @@ class _SpecParser:
             on_nonfinite=self.choice(d.get("on_nonfinite", "reject"), "on_nonfinite", ON_NONFINITE),
             description=str(d.get("description", "")),
             order=order,
-            raw=data,
+            raw=raw,
         )
 
     def order(self, value: Any, key: str, observation: Sequence[ObservationSource]) -> tuple[int, ...]:
@@ -623,8 +733,8 @@ class _SpecParser:
     def omit(self, value: Any, key: str, src: TopicFields) -> tuple[tuple[str, tuple[str, ...]], ...]:
         if value is None:
             return ()
-        if not src.is_joint_state:
-            raise self.fail(key, f"omit applies to JointState joints only, not {src.type}")
+        if not src.is_named:
+            raise self.fail(key, f"omit applies to joints picked by name (JointState, or 'names'), not {src.type}")
         value = self.mapping(value, key, set(src.fields), [])
         out = []
         for f, joints in value.items():

@@ -175,13 +175,12 @@ def write_bag(task_name: str, episodes: list[PlannedEpisode], out_dir: Path, nam
     return bag.close(name)
 
 
-def write_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots: Path, scores: dict,
+def write_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots: Path, pools: Pools,
                        transitions: int = TRANSITIONS, log=print) -> dict[str, dict]:
-    """Every corpus in ``names`` of one task, in one pass over the pools; returns
+    """Every corpus in ``names`` of one task, in one pass over ``pools``; returns
     {corpus: manifest}."""
     t0 = last_log = time.monotonic()
     task = make_task(task_name)
-    pools = Pools(task_name, snapshots, scores)
     takes = {n: compositions(transitions)[n] for n in names}
     out_dir.mkdir(parents=True, exist_ok=True)
     for n in names:
@@ -253,7 +252,8 @@ def make_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots
             shutil.rmtree(out_dir / f"{task_name}_{n}.oilds", ignore_errors=True)
     t0 = time.monotonic()
     say = lambda line: print(line, flush=True)  # noqa: E731
-    manifests = write_task_corpora(task_name, names, out_dir, snapshots, scores, transitions, say)
+    pools = Pools(task_name, snapshots, scores)
+    manifests = write_task_corpora(task_name, names, out_dir, snapshots, pools, transitions, say)
     written_s = time.monotonic() - t0
     rows = {}
     for n, manifest in manifests.items():
@@ -262,7 +262,7 @@ def make_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots
         rows[n] = summarize(manifest, Dataset.load(dataset_path))
         say(f"  {task_name}_{n}: {rows[n]['transitions']} transitions, {rows[n]['episodes']} episodes, "
             f"mean return {rows[n]['behaviour_return']['mean']}")
-    return {"task": task_name, "learner": LEARNER[task_name], "snapshots_used": Pools(task_name, snapshots, scores).chosen,
+    return {"task": task_name, "learner": LEARNER[task_name], "snapshots_used": pools.chosen,
             "write_s": round(written_s, 1), "total_s": round(time.monotonic() - t0, 1), "corpora": rows}
 
 

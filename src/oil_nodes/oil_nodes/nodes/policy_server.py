@@ -126,7 +126,10 @@ class PolicyServer(LifecycleNode):
             checkpoint = self.load_checkpoint(self.param("checkpoint"))
             spec = TaskSpec.load(self.param("spec")) if self.param("spec") else checkpoint.spec
             self.guard = CommandGuard(spec, checkpoint, self.param("safe_command"), float(self.param("stale_periods")))
-        except (CheckpointError, PolicyMismatch, SpecError, ValueError) as exc:
+            # A custom type needs its interface package built and sourced: say which is missing.
+            self.command_class = message_class(spec.action.type)
+            observation_classes = {src.topic: message_class(src.type) for src in spec.observation}
+        except (CheckpointError, PolicyMismatch, SpecError, ValueError, LookupError) as exc:
             log.error(str(exc))
             return TransitionCallbackReturn.FAILURE
         self.spec = spec
@@ -134,7 +137,6 @@ class PolicyServer(LifecycleNode):
         self.assembler = ObservationAssembler(spec, trigger)
         self.diagnostics_every = max(1, int(self.param("diagnostics_every")))
         self.warn_every_s = float(self.param("warn_every_s"))
-        self.command_class = message_class(spec.action.type)
         shadow = bool(self.param("shadow"))
         command_qos = QoSProfile(depth=max(1, int(self.param("command_depth"))),
                                  reliability=ReliabilityPolicy.RELIABLE if self.param("command_reliable")
@@ -145,7 +147,7 @@ class PolicyServer(LifecycleNode):
         observation_qos = KEEP_EVERY if self.param("observation_reliable") else qos_profile_sensor_data
         for src in spec.observation:
             self.subscriptions_made.append(self.create_subscription(
-                message_class(src.type), src.topic,
+                observation_classes[src.topic], src.topic,
                 lambda msg, info, topic=src.topic: self.on_message(topic, msg, info), observation_qos))
         self.comparison = None
         if shadow:  # made last: the executor serves an observation before a command that waits with it

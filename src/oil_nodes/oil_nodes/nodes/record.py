@@ -26,6 +26,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from rosgraph_msgs.msg import Clock
 
+from oil_nodes import msgtypes
 from oil_nodes.bagio import BagWriter, SimTimeOrderer, header_stamp_ns, typestore_with
 from oil_nodes.nodes.rosmsg import message_class
 from oil_nodes.nodes.runner import run_node
@@ -36,6 +37,36 @@ from oil_nodes.spec import EPISODE_EVENT, TaskSpec
 def oil_msg_files() -> dict[str, Path]:
     share = Path(get_package_share_directory("oil_msgs")) / "msg"
     return {f"oil_msgs/msg/{p.stem}": p for p in share.glob("*.msg")}
+
+
+def installed_definition(msgtype: str) -> str | None:
+    """The .msg text of an installed interface package's type (share/<pkg>/msg/<Name>.msg), or None."""
+    package, _, name = msgtype.split("/")
+    try:
+        path = Path(get_package_share_directory(package)) / "msg" / f"{name}.msg"
+    except (LookupError, ValueError):  # PackageNotFoundError is a LookupError
+        return None
+    return path.read_text() if path.is_file() else None
+
+
+def recording_typestore(types: list[str], spec: TaskSpec | None):
+    """Jazzy's types and oil_msgs', the spec's own custom types, and the definitions
+    of installed packages for the other types to record (and what those refer to), so
+    that the bag embeds every definition it needs."""
+    from rosbags.typesys import get_types_from_msg
+
+    store = typestore_with(oil_msg_files())
+    for name, text in (spec.custom_types() if spec else {}).items():
+        store.register({k: v for k, v in get_types_from_msg(text, name).items() if k not in store.fielddefs})
+    pending = [t for t in types if t not in store.fielddefs]
+    while pending:
+        name = pending.pop()
+        text = installed_definition(name) if name not in store.fielddefs else None
+        if text is None:
+            continue  # BagWriter.add_topic names the topic whose type has no definition
+        store.register(get_types_from_msg(text, name))
+        pending += [ref for ref in msgtypes.direct_refs(name, store) if ref not in store.fielddefs]
+    return store
 
 
 def spec_topics(spec: TaskSpec) -> dict[str, str]:
@@ -62,7 +93,8 @@ class Recorder(Node):
         if not p("output"):
             raise ValueError("parameter output: the bag directory to write is required")
         spec_file = p("spec") or (config_path(p("task")) if p("task") else "")
-        topics = spec_topics(TaskSpec.load(spec_file)) if spec_file else {}
+        spec = TaskSpec.load(spec_file) if spec_file else None
+        topics = spec_topics(spec) if spec else {}
         for item in p("extra_topics"):
             if item:
                 topic, _, msgtype = item.partition(":")
@@ -73,7 +105,8 @@ class Recorder(Node):
             raise ValueError("parameter task, spec or extra_topics: which topics to record")
         # One thread owns the bag (sqlite3 handles stay in the thread that made
         # them) and does the disk work, so callbacks only queue.
-        self.bag = BagWriter(p("output"), p("storage"), typestore_with(oil_msg_files()), p("compression"))
+        self.bag = BagWriter(p("output"), p("storage"), recording_typestore(list(topics.values()), spec),
+                             p("compression"))
         self.queue: queue.Queue = queue.Queue()
         self.writer_error: Exception | None = None
         stamped_topics = {topic: self.bag.add_topic(topic, msgtype) for topic, msgtype in topics.items()}

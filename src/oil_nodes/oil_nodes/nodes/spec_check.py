@@ -1,16 +1,42 @@
 """spec_check: validate task specs and print the vectors they define.
 
-    ros2 run oil_nodes spec_check config/example_arm.yaml [more.yaml ...] [--json]
+    ros2 run oil_nodes spec_check config/example_arm.yaml [more.yaml ...] [--json] [--bag BAG]
 
-Exits 1 with a message naming the file and key when a spec is invalid. Needs
-no ROS graph: it is a plain command-line tool.
+Exits 1 with a message naming the file and key when a spec is invalid. With
+``--bag``, the spec is checked against that bag: custom message types it
+names are taken from the bag's definitions (as ingest takes them), and every
+topic it reads must be in the bag with the spec's type. Needs no ROS graph:
+it is a plain command-line tool.
 """
 
 import argparse
 import json
 import sys
 
-from oil_nodes.spec import SpecError, TaskSpec
+from pathlib import Path
+
+from oil_nodes.spec import EPISODE_EVENT, SpecError, TaskSpec
+
+
+def bag_problems(spec: TaskSpec, bag: Path) -> list[str]:
+    """What of the spec the bag does not have: topics missing or of another type."""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        have = {c.topic: c.msgtype for c in reader.connections}
+    wanted = [(s.topic, s.type, f"observation[{i}]") for i, s in enumerate(spec.observation)]
+    wanted.append((spec.action.topic, spec.action.type, "action"))
+    if spec.reward:
+        wanted.append((spec.reward.topic, spec.reward.type, "reward"))
+    if spec.episodes.source == "episode_events":
+        wanted.append((spec.episodes.topic, EPISODE_EVENT, "episodes"))
+    out = []
+    for topic, msgtype, key in wanted:
+        if topic not in have:
+            out.append(f"{key}: topic {topic} is not in the bag (it has: {', '.join(sorted(have)) or 'none'})")
+        elif have[topic] != msgtype:
+            out.append(f"{key}: topic {topic} has type {have[topic]} in the bag, the spec says {msgtype}")
+    return out
 
 
 def describe(spec: TaskSpec) -> str:
@@ -41,15 +67,32 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="spec_check", description=__doc__.split("\n\n")[0])
     parser.add_argument("specs", nargs="+", help="task spec YAML files")
     parser.add_argument("--json", action="store_true", help="print one JSON line per spec")
+    parser.add_argument("--bag", type=Path, help="check the spec against this bag (its types and topics)")
     args = parser.parse_args(argv)
     status = 0
+    definitions = {}
+    if args.bag:
+        from oil_nodes.ingest import IngestError, bag_definitions, resolve_bags
+
+        try:
+            definitions = bag_definitions(resolve_bags([args.bag]))
+        except IngestError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
     for path in args.specs:
         try:
-            spec = TaskSpec.load(path)
+            spec = TaskSpec.load(path, bag_definitions=definitions)
         except SpecError as exc:
             print(f"error: {exc}", file=sys.stderr)
             status = 1
             continue
+        if args.bag:
+            problems = bag_problems(spec, args.bag)
+            for problem in problems:
+                print(f"error: task spec {path} against bag {args.bag}: {problem}", file=sys.stderr)
+            if problems:
+                status = 1
+                continue
         if args.json:
             print(json.dumps({
                 "spec": path, "task": spec.task, "rate_hz": spec.rate_hz,
@@ -58,6 +101,8 @@ def main(argv=None) -> int:
             }))
         else:
             print(describe(spec))
+            if args.bag:
+                print(f"  bag {args.bag}: every topic of the spec is there, with the spec's type")
     return status
 
 

@@ -186,7 +186,7 @@ def _indices(spec: TaskSpec, names: list[str]) -> np.ndarray:
 
 
 def _joint_obs(spec: TaskSpec, joints: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-    src = next(s for s in spec.observation if s.is_joint_state)
+    src = next(s for s in spec.observation if s.is_named)
     pos = _indices(spec, [f"{src.topic}/position/{j}" for j in joints])
     vel = _indices(spec, [f"{src.topic}/velocity/{j}" for j in joints])
     return pos, vel
@@ -218,7 +218,7 @@ class ReacherLaw:
         self.base = np.array(m.body("body0").pos[:2], dtype=float)
         spec = task.spec
         self.pos, self.vel = _joint_obs(spec, self.JOINTS)
-        tsrc = next(s for s in spec.observation if not s.is_joint_state)
+        tsrc = next(s for s in spec.observation if not s.is_named)
         self.target = _indices(spec, [f"{tsrc.topic}/point.x", f"{tsrc.topic}/point.y"])
         self.out = np.array([self.JOINTS.index(j) for j in spec.action.joints], dtype=int)
         self.kp = np.array(REACHER_GAINS["kp"])

@@ -410,7 +410,7 @@ class SimTask:
             if src.type != published[src.topic]:
                 raise ValueError(f"{where}: {src.topic} has type {published[src.topic]}, spec says {src.type}")
             missing = [j for j in src.joints if j not in self.joint_names]
-            if src.is_joint_state and missing:
+            if src.is_named and missing:
                 raise ValueError(f"{where}: {src.topic} joints {missing} not in the model's {list(self.joint_names)}")
         a = s.action
         if sorted(a.joints) != sorted(self.actuated_joints):
