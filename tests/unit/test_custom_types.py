@@ -13,6 +13,7 @@ from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import IngestError, ingest
 from oil_nodes.nodes import spec_check
 from oil_nodes.spec import SpecError, TaskSpec
+from robot_bags import ARM_TRAJECTORY_SPEC, PERIOD_NS, STEPS, T0, write_trajectory_bag
 
 ARM_STATE = "std_msgs/Header header\nstring[] joint_names\nfloat64[] q\nfloat64[] dq\nuint8 mode\n"
 FORCE_TORQUE = "std_msgs/Header header\nfloat64[6] wrench\nacme_msgs/Tool tool\n"
@@ -41,7 +42,6 @@ action:
   high: [1, 1, 1]
 episodes: {from: per_bag}
 """
-STEPS, PERIOD_NS, T0 = 25, 20_000_000, 1_000_000_000
 
 
 def q(t, joint):  # the joint's position at step t, known to the test
@@ -273,3 +273,37 @@ def test_a_recorder_embeds_the_specs_custom_types_and_installed_ones(tmp_path):
     bag.abort()
     assert "uint8 START" in installed_definition("oil_msgs/msg/EpisodeEvent")
     assert installed_definition("vendor_msgs/msg/Missing") is None
+
+
+@pytest.mark.parametrize("points", ["one", "two", "mixed"])
+def test_a_joint_trajectory_commanded_arm(tmp_path, points):
+    spec_path = tmp_path / "traj.yaml"
+    spec_path.write_text(ARM_TRAJECTORY_SPEC)
+    ingest([write_trajectory_bag(tmp_path / "arm", points)], spec_path, tmp_path / "arm.oilds")
+    ds = Dataset.load(tmp_path / "arm.oilds")
+    t = np.arange(len(ds))
+    # The first point's positions, by name (the controller's order is elbow, shoulder); stamp 0 -> log time.
+    np.testing.assert_array_equal(ds.actions, np.stack([-0.01 * t, 0.02 * t], 1))
+    np.testing.assert_array_equal(ds.observations[:, :2], np.stack([-t, t], 1).astype(float))
+    assert len(ds) == STEPS
+
+
+def test_commands_written_as_trajectories_and_twists():
+    from geometry_msgs.msg import Twist
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    spec = TaskSpec.from_yaml(ARM_TRAJECTORY_SPEC)
+    msg = spec.action_message([0.5, -1.5], JointTrajectory, JointTrajectoryPoint)
+    assert list(msg.joint_names) == ["shoulder", "elbow"] and len(msg.points) == 1
+    assert list(msg.points[0].positions) == [0.5, -1.5]
+    assert (msg.points[0].time_from_start.sec, msg.points[0].time_from_start.nanosec) == (0, 20_000_000)
+    np.testing.assert_array_equal(spec.action_vector(msg), [0.5, -1.5])
+    twist = TaskSpec.from_yaml(ARM_TRAJECTORY_SPEC.replace(
+        """  type: trajectory_msgs/msg/JointTrajectory
+  joints: [shoulder, elbow]""", """  type: geometry_msgs/msg/Twist
+  fields: [linear.x, angular.z]""").replace("/arm_controller/joint_trajectory", "/cmd_vel"))
+    cmd = twist.action_message([0.3, -0.2], Twist)
+    assert (cmd.linear.x, cmd.linear.y, cmd.angular.z) == (0.3, 0.0, -0.2)
+    with pytest.raises(SpecError, match=r"action.fields\[0\]: 'position' is not one of positions"):
+        TaskSpec.from_yaml(ARM_TRAJECTORY_SPEC.replace("  joints: [shoulder, elbow]\n  low",
+                                                       "  joints: [shoulder, elbow]\n  fields: [position]\n  low"))

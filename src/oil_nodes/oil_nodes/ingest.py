@@ -1,7 +1,8 @@
 """Offline ingest: rosbag2 bags (.mcap, .db3) through a task spec into a dataset.
 
 Alignment (README, "Ingest: how bags become transitions"):
-  * Time of a message: its header stamp where the type has a std_msgs/Header,
+  * Time of a message: its header stamp where the type has a std_msgs/Header
+    (and the stamp is not zero: a JointTrajectory stamped 0 starts "now"),
     else its log (receive) time. Commands and rewards are usually unstamped,
     so their log times must share the observations' clock (a robot's driver
     and recorder on one clock, or sim time for both).
@@ -200,8 +201,8 @@ class TopicBuffer:
 
     def __init__(self, src: TopicFields, typestore, fail: Callable[[str], IngestError]):
         self.src, self.typestore, self.fail = src, typestore, fail
-        if src.is_named:
-            fields = [src.names_field, *src.fields]
+        if src.is_named:  # a JointTrajectory's values: points.<field>, every point's in wire order
+            fields = [src.names_field, *(self.value_path(f) for f in src.fields)]
         elif src.is_array:
             fields = list(src.fields)
         else:  # an element q[2] is read as its whole array, then indexed
@@ -212,6 +213,9 @@ class TopicBuffer:
         self.offset = 0  # index of the first buffered message
         self.times: list[np.ndarray] = []
         self.values: list[np.ndarray] = []
+
+    def value_path(self, field: str) -> str:
+        return f"{self.src.point_field}.{field}" if self.src.point_field else field
 
     def add(self, log_times: list[int], raws: list[bytes]) -> None:
         self.log_times += log_times
@@ -230,8 +234,9 @@ class TopicBuffer:
             out, values = None, self._vectors_one_by_one(log_times)
         except CdrDecodeError as exc:
             raise self.fail(f"topic {self.src.topic}: message {self.offset + exc.index} is corrupt: {exc}") from None
-        if self.src.has_header:
-            times = out["header.stamp"] if out is not None else self._stamps()
+        if self.src.has_header:  # a zero stamp (a trajectory to start "now") has no time of its own
+            stamps = np.asarray(out["header.stamp"] if out is not None else self._stamps(), dtype=np.int64)
+            times = np.where(stamps == 0, log_times, stamps)
         else:
             times = log_times
         self.times.append(np.asarray(times, dtype=np.int64))
@@ -262,7 +267,9 @@ class TopicBuffer:
                 cols = [index[j] for j in src.joints]
                 rows_a = np.asarray(rows)
                 for f, fname in enumerate(src.fields):
-                    arr = out[fname]
+                    arr = out[self.value_path(fname)]
+                    if src.point_field and arr.shape[1] > len(key) and arr.shape[1] % len(key) == 0:
+                        arr = arr[:, :len(key)]  # several points: the first one's
                     if arr.shape[1] != len(key):
                         raise self.fail(f"message {self.offset + rows[0]}: topic {src.topic}: field {fname} has "
                                         f"{arr.shape[1]} values for {len(key)} joint names")

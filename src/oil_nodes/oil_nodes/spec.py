@@ -26,6 +26,12 @@ SPEC_VERSION = 1
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
 JOINT_STATE_FIELDS = ("position", "velocity", "effort")
+# ros2_control's joint_trajectory_controller takes these: joints by name, values in points[0].
+JOINT_TRAJECTORY = "trajectory_msgs/msg/JointTrajectory"
+JOINT_TRAJECTORY_POINT = "trajectory_msgs/msg/JointTrajectoryPoint"
+JOINT_TRAJECTORY_FIELDS = ("positions", "velocities", "accelerations", "effort")
+# Layouts picked by name that the type fixes: {type: (names field, the sequence whose first element holds the values)}
+NAMED_TYPES = {JOINT_STATE: ("name", ""), JOINT_TRAJECTORY: ("joint_names", "points")}
 EPISODE_EVENT = "oil_msgs/msg/EpisodeEvent"
 
 # libyaml's loader where PyYAML has it: the same documents, about ten times faster.
@@ -107,6 +113,7 @@ class TopicFields:
     joints: tuple[str, ...] = ()
     size: int | None = None  # arrays layout only
     names_field: str = ""  # named layout: the field that holds the names ("name" of JointState)
+    point_field: str = ""  # named layout: the values are in element 0 of this sequence (JointTrajectory's "points")
     stamped: bool | None = None  # the type starts with a std_msgs/Header (None: look it up in Jazzy's types)
 
     @property
@@ -188,6 +195,13 @@ class TopicFields:
 
     def _named_to_vector(self, msg: Any) -> np.ndarray:
         names = list(getattr(msg, self.names_field))
+        if self.point_field:
+            points = getattr(msg, self.point_field)
+            if not len(points):
+                raise MessageError(f"topic {self.topic}: no {self.point_field} in the message")
+            values_of = points[0]
+        else:
+            values_of = msg
         index = {n: i for i, n in enumerate(names)}
         missing = [j for j in self.joints if j not in index]
         if missing:
@@ -197,7 +211,7 @@ class TopicFields:
         rows = [index[j] for j in self.joints]
         out = np.empty((len(self.fields), len(rows)), dtype=np.float64)
         for k, fname in enumerate(self.fields):
-            values = np.asarray(_get_path(msg, _split(fname)[0]), dtype=np.float64)
+            values = np.asarray(_get_path(values_of, _split(fname)[0]), dtype=np.float64)
             if values.size != len(names):
                 raise MessageError(
                     f"topic {self.topic}: field {fname} has {values.size} values "
@@ -206,8 +220,10 @@ class TopicFields:
             out[k] = values[rows]
         return out.reshape(-1)
 
-    def to_message(self, vector: Sequence[float], msg: Any) -> Any:
-        """Write ``vector`` into ``msg`` (a fresh message instance) and return it."""
+    def to_message(self, vector: Sequence[float], msg: Any, point: Any = None, period_s: float = 0.0) -> Any:
+        """Write ``vector`` into ``msg`` (a fresh message instance) and return it.
+        A JointTrajectory gets one point, ``point`` (a fresh JointTrajectoryPoint),
+        ``period_s`` from the start."""
         vector = np.asarray(vector, dtype=np.float64)
         if self.dim != self.raw_dim:
             raise MessageError(f"topic {self.topic}: the spec omits values of it; a message cannot be written back")
@@ -216,11 +232,19 @@ class TopicFields:
                 f"topic {self.topic}: vector of shape {vector.shape}, the spec expects ({self.dim},)"
             )
         if self.is_named or self.is_array:
+            target = msg
             if self.is_named:
                 _set_path(msg, (self.names_field,), list(self.joints))
+            if self.point_field:
+                if point is None:
+                    raise MessageError(f"topic {self.topic}: a {self.type} command needs a point to fill")
+                sec, nanosec = divmod(int(round(period_s * 1e9)), 1_000_000_000)
+                point.time_from_start.sec, point.time_from_start.nanosec = sec, nanosec
+                setattr(msg, self.point_field, [point])
+                target = point
             per_field = vector.reshape(len(self.fields), -1)
             for fname, values in zip(self.fields, per_field):
-                _set_path(msg, _split(fname)[0], [float(v) for v in values])
+                _set_path(target, _split(fname)[0], [float(v) for v in values])
             return msg
         elements: dict[tuple[str, ...], dict[int, float]] = {}
         for path, value in zip(self.fields, vector):
@@ -402,10 +426,13 @@ class TaskSpec:
     def action_vector(self, msg: Any) -> np.ndarray:
         return self.action.to_vector(msg)
 
-    def action_message(self, action: Sequence[float], msg_factory: Callable[[], Any]) -> Any:
+    def action_message(self, action: Sequence[float], msg_factory: Callable[[], Any],
+                       point_factory: Callable[[], Any] | None = None) -> Any:
         """Build the command message; ``msg_factory`` makes an empty one (the
-        rclpy class, say), so that this module needs no ROS import."""
-        return self.action.to_message(action, msg_factory())
+        rclpy class, say), so that this module needs no ROS import; a
+        JointTrajectory's point comes from ``point_factory``, one control period ahead."""
+        point = point_factory() if point_factory is not None else None
+        return self.action.to_message(action, msg_factory(), point, self.period_s)
 
     def differences(self, other: "TaskSpec") -> list[str]:
         """What differs between two specs in what reaches or leaves the policy,
@@ -554,10 +581,10 @@ class _SpecParser:
         joints = self.string_list(item["joints"], f"{key}.joints") if "joints" in item else ()
         arrays = msgtypes.numeric_arrays(mtype, self.store)
         stamped = msgtypes.has_header(mtype, self.store)
-        names_field = "name" if mtype == JOINT_STATE else item.get("names", "")
+        names_field, point_field = NAMED_TYPES.get(mtype, (item.get("names", ""), ""))
         if names_field:
-            if "names" in item and mtype == JOINT_STATE:
-                raise self.fail(f"{key}.names", "JointState's names are its 'name' field")
+            if "names" in item and mtype in NAMED_TYPES:
+                raise self.fail(f"{key}.names", f"{mtype}'s names are its {names_field!r} field")
             strings = msgtypes.string_sequences(mtype, self.store)
             if names_field not in strings:
                 raise self.fail(f"{key}.names", f"{names_field!r} is not a string array of {mtype} "
@@ -565,18 +592,18 @@ class _SpecParser:
             if not joints:
                 what = "JointState" if mtype == JOINT_STATE else f"{mtype} (names: {names_field})"
                 raise self.fail(f"{key}.joints", f"{what} needs the joint names, in order")
-            if "fields" not in item and mtype != JOINT_STATE:
+            if "fields" not in item and mtype not in NAMED_TYPES:
                 raise self.fail(f"{key}.fields", "missing required key")
-            fields = self.string_list(item.get("fields", ["position"]), f"{key}.fields")
+            fields = self.string_list(item.get("fields", ["positions" if point_field else "position"]), f"{key}.fields")
             for i, f in enumerate(fields):
-                if mtype == JOINT_STATE:
-                    self.choice(f, f"{key}.fields[{i}]", JOINT_STATE_FIELDS)
+                if mtype in NAMED_TYPES:
+                    self.choice(f, f"{key}.fields[{i}]", JOINT_TRAJECTORY_FIELDS if point_field else JOINT_STATE_FIELDS)
                 elif arrays.get(f, -1) != 0:
                     raise self.fail(f"{key}.fields[{i}]", f"{f!r} is not a numeric sequence of {mtype} "
                                                           f"(one value per name; sequences: "
                                                           f"{', '.join(a for a, n in arrays.items() if n == 0) or 'none'})")
             return kind(topic=topic, type=mtype, fields=fields, joints=joints, names_field=names_field,
-                        stamped=stamped, **extra)
+                        point_field=point_field, stamped=stamped, **extra)
         fields = self.string_list(item["fields"], f"{key}.fields") if "fields" in item else None
         if fields is None:
             only = msgtypes.numeric_array_field(mtype, self.store)

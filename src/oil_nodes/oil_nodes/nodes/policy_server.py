@@ -43,7 +43,7 @@ from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import TRIGGERS, ObservationAssembler
 from oil_nodes.serving import (INVALID, MISSING, OK, SAFE_COMMANDS, STALE, ActionComparison, CommandGuard,
                                PolicyMismatch)
-from oil_nodes.spec import MessageError, SpecError, TaskSpec
+from oil_nodes.spec import JOINT_TRAJECTORY_POINT, MessageError, SpecError, TaskSpec
 
 MODES = ("observation", "timer")
 # Reliable, and nothing dropped while the node falls behind (the writer is slowed instead).
@@ -128,6 +128,7 @@ class PolicyServer(LifecycleNode):
             self.guard = CommandGuard(spec, checkpoint, self.param("safe_command"), float(self.param("stale_periods")))
             # A custom type needs its interface package built and sourced: say which is missing.
             self.command_class = message_class(spec.action.type)
+            self.point_class = message_class(JOINT_TRAJECTORY_POINT) if spec.action.point_field else None
             observation_classes = {src.topic: message_class(src.type) for src in spec.observation}
         except (CheckpointError, PolicyMismatch, SpecError, ValueError, LookupError) as exc:
             log.error(str(exc))
@@ -188,10 +189,18 @@ class PolicyServer(LifecycleNode):
             self.timer = None
             decision = self.guard.fallback(why)
             if decision.command is not None:
-                self.command_pub.publish(self.spec.action_message(decision.command, self.command_class))
+                self.command_pub.publish(self.command_message(decision.command))
             self.publish_diagnostics(decision, "inactive")
         sent = "sent nothing" if decision.command is None else f"sent the safe command ({self.guard.safe_command})"
         self.get_logger().info(f"inactive ({why}): {sent}")
+
+    def command_message(self, command):
+        """The command as the action topic's type: a JointTrajectory's one point a control
+        period ahead (its stamp 0: start now); another stamped type stamped with the time now."""
+        msg = self.spec.action_message(command, self.command_class, self.point_class)
+        if self.spec.action.has_header and not self.spec.action.point_field:
+            msg.header.stamp = self.get_clock().now().to_msg()
+        return msg
 
     def release(self) -> None:
         for sub in self.subscriptions_made:
@@ -266,7 +275,7 @@ class PolicyServer(LifecycleNode):
                 problem, kind = f"stale topics (older than their max_age_s): {', '.join(stale)}", STALE
         decision = self.guard.decide(obs, now, problem, kind, stamp_ns)
         if decision.command is not None:
-            self.command_pub.publish(self.spec.action_message(decision.command, self.command_class))
+            self.command_pub.publish(self.command_message(decision.command))
             if self.comparison is None and self.command_pub.get_subscription_count() == 0:
                 self.assembler.emit_again()  # the command is lost: answer the state's resent copy
         if self.comparison is not None and (obs is not None or kind == INVALID):  # not the watchdog's cycles

@@ -130,7 +130,7 @@ class Recorder(Node):
         if self.orderer is None:
             self.queue.put([(topic, self.get_clock().now().nanoseconds, cdr)])
         else:
-            stamp = header_stamp_ns(cdr) if stamped else None
+            stamp = (header_stamp_ns(cdr) or None) if stamped else None  # stamp 0: "now", no time of its own
             self.queue.put((int(info["source_timestamp"]), topic, stamp, cdr))
 
     def write_loop(self) -> None:

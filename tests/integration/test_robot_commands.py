@@ -1,0 +1,41 @@
+"""policy_server commands an arm as ros2_control's joint_trajectory_controller takes it, over real DDS."""
+
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
+
+from oil_nodes import procs
+from oil_nodes.ingest import ingest
+from oil_nodes.train import train
+from robot_bags import ARM_TRAJECTORY_SPEC, write_trajectory_bag
+from rosutil import ros_node, spin_until
+
+RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def test_policy_server_sends_one_trajectory_point_a_period_ahead(tmp_path, ros_domain):
+    spec = tmp_path / "arm.yaml"
+    spec.write_text(ARM_TRAJECTORY_SPEC)
+    ingest([write_trajectory_bag(tmp_path / "arm_bag")], spec, tmp_path / "arm.oilds")
+    checkpoint = train(tmp_path / "arm.oilds", "bc", tmp_path / "arm.safetensors", {"steps": 50})["checkpoint"]
+    server = procs.start("policy_server", {"checkpoint": str(checkpoint)}, tmp_path / "policy_server.log")
+    try:
+        with ros_node("arm", ros_domain) as (node, executor):
+            state = node.create_publisher(JointState, "/joint_states", RELIABLE)
+            got = []
+            node.create_subscription(JointTrajectory, "/arm_controller/joint_trajectory", got.append, RELIABLE)
+
+            def send():
+                js = JointState(name=["elbow", "shoulder"], position=[0.3, -0.1], velocity=[0.0, 0.0])
+                js.header.stamp = node.get_clock().now().to_msg()
+                state.publish(js)
+
+            assert spin_until(executor, lambda: bool(got), 120.0, step=send), (tmp_path / "policy_server.log").read_text()
+    finally:
+        procs.stop(server)
+    msg = got[-1]
+    assert list(msg.joint_names) == ["shoulder", "elbow"] and len(msg.points) == 1
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (0, 0)  # start now
+    point = msg.points[0]
+    assert (point.time_from_start.sec, point.time_from_start.nanosec) == (0, 20_000_000)  # one period at 50 Hz
+    assert len(point.positions) == 2 and all(-2.0 <= p <= 2.0 for p in point.positions)
