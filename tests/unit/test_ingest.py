@@ -253,7 +253,10 @@ def test_truncated_and_corrupt_bags(tmp_path):
             data[len(data) // 3: len(data) // 3 + 4096] = b"\xff" * 4096
         f.write_bytes(bytes(data))
         message = assert_fails(tmp_path, [bag], CONFIG / "reacher.yaml", f"bag {bag}: ")
-        assert "cannot read" in message or "is corrupt" in message, message
+        if kind == "truncated":  # its end is missing, as a killed recorder leaves a file
+            assert "has no mcap footer" in message and "--recover" in message, message
+        else:
+            assert "cannot read" in message or "is corrupt" in message, message
     db3 = tmp_path / "truncated_db3"
     shutil.copytree(BAGS / "reacher_mixed_db3", db3)
     f = next(db3.glob("*.db3"))

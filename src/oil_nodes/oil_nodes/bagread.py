@@ -30,7 +30,7 @@ from oil_nodes.spec import load_yaml
 Batch = tuple[str, Sequence[int], Sequence[bytes]]  # topic, log times, raw messages
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_DATA_END = 0x04, 0x05, 0x06, 0x0F
+OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_DATA_END = 0x03, 0x04, 0x05, 0x06, 0x0F
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _RECORD = struct.Struct("<BQ")
 _MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
@@ -38,6 +38,33 @@ _MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish tim
 
 class UnsupportedBag(Exception):
     """This reader does not handle the bag; use the general one."""
+
+
+class TruncatedBag(ValueError):
+    """An mcap file ends inside a record (its recorder was killed): ``at`` bytes of ``size`` are intact."""
+
+    def __init__(self, path: Path, at: int, size: int):
+        super().__init__(f"{path.name} ends inside a record at byte {at} of {size} (the recording did not finish)")
+        self.path, self.at, self.size = path, at, size
+
+
+def unfinished(bag: Path) -> str:
+    """Why ``bag`` looks like a recording that did not finish, or '': an mcap file
+    without its end magic (the footer is written last), or a rosbag2 folder's
+    storage file (``<folder>/<folder>_N.db3``) without the metadata.yaml beside it
+    that rosbag2 writes when it closes a bag."""
+    files = [bag] if bag.is_file() else sorted(bag.glob("*.mcap")) + sorted(bag.glob("*.db3"))
+    for f in files:
+        if f.suffix == ".mcap":
+            size = f.stat().st_size
+            with open(f, "rb") as fh:
+                fh.seek(max(0, size - len(MCAP_MAGIC)))
+                if size < 2 * len(MCAP_MAGIC) or fh.read() != MCAP_MAGIC:
+                    return f"{f.name} has no mcap footer: the recording did not finish"
+        elif f.suffix == ".db3" and f.stem.rpartition("_")[0] == f.parent.name and \
+                not (f.parent / "metadata.yaml").is_file():
+            return f"{f.parent}/ has {f.name} but no metadata.yaml: the recording did not finish"
+    return ""
 
 
 def storage_files(bag: Path) -> tuple[str, list[Path]]:
@@ -54,14 +81,16 @@ def metadata(bag: Path) -> dict:
     return load_yaml((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
 
 
-def read_batches(bag: Path, topics: set[str]) -> Iterator[Batch]:
-    """Batches of raw messages of ``topics``, each file's in log-time order."""
+def read_batches(bag: Path, topics: set[str], recovered: dict | None = None) -> Iterator[Batch]:
+    """Batches of raw messages of ``topics``, each file's in log-time order. With
+    ``recovered`` (a dict) a truncated mcap file gives its intact records and
+    says in ``recovered`` how much of it was intact; without, it raises TruncatedBag."""
     storage, files = storage_files(bag)
     for path in files:
         if storage == "sqlite3":
             yield from _sqlite_batches(path, topics)
         elif storage == "mcap":
-            yield from _mcap_batches(path, topics)
+            yield from _mcap_batches(path, topics, recovered)
         else:
             raise UnsupportedBag(f"storage {storage}")
 
@@ -107,16 +136,69 @@ def _string(buf: bytes, pos: int) -> tuple[str, int]:
     return buf[pos + 4:pos + 4 + n].decode(), pos + 4 + n
 
 
-def _mcap_batches(path: Path, topics: set[str]) -> Iterator[Batch]:
+def _scan_record(scan: dict, op: int, buf, body: int) -> None:
+    """Schemas (id -> (name, text)), channels (id -> (topic, schema id)) and message counts per channel."""
+    if op == OP_SCHEMA:
+        sid = _U16.unpack_from(buf, body)[0]
+        name, p = _string(buf, body + 2)
+        _, p = _string(buf, p)  # encoding
+        n = _U32.unpack_from(buf, p)[0]
+        scan["schemas"][sid] = (name, bytes(buf[p + 4:p + 4 + n]).decode())
+    elif op == OP_CHANNEL:
+        cid, sid = _U16.unpack_from(buf, body)[0], _U16.unpack_from(buf, body + 2)[0]
+        scan["channels"][cid] = (_string(buf, body + 4)[0], sid)
+    elif op == OP_MESSAGE:
+        cid = _U16.unpack_from(buf, body)[0]
+        scan["counts"][cid] = scan["counts"].get(cid, 0) + 1
+
+
+class McapScan:
+    """What ingest needs of an mcap file whose end is missing (rosbags' reader needs
+    the footer): its connections and a type store with its schemas, from the
+    records before the first one the file ends inside."""
+
+    def __init__(self, path: Path, typestore):
+        from rosbags.typesys import get_types_from_msg
+
+        scan: dict = {"schemas": {}, "channels": {}, "counts": {}}
+        with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            try:
+                for _ in _mcap_records(data, set(), path, scan):
+                    pass
+            except TruncatedBag:
+                pass
+        self.typestore = typestore
+        found: dict[str, Connection] = {}
+        for cid, (topic, sid) in scan["channels"].items():
+            name, text = scan["schemas"].get(sid, ("", ""))
+            if name and name not in typestore.fielddefs and text:
+                typestore.register(get_types_from_msg(text, name))
+            conn = found.setdefault(topic, Connection(topic, name, 0))
+            conn.msgcount += scan["counts"].get(cid, 0)
+        self.connections = list(found.values())
+
+    def close(self) -> None:
+        pass
+
+
+def _mcap_batches(path: Path, topics: set[str], recovered: dict | None = None) -> Iterator[Batch]:
     with open(path, "rb") as f:
         if path.stat().st_size < len(MCAP_MAGIC) or f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise UnsupportedBag("not an mcap file")
         # Mapped, not read: memory holds one chunk at a time, not the file.
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
-            yield from _mcap_records(data, topics)
+            try:
+                yield from _mcap_records(data, topics, path)
+            except TruncatedBag as exc:
+                if recovered is None:
+                    raise
+                recovered.update(file=path.name, intact_bytes=exc.at, file_bytes=exc.size)
 
 
-def _mcap_records(data, topics: set[str]) -> Iterator[Batch]:
+def _mcap_records(data, topics: set[str], path: Path, scan: dict | None = None) -> Iterator[Batch]:
+    """Batches of the wanted topics' messages, record after record; a record that
+    the file ends inside raises TruncatedBag after the intact ones. ``scan``
+    (a dict) collects the schemas, channels and message counts seen."""
     channels: dict[int, str] = {}  # wanted channel id -> topic
 
     def walk(buf: bytes, pos: int, end: int, out: dict[int, tuple[list, list]]) -> int:
@@ -124,6 +206,8 @@ def _mcap_records(data, topics: set[str]) -> Iterator[Batch]:
             op, length = _RECORD.unpack_from(buf, pos)
             body = pos + 9
             pos = body + length
+            if scan is not None:
+                _scan_record(scan, op, buf, body)
             if op == OP_MESSAGE:
                 cid, _, log_time, _ = _MESSAGE.unpack_from(buf, body)
                 if cid in channels:
@@ -150,10 +234,14 @@ def _mcap_records(data, topics: set[str]) -> Iterator[Batch]:
     pos, end = len(MCAP_MAGIC), len(data)
     while pos < end:
         out: dict[int, tuple[list, list]] = {}
+        if pos + 9 > end:
+            raise TruncatedBag(path, pos, end)
         op, length = _RECORD.unpack_from(data, pos)
         nxt = pos + 9 + length
         if op == OP_DATA_END:
             break
+        if nxt > end:
+            raise TruncatedBag(path, pos, end)
         walk(data, pos, nxt, out)
         pos = nxt
         for cid, (times, raws) in out.items():

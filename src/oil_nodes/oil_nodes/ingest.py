@@ -170,6 +170,7 @@ class BagData:
     counts: Counts = field(default_factory=Counts)
     message_counts: dict[str, int] = field(default_factory=dict)
     reader_used: str = ""
+    recovered: dict | None = None
 
     def __post_init__(self) -> None:
         # Rewards of a window by difference of cumulative sums, computed once.
@@ -312,19 +313,28 @@ def _rate(times: np.ndarray) -> float:
 class BagReader:
     """Reads one bag's spec topics; every error names the bag."""
 
-    def __init__(self, path: Path, spec: TaskSpec, typestore):
-        self.path, self.spec, self.typestore = path, spec, typestore
+    def __init__(self, path: Path, spec: TaskSpec, typestore, recover: bool = False):
+        self.path, self.spec, self.typestore, self.recover = path, spec, typestore, recover
+        self.recovered: dict | None = None  # an unfinished recording read with recover: why, and what was intact
 
     def fail(self, why: str) -> IngestError:
         return IngestError(f"bag {self.path}: {why}")
 
     def read(self) -> BagData:
+        why = bagread.unfinished(self.path)
+        if why and not self.recover:
+            raise self.fail(f"{why}; `ingest --recover` reads what it holds and reports what was lost")
+        self.recovered = {"why": why} if why else None
         try:
             try:
                 reader = bagread.SqliteBag(self.path, self.typestore)
             except bagread.UnsupportedBag:
-                reader = AnyReader([self.path], default_typestore=self.typestore)
-                reader.open()
+                if why:  # rosbags' reader needs the footer that a killed recorder never wrote
+                    reader = bagread.McapScan(self.path if self.path.is_file() else bagread.storage_files(self.path)[1][0],
+                                              self.typestore)
+                else:
+                    reader = AnyReader([self.path], default_typestore=self.typestore)
+                    reader.open()
         except Exception as exc:  # rosbags raises several types for corrupt or truncated files
             raise self.fail(f"cannot read ({type(exc).__name__}: {exc})") from None
         try:
@@ -352,7 +362,7 @@ class BagReader:
         try:
             bagread.storage_files(self.path)
             self.reader_used = "oil"
-            return bagread.read_batches(self.path, set(conns))
+            return bagread.read_batches(self.path, set(conns), self.recovered)
         except bagread.UnsupportedBag:
             self.reader_used = "rosbags"
         return ((conn.topic, [t], [raw]) for conn, t, raw in
@@ -432,7 +442,7 @@ class BagReader:
         for c in reader.connections:
             message_counts[c.topic] = message_counts.get(c.topic, 0) + c.msgcount
         return BagData(self.path, obs, action, reward, events, int(min(t[0] for t in times)),
-                       int(max(t[-1] for t in times)), counts, message_counts, self.reader_used)
+                       int(max(t[-1] for t in times)), counts, message_counts, self.reader_used, self.recovered)
 
 
 # --------------------------------------------------------------------------
@@ -548,8 +558,13 @@ def _gc_paused():
 
 
 def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: str | Path,
-           progress: Callable[[str], None] | None = None, expert: Iterable[str | Path] = ()) -> dict:
+           progress: Callable[[str], None] | None = None, expert: Iterable[str | Path] = (),
+           recover: bool = False) -> dict:
     """Bags -> dataset at ``output`` (written atomically). Returns the report.
+
+    A recording that did not finish (an mcap file without its footer, a rosbag2
+    folder without metadata.yaml) is refused unless ``recover``: then every intact
+    record is read, and the report's ``recovered`` says, per bag, how much was lost.
 
     Every episode of the ``expert`` bags is labelled expert (the user vouches
     for them), whatever their episode events say; the other bags' labels come
@@ -565,14 +580,16 @@ def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: st
     say = progress or (lambda _: None)
     columns: dict[str, list[np.ndarray]] = {k: [] for k in
                                             ("observations", "actions", "rewards", "terminals", "timeouts", "stale", "timestamps")}
-    episodes, provenance, counts = [], [], Counts()
+    episodes, provenance, counts, recovered = [], [], Counts(), []
     rates: dict[str, list[float]] = {}
     start = 0
     for b, path in enumerate(bags):
         # Bags without embedded definitions (older sqlite3) fall back to Jazzy's, pinned.
         with _gc_paused():
-            bag = BagReader(path, spec, msgtypes.store_with(spec.custom_types())).read()
+            bag = BagReader(path, spec, msgtypes.store_with(spec.custom_types()), recover).read()
         counts.add(bag.counts)
+        if bag.recovered is not None:
+            recovered.append({"bag": str(path), **bag.recovered, "messages_read": sum(bag.message_counts.values())})
         for src, stream in zip(spec.observation, bag.observations):
             rates.setdefault(src.topic, []).append(stream.rate_hz)
         rates.setdefault(spec.action.topic, []).append(bag.action.rate_hz)
@@ -597,6 +614,8 @@ def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: st
                           f"({counts.__dict__})")
     arrays = {k: np.concatenate(v) for k, v in columns.items()}
     report = make_report(spec, episodes, counts, rates, len(bags))
+    if recovered:
+        report["recovered"] = recovered
     write_dataset(output, spec, arrays, episodes, provenance, report)
     return report
 
@@ -627,4 +646,8 @@ def format_report(report: dict) -> str:
     lines.append("dropped/repaired: " + (", ".join(f"{k} {v}" for k, v in nonzero.items()) or "nothing"))
     lines.append(f"topic rates (spec {r['spec_rate_hz']:g} Hz): "
                  + ", ".join(f"{t} {v:.1f} Hz" if v else f"{t} n/a" for t, v in r["rates_hz"].items()))
+    for rec in r.get("recovered", []):
+        lost = (f"{rec['file_bytes'] - rec['intact_bytes']} of {rec['file_bytes']} bytes of {rec['file']} lost"
+                if "intact_bytes" in rec else "rows not committed before the stop are lost (not countable)")
+        lines.append(f"recovered {rec['bag']}: {rec['why']}; {rec['messages_read']} message(s) read, {lost}")
     return "\n".join(lines)

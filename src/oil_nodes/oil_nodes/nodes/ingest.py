@@ -13,7 +13,10 @@ with ``--keep-bag``) and ingests that bag with the offline code, so both give
 the same transitions for the same messages. Prints a progress line per bag
 and the report (episodes, transitions, labels, returns, what was dropped or
 repaired, topic rates). Exit 1 with a message naming the bag, topic or field
-on bad input; the dataset is then not written at all.
+on bad input; the dataset is then not written at all. A recording that did
+not finish (a killed recorder: an mcap without its footer, a rosbag2 folder
+without metadata.yaml) is refused unless ``--recover``, which reads every
+intact record and reports what was lost.
 """
 
 import argparse
@@ -79,6 +82,8 @@ def main(argv=None) -> int:
     parser.add_argument("-o", "--output", type=Path, required=True, help="dataset directory to write (*.oilds)")
     parser.add_argument("--expert", nargs="+", default=[], metavar="BAG",
                         help="bags whose episodes are all expert demonstrations (labelled expert)")
+    parser.add_argument("--recover", action="store_true",
+                        help="read recordings that did not finish (a killed recorder): every intact record")
     argv = list(sys.argv[1:] if argv is None else argv)
     cut = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
     args, ros_args = parser.parse_args(argv[:cut]), ["ingest"] + argv[cut:]
@@ -90,7 +95,7 @@ def main(argv=None) -> int:
             TaskSpec.load(spec)  # a bad spec fails before any ROS set-up
             return live(spec, args.output, args.episodes, args.keep_bag, ros_args)
         report = ingest(args.bags, spec, args.output, progress=lambda line: print(line, flush=True),
-                        expert=args.expert)
+                        expert=args.expert, recover=args.recover)
     except (IngestError, SpecError, MessageError, DatasetError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

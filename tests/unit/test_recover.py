@@ -1,0 +1,88 @@
+"""Recordings that did not finish (a killed recorder): refused with a pointer to --recover, then recovered."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from conftest import CONFIG, REPO
+from oil_nodes.dataset import Dataset
+from oil_nodes.ingest import IngestError, format_report, ingest
+from oil_nodes.nodes import ingest as ingest_cli
+
+SPEC = CONFIG / "reacher.yaml"
+
+
+def truncated_mcap(tmp_path, fraction):
+    """The bundled reacher bag as a killed mcap recorder leaves it: in small zstd chunks, as a
+    recorder flushes them, the file cut short (no footer, the last chunk broken), in a rosbag2
+    folder without metadata.yaml."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    src = REPO / "bags" / "reacher_mixed_mcap" / "reacher_mixed_mcap.mcap"
+    chunked = tmp_path / "chunked.mcap"
+    with open(src, "rb") as f, open(chunked, "wb") as out:
+        reader = make_reader(f)
+        header, summary = reader.get_header(), reader.get_summary()
+        writer = Writer(out, chunk_size=8192, compression=CompressionType.ZSTD)
+        writer.start(header.profile, header.library)
+        schemas = {i: writer.register_schema(s.name, s.encoding, s.data) for i, s in summary.schemas.items()}
+        channels = {i: writer.register_channel(c.topic, c.message_encoding, schemas[c.schema_id], c.metadata)
+                    for i, c in summary.channels.items()}
+        for _, channel, msg in reader.iter_messages():
+            writer.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        writer.finish()
+    folder = tmp_path / "run"
+    folder.mkdir()
+    data = chunked.read_bytes()
+    (folder / "run_0.mcap").write_bytes(data[: int(len(data) * fraction)])
+    return folder, len(data)
+
+
+def test_a_truncated_mcap_is_refused_then_its_intact_chunks_are_read(tmp_path, capsys):
+    folder, size = truncated_mcap(tmp_path, 0.6)
+    full = tmp_path / "full.oilds"
+    ingest([tmp_path / "chunked.mcap"], SPEC, full)
+    with pytest.raises(IngestError, match=r"run_0.mcap has no mcap footer: the recording did not finish; "
+                                          r"`ingest --recover` reads what it holds"):
+        ingest([folder], SPEC, tmp_path / "cut.oilds")
+    assert not (tmp_path / "cut.oilds").exists()
+    report = ingest([folder], SPEC, tmp_path / "cut.oilds", recover=True)
+    rec = report["recovered"][0]
+    assert rec["file"] == "run_0.mcap" and rec["file_bytes"] == int(size * 0.6) and 0 < rec["intact_bytes"] < rec["file_bytes"]
+    cut, whole = Dataset.load(tmp_path / "cut.oilds"), Dataset.load(full)
+    assert 0 < cut.num_episodes < whole.num_episodes
+    # What was recovered is what the full bag holds: its first episodes, and of the one the
+    # recorder was in when it died, the steps before (no END marker: "unterminated").
+    n = sum(e.length for e in cut.episodes)
+    lengths = [e.length for e in cut.episodes]
+    assert lengths[:-1] == [e.length for e in whole.episodes[: cut.num_episodes - 1]]
+    assert cut.episodes[-1].outcome == "unterminated" and lengths[-1] <= whole.episodes[cut.num_episodes - 1].length
+    np.testing.assert_array_equal(cut.observations, whole.observations[:n])
+    np.testing.assert_array_equal(cut.actions, whole.actions[:n])
+    assert f"{rec['file_bytes'] - rec['intact_bytes']} of {rec['file_bytes']} bytes of run_0.mcap lost" in format_report(report)
+    assert ingest_cli.main([str(folder), "--task", "reacher", "-o", str(tmp_path / "cli.oilds")]) == 1
+    assert "--recover" in capsys.readouterr().err
+    assert ingest_cli.main([str(folder), "--task", "reacher", "-o", str(tmp_path / "cli.oilds"), "--recover"]) == 0
+    assert "recovered" in capsys.readouterr().out
+
+
+def test_a_db3_folder_without_metadata_is_refused_then_read(tmp_path):
+    src = REPO / "bags" / "reacher_mixed_db3"
+    folder = tmp_path / "run"
+    folder.mkdir()
+    shutil.copy(next(src.glob("*.db3")), folder / "run_0.db3")  # the recorder died before writing metadata.yaml
+    with pytest.raises(IngestError, match=r"has run_0.db3 but no metadata.yaml: the recording did not finish; "
+                                          r"`ingest --recover`"):
+        ingest([folder], SPEC, tmp_path / "x.oilds")
+    report = ingest([folder], SPEC, tmp_path / "x.oilds", recover=True)
+    ingest([src], SPEC, tmp_path / "full.oilds")
+    a, b = Dataset.load(tmp_path / "x.oilds"), Dataset.load(tmp_path / "full.oilds")
+    np.testing.assert_array_equal(a.observations, b.observations)  # every committed row is there
+    assert "not countable" in format_report(report)
+
+
+def test_a_loose_db3_file_is_not_taken_for_an_unfinished_recording(tmp_path):
+    shutil.copy(next((REPO / "bags" / "reacher_mixed_db3").glob("*.db3")), tmp_path / "monday.db3")
+    ingest([tmp_path / "monday.db3"], SPEC, tmp_path / "x.oilds")  # no error, no flag needed
