@@ -31,12 +31,17 @@ fi
 # 2. The colcon workspace (ros2_ws/src -> ../src). Python sources are
 # symlinked (--symlink-install), so only build files and new files need a rebuild.
 set +u; . scripts/env.sh; set -u
-want=$( { find src -type f ! -name '*.pyc' ! -path '*/__pycache__/*' | sort;
-          find src -type f \( -name '*.msg' -o -name '*.srv' -o -name '*.action' -o -name '*.txt' \
+# Interface packages that PyPI lacks (tf2_msgs: /tf, /tf_static) are built from
+# scripts/interfaces/ only where no other install has them (a ROS install does).
+bases="src"
+tf2=$("$VENV/bin/python" -c "import importlib.util as u; s = u.find_spec('tf2_msgs'); print(s.origin if s else '')" 2>/dev/null || true)
+if [ -z "$tf2" ] || [[ "$tf2" == "$ROOT/ros2_ws/"* ]]; then bases="src ../scripts/interfaces"; fi
+want=$( { echo "$bases"; find src scripts/interfaces -type f ! -name '*.pyc' ! -path '*/__pycache__/*' | sort;
+          find src scripts/interfaces -type f \( -name '*.msg' -o -name '*.srv' -o -name '*.action' -o -name '*.txt' \
                -o -name '*.xml' -o -name 'setup.py' -o -name 'setup.cfg' -o -name '*.yaml' \) | sort | xargs cat; } | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$STAMPS/workspace" 2>/dev/null)" != "$want" ] || [ ! -f ros2_ws/install/local_setup.bash ]; then
   step "building the colcon workspace in ros2_ws/"
-  (cd ros2_ws && colcon --log-base log build --base-paths src --symlink-install \
+  (cd ros2_ws && colcon --log-base log build --base-paths $bases --symlink-install \
       --event-handlers console_cohesion- summary+ \
       --cmake-args -DPython3_EXECUTABLE="$VENV/bin/python" -DBUILD_TESTING=OFF)
   echo "$want" > "$STAMPS/workspace"

@@ -1,6 +1,7 @@
 """Bags shaped like a real robot's logs, written for the tests (shared by unit and integration tests)."""
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from oil_nodes import msgtypes
 from oil_nodes.bagio import BagWriter
@@ -53,6 +54,88 @@ def write_trajectory_bag(path, points="one"):
             header=H(stamp=Time(sec=0, nanosec=0), frame_id=""), joint_names=["elbow", "shoulder"],
             points={"one": [point], "two": [point, later], "mixed": [point, later] if t % 2 else [point]}[points]),
             "trajectory_msgs/msg/JointTrajectory"))
+    bag.close()
+    return path
+
+
+
+
+# A TF tree: base_link -> camera (static), base_link -> arm (moving), arm -> tool (moving, every other step).
+TF_STEPS, TF_T0 = 30, 2_000_000_000
+TF_SPEC = """
+version: 1
+task: tf_arm
+rate_hz: 50
+observation:
+  - tf: {parent: camera, child: tool}
+    max_age_s: 0.05
+  - tf: {parent: base_link, child: arm}
+    fields: [position.x, orientation.z]
+action:
+  topic: /cmd
+  type: std_msgs/msg/Float64MultiArray
+  size: 1
+  low: [-1]
+  high: [1]
+episodes: {from: per_bag}
+"""
+
+
+def camera_in_base():
+    return np.array([0.0, 0.2, 1.0]), Rotation.from_euler("z", 90, degrees=True)
+
+
+def arm_in_base(t):
+    return np.array([0.01 * t, 0.0, 0.0]), Rotation.from_euler("z", 0.1 * t)
+
+
+def tool_in_arm(t):  # published every other step: as of an odd step, the even step before
+    t -= t % 2
+    return np.array([0.5, 0.0, 0.02 * t]), Rotation.from_euler("x", 0.05 * t)
+
+
+def matrix(p, r):
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = r.as_matrix(), p
+    return m
+
+
+def expected_tool_in_camera(t):
+    m = np.linalg.inv(matrix(*camera_in_base())) @ matrix(*arm_in_base(t)) @ matrix(*tool_in_arm(t))
+    q = Rotation.from_matrix(m[:3, :3]).as_quat(canonical=True)
+    return np.concatenate([m[:3, 3], q])
+
+
+def transform(store, parent, child, ns, p, r):
+    T = store.types
+    stamp = T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)
+    q = r.as_quat()
+    return T["geometry_msgs/msg/TransformStamped"](
+        header=T["std_msgs/msg/Header"](stamp=stamp, frame_id=parent), child_frame_id=child,
+        transform=T["geometry_msgs/msg/Transform"](
+            translation=T["geometry_msgs/msg/Vector3"](x=p[0], y=p[1], z=p[2]),
+            rotation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])))
+
+
+def write_tf_bag(path, gap_after=None):
+    store = msgtypes.typestore()
+    tf = store.types["tf2_msgs/msg/TFMessage"]
+    bag = BagWriter(path, "mcap", store)
+    for topic, msgtype in (("/tf", "tf2_msgs/msg/TFMessage"), ("/tf_static", "tf2_msgs/msg/TFMessage"),
+                           ("/cmd", "std_msgs/msg/Float64MultiArray")):
+        bag.add_topic(topic, msgtype)
+    bag.open()
+    bag.write("/tf_static", TF_T0 - 10**9, store.serialize_cdr(
+        tf(transforms=[transform(store, "base_link", "camera", 0, *camera_in_base())]), "tf2_msgs/msg/TFMessage"))
+    for t in range(TF_STEPS):
+        ns = TF_T0 + t * PERIOD_NS
+        moving = [transform(store, "base_link", "arm", ns, *arm_in_base(t))]
+        if t % 2 == 0 and (gap_after is None or t <= gap_after):
+            moving.append(transform(store, "/arm", "tool", ns, *tool_in_arm(t)))  # a leading slash, as tf1 wrote
+        bag.write("/tf", ns, store.serialize_cdr(tf(transforms=moving), "tf2_msgs/msg/TFMessage"))
+        cmd = store.types["std_msgs/msg/Float64MultiArray"](
+            layout=store.types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0), data=np.array([0.1]))
+        bag.write("/cmd", ns, store.serialize_cdr(cmd, "std_msgs/msg/Float64MultiArray"))
     bag.close()
     return path
 

@@ -41,7 +41,8 @@ from rosbags.highlevel import AnyReader
 from oil_nodes import bagread, msgtypes
 from oil_nodes.cdr import BatchDecoder, CdrDecodeError, RaggedFieldError
 from oil_nodes.dataset import EpisodeInfo, write_dataset
-from oil_nodes.spec import EPISODE_EVENT, MessageError, TaskSpec, TopicFields
+from oil_nodes.spec import EPISODE_EVENT, POSE_FIELDS, TF_MESSAGE, TF_TOPICS, MessageError, TaskSpec, TopicFields
+from oil_nodes.tf import TfError, TfTree
 
 BAG_SUFFIXES = (".mcap", ".db3")
 START, END = 0, 1
@@ -144,6 +145,7 @@ class Stream:
     times: np.ndarray
     values: np.ndarray
     rate_hz: float = float("nan")
+    fresh_times: np.ndarray | None = None  # how old each value is, where not its time (a frame's pose)
 
 
 @dataclass(frozen=True)
@@ -386,6 +388,25 @@ class BagReader:
             times, values = times[~bad], values[~bad]
         return Stream(times, values, _rate(times))
 
+    def _tf_tree(self, typestore, raws: dict[str, list[bytes]]) -> TfTree:
+        tree = TfTree()
+        for topic, items in raws.items():
+            for k, raw in enumerate(items):
+                try:
+                    tree.add_message(typestore.deserialize_cdr(raw, TF_MESSAGE), static=topic == "/tf_static")
+                except Exception as exc:  # rosbags raises several types for corrupt messages
+                    raise self.fail(f"topic {topic}: message {k} is corrupt ({type(exc).__name__}: {exc})") from None
+        return tree
+
+    def _tf_stream(self, tree: TfTree, src, key: str) -> Stream:
+        """A frame's pose at every change of its path through the tree."""
+        try:
+            times, poses, fresh = tree.series(*src.frames)
+        except TfError as exc:
+            raise self.fail(f"{key}: {exc}") from None
+        columns = [POSE_FIELDS.index(f) for f in src.fields]
+        return Stream(times, src.finish(poses[:, columns]), _rate(times), fresh)
+
     def _events(self, typestore, raws: list[bytes]) -> list[Event]:
         topic = self.spec.episodes.topic
         names = ["event", "label", "outcome", "source", "seed"]
@@ -404,14 +425,23 @@ class BagReader:
         if not reader.connections or sum(c.msgcount for c in reader.connections) == 0:
             raise self.fail("the bag is empty (no messages)")
         # Check every topic first, then read the bag once for all of them.
-        wanted = [(src.topic, src.type, f"observation[{i}]") for i, src in enumerate(spec.observation)]
+        wanted = [(src.topic, src.type, f"observation[{i}]") for i, src in enumerate(spec.observation)
+                  if not src.is_tf]
         wanted.append((spec.action.topic, spec.action.type, "action"))
         if spec.reward is not None:
             wanted.append((spec.reward.topic, spec.reward.type, "reward"))
         if spec.episodes.source == "episode_events":
             wanted.append((spec.episodes.topic, EPISODE_EVENT, "episodes"))
         conns = {topic: self._connections(reader, topic, msgtype, key) for topic, msgtype, key in wanted}
-        sources = {src.topic: (src, f"observation[{i}]") for i, src in enumerate(spec.observation)}
+        if spec.tf_entries:  # frames' poses: /tf, /tf_static or both
+            present = {c.topic for c in reader.connections}
+            tf_topics = [t for t in TF_TOPICS if t in present]
+            if not tf_topics:
+                i = spec.observation.index(spec.tf_entries[0])
+                raise self.fail(f"observation[{i}] (frame {'/'.join(spec.tf_entries[0].frames)}): the bag has "
+                                f"neither /tf nor /tf_static")
+            conns.update({t: self._connections(reader, t, TF_MESSAGE, "tf") for t in tf_topics})
+        sources = {src.topic: (src, f"observation[{i}]") for i, src in enumerate(spec.observation) if not src.is_tf}
         sources[spec.action.topic] = (spec.action, "action")
         if spec.reward is not None:
             sources[spec.reward.topic] = (TopicFields(spec.reward.topic, spec.reward.type, (spec.reward.field,)), "reward")
@@ -421,12 +451,17 @@ class BagReader:
         except ValueError as exc:
             raise self.fail(str(exc)) from None
         event_raws: list[bytes] = []
+        tf_raws: dict[str, list[bytes]] = {t: [] for t in TF_TOPICS}
         for topic, times, raws in self._batches(reader, conns):
             if topic in buffers:
                 buffers[topic].add(times, raws)
+            elif topic in tf_raws:
+                tf_raws[topic] += raws
             else:
                 event_raws += raws
-        obs = [self._stream(buffers[src.topic], f"observation[{i}]", counts) for i, src in enumerate(spec.observation)]
+        tree = self._tf_tree(reader.typestore, tf_raws) if spec.tf_entries else None
+        obs = [self._tf_stream(tree, src, f"observation[{i}]") if src.is_tf else
+               self._stream(buffers[src.topic], f"observation[{i}]", counts) for i, src in enumerate(spec.observation)]
         action = self._stream(buffers[spec.action.topic], "action", counts)
         reward = self._stream(buffers[spec.reward.topic], "reward", counts) if spec.reward is not None else None
         events = []
@@ -503,7 +538,8 @@ def sample_episode(bag: BagData, span: EpisodeSpan, spec: TaskSpec, counts: Coun
         idx = np.searchsorted(stream.times, grid, side="right") - 1  # latest at or before t_k
         parts.append(stream.values[np.maximum(idx, 0)])
         if src.max_age_s is not None:
-            stale |= (grid - stream.times[np.maximum(idx, 0)]) > src.max_age_s * 1e9
+            fresh = stream.times if stream.fresh_times is None else stream.fresh_times
+            stale |= (grid - fresh[np.maximum(idx, 0)]) > src.max_age_s * 1e9
     observations = spec.assemble(parts)
     nxt = grid + period
     a = np.searchsorted(bag.action.times, grid, side="left")  # first command at or after t_k

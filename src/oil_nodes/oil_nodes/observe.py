@@ -11,16 +11,23 @@ Two triggers:
     two steps (DDS keeps no order across topics).
   * ``latest``: ready on every message once each topic has been seen.
 Unstamped types (no std_msgs/Header) count with their receive time.
+
+Frames (spec entries ``tf: {parent, child}``): messages on /tf and /tf_static
+feed a ``tf.TfTree``; each frame entry is then the pose from the latest
+transform of every edge on its path, as old as the oldest moving edge. They
+never complete a synchronized step on their own.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
-from oil_nodes.spec import MessageError, TaskSpec
+from oil_nodes.spec import TF_TOPICS, MessageError, TaskSpec
+from oil_nodes.tf import NEVER_STALE, TfError, TfTree
 
 TRIGGERS = ("synchronized", "latest")
 
@@ -48,17 +55,30 @@ class ObservationAssembler:
         self._stamped = {s.topic for s in spec.observation if s.has_header}
         self._last_emitted: int | None = None
         self._by_stamp: dict[int, dict[str, Any]] = {}  # synchronized: stamp -> the parts heard so far
+        self.tree = TfTree()
+        self._never_stale: set[str] = set()  # frame entries whose path is static
 
     def reset(self) -> None:
+        """Forget the topics' messages (what came before activation may be long stale);
+        static frames stay: /tf_static is latched, it does not come again."""
         self.latest.clear()
         self.stamps.clear()
         self._by_stamp.clear()
         self._last_emitted = None
+        moving = TfTree()
+        moving.edges = {c: e for c, e in self.tree.edges.items() if e.static}
+        self.tree = moving
 
     def add(self, topic: str, msg: Any, receive_ns: int) -> Observation | None:
         """Take one message; return the observation if this completes one."""
-        self.latest[topic] = msg
-        self.stamps[topic] = stamp_ns(msg) if topic in self._stamped else receive_ns
+        if topic in TF_TOPICS and self.spec.tf_entries:
+            self.stamps[topic] = receive_ns
+            self._add_frames(msg, topic == "/tf_static", receive_ns)
+            if self.trigger == "synchronized" and self._stamped:
+                return None
+        else:
+            self.latest[topic] = msg
+            self.stamps[topic] = stamp_ns(msg) if topic in self._stamped else receive_ns
         if self.trigger == "synchronized" and topic in self._stamped:
             return self._add_synchronized(topic, msg)
         if len(self.latest) < len(self.spec.observation):
@@ -69,6 +89,20 @@ class ObservationAssembler:
             return None
         self._last_emitted = newest
         return Observation(self.spec.observation_vector(self.latest), newest)
+
+    def _add_frames(self, msg: Any, static: bool, receive_ns: int) -> None:
+        self.tree.add_message(msg, static)
+        for src in self.spec.tf_entries:
+            try:
+                pose, fresh = self.tree.lookup(*src.frames)
+            except TfError:
+                continue  # not all of its path known yet: missing_topics names it
+            p = SimpleNamespace(**dict(zip(("x", "y", "z"), pose[:3])))
+            o = SimpleNamespace(**dict(zip(("x", "y", "z", "w"), pose[3:])))
+            self.latest[src.topic] = SimpleNamespace(position=p, orientation=o)
+            if fresh == NEVER_STALE:
+                self._never_stale.add(src.topic)
+            self.stamps[src.topic] = receive_ns if fresh == NEVER_STALE else fresh
 
     def _add_synchronized(self, topic: str, msg: Any, keep: int = 16) -> Observation | None:
         """Parts are matched by stamp, not just the latest of each topic: a node that falls
@@ -106,7 +140,7 @@ class ObservationAssembler:
         """Topics whose latest message is older than their ``max_age_s`` at ``now_ns``."""
         out = []
         for src in self.spec.observation:
-            if src.max_age_s is not None and src.topic in self.stamps:
+            if src.max_age_s is not None and src.topic in self.stamps and src.topic not in self._never_stale:
                 if now_ns - self.stamps[src.topic] > src.max_age_s * 1e9:
                     out.append(src.topic)
         return out

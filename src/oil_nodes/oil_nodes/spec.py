@@ -30,6 +30,11 @@ JOINT_STATE_FIELDS = ("position", "velocity", "effort")
 JOINT_TRAJECTORY = "trajectory_msgs/msg/JointTrajectory"
 JOINT_TRAJECTORY_POINT = "trajectory_msgs/msg/JointTrajectoryPoint"
 JOINT_TRAJECTORY_FIELDS = ("positions", "velocities", "accelerations", "effort")
+# Frames: the pose of one frame in another, composed from these topics (oil_nodes.tf).
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+TF_TOPICS = ("/tf", "/tf_static")
+POSE_FIELDS = ("position.x", "position.y", "position.z",
+               "orientation.x", "orientation.y", "orientation.z", "orientation.w")
 # Layouts picked by name that the type fixes: {type: (names field, the sequence whose first element holds the values)}
 NAMED_TYPES = {JOINT_STATE: ("name", ""), JOINT_TRAJECTORY: ("joint_names", "points")}
 EPISODE_EVENT = "oil_msgs/msg/EpisodeEvent"
@@ -269,6 +274,13 @@ class ObservationSource(TopicFields):
     # (field, low, high): the field's values are clipped to [low, high] in the
     # vector, e.g. gymnasium's Hopper and Walker2d clip velocities to +-10.
     clip: tuple[tuple[str, float, float], ...] = ()
+    # A frame's pose from /tf and /tf_static: (parent frame, child frame); the entry's
+    # topic is then the name /tf/<parent>/<child>, not a topic of its own.
+    frames: tuple[str, ...] = ()
+
+    @property
+    def is_tf(self) -> bool:
+        return bool(self.frames)
 
     def _keep(self) -> np.ndarray:
         """Indices of the raw numbers that stay in the vector."""
@@ -405,6 +417,18 @@ class TaskSpec:
 
     def observation_topics(self) -> list[str]:
         return [s.topic for s in self.observation]
+
+    def input_topics(self) -> dict[str, str]:
+        """The topics the observation is read from, {topic: type}: each entry's, and
+        /tf and /tf_static for the frames' poses."""
+        out = {s.topic: s.type for s in self.observation if not s.is_tf}
+        if any(s.is_tf for s in self.observation):
+            out.update({t: TF_MESSAGE for t in TF_TOPICS})
+        return out
+
+    @property
+    def tf_entries(self) -> list["ObservationSource"]:
+        return [s for s in self.observation if s.is_tf]
 
     def observation_vector(self, latest: Mapping[str, Any]) -> np.ndarray:
         """Concatenate the latest message of every observation topic, in spec order."""
@@ -575,6 +599,18 @@ class _SpecParser:
         except Exception as exc:  # rosbags' parser raises its own error types
             raise self.fail(key, f"not a valid .msg definition: {exc}") from None
 
+    def tf_entry(self, item: dict, key: str, max_age: float | None) -> "ObservationSource":
+        """A frame's pose in another, from /tf and /tf_static: ``tf: {parent, child}``."""
+        frames = self.mapping(item["tf"], f"{key}.tf", {"parent", "child"}, ["parent", "child"])
+        parent, child = (self.string(frames[k], f"{key}.tf.{k}").lstrip("/") for k in ("parent", "child"))
+        if parent == child:
+            raise self.fail(f"{key}.tf", f"parent and child are the same frame {parent!r}")
+        fields = self.string_list(item.get("fields", list(POSE_FIELDS)), f"{key}.fields")
+        for i, f in enumerate(fields):
+            self.choice(f, f"{key}.fields[{i}]", POSE_FIELDS)
+        return ObservationSource(topic=f"/tf/{parent}/{child}", type=TF_MESSAGE, fields=fields, stamped=False,
+                                 max_age_s=max_age, frames=(parent, child))
+
     def topic_fields(self, item: dict, key: str, kind: type, **extra: Any) -> TopicFields:
         topic = self.topic(item["topic"], f"{key}.topic")
         mtype = self.msg_type(item["type"], f"{key}.type")
@@ -654,15 +690,20 @@ class _SpecParser:
         observation = []
         for i, item in enumerate(obs_items):
             key = f"observation[{i}]"
-            item = self.mapping(item, key, {"topic", "type", "joints", "names", "fields", "size", "max_age_s", "omit",
-                                            "clip"}, ["topic", "type"])
+            is_tf = isinstance(item, dict) and "tf" in item
+            item = self.mapping(item, key, {"tf", "fields", "max_age_s", "clip"} if is_tf else
+                                {"topic", "type", "joints", "names", "fields", "size", "max_age_s", "omit", "clip"},
+                                [] if is_tf else ["topic", "type"])
             if "max_age_s" not in item:
                 max_age = DEFAULT_STALE_PERIODS / rate
             elif item["max_age_s"] is None:
                 max_age = None
             else:
                 max_age = self.number(item["max_age_s"], f"{key}.max_age_s", positive=True)
-            src = self.topic_fields(item, key, ObservationSource, max_age_s=max_age)
+            if is_tf:
+                src = self.tf_entry(item, key, max_age)
+            else:
+                src = self.topic_fields(item, key, ObservationSource, max_age_s=max_age)
             omit = self.omit(item.get("omit"), f"{key}.omit", src)
             clip = self.clip(item.get("clip"), f"{key}.clip", src)
             src = ObservationSource(**{**src.__dict__, "omit": omit, "clip": clip})

@@ -32,7 +32,7 @@ import time
 import numpy as np
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 import rclpy
 
 from oil_msgs.msg import PolicyDiagnostics
@@ -48,6 +48,7 @@ from oil_nodes.spec import JOINT_TRAJECTORY_POINT, MessageError, SpecError, Task
 MODES = ("observation", "timer")
 # Reliable, and nothing dropped while the node falls behind (the writer is slowed instead).
 KEEP_EVERY = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+TF_STATIC_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class PolicyServer(LifecycleNode):
@@ -129,7 +130,7 @@ class PolicyServer(LifecycleNode):
             # A custom type needs its interface package built and sourced: say which is missing.
             self.command_class = message_class(spec.action.type)
             self.point_class = message_class(JOINT_TRAJECTORY_POINT) if spec.action.point_field else None
-            observation_classes = {src.topic: message_class(src.type) for src in spec.observation}
+            observation_classes = {topic: message_class(t) for topic, t in spec.input_topics().items()}
         except (CheckpointError, PolicyMismatch, SpecError, ValueError, LookupError) as exc:
             log.error(str(exc))
             return TransitionCallbackReturn.FAILURE
@@ -146,10 +147,11 @@ class PolicyServer(LifecycleNode):
                                                  command_qos)
         self.diagnostics_pub = self.create_publisher(PolicyDiagnostics, "~/diagnostics", STATUS_QOS)
         observation_qos = KEEP_EVERY if self.param("observation_reliable") else qos_profile_sensor_data
-        for src in spec.observation:
+        for topic, cls in observation_classes.items():
+            # /tf_static is latched (transient local): a late subscriber still gets the static frames.
+            qos = TF_STATIC_QOS if topic == "/tf_static" else observation_qos
             self.subscriptions_made.append(self.create_subscription(
-                observation_classes[src.topic], src.topic,
-                lambda msg, info, topic=src.topic: self.on_message(topic, msg, info), observation_qos))
+                cls, topic, lambda msg, info, topic=topic: self.on_message(topic, msg, info), qos))
         self.comparison = None
         if shadow:  # made last: the executor serves an observation before a command that waits with it
             self.comparison = ActionComparison(spec.action_dim)

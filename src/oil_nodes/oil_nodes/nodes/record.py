@@ -22,7 +22,7 @@ from pathlib import Path
 from ament_index_python.packages import get_package_share_directory
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from rosgraph_msgs.msg import Clock
 
@@ -70,7 +70,7 @@ def recording_typestore(types: list[str], spec: TaskSpec | None):
 
 
 def spec_topics(spec: TaskSpec) -> dict[str, str]:
-    topics = {s.topic: s.type for s in spec.observation}
+    topics = spec.input_topics()
     topics[spec.action.topic] = spec.action.type
     if spec.reward:
         topics[spec.reward.topic] = spec.reward.type
@@ -118,10 +118,14 @@ class Recorder(Node):
         # Keep every sample until it is taken: a recorder that falls behind
         # slows the publisher (reliable flow control) instead of losing data.
         qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+        # /tf_static is latched, as rosbag2 records it: the static frames published before we started.
+        latched = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
         for topic, msgtype in topics.items():
             stamped = stamped_topics[topic]
             self.create_subscription(message_class(msgtype), topic,
-                                     lambda cdr, info, t=topic, s=stamped: self.on_message(t, s, cdr, info), qos, raw=True)
+                                     lambda cdr, info, t=topic, s=stamped: self.on_message(t, s, cdr, info),
+                                     latched if topic == "/tf_static" else qos, raw=True)
         if self.sim_time and "/clock" not in topics:  # sim time ticks order the unstamped topics
             self.create_subscription(Clock, "/clock", lambda cdr, info: self.on_message(None, True, cdr, info), qos, raw=True)
         self.get_logger().info(f"recording {len(topics)} topic(s) into {p('output')} ({p('storage')})")
