@@ -10,7 +10,11 @@ of each (from the median time), their ratio, and the
 peak memory of ingest (tracemalloc, Python and NumPy allocations, measured
 in a second, untimed run) against the size of the dataset it wrote and of
 the bag, for this bag and (full run) one four times larger: a peak that
-grows with the dataset, not with the bag, is the target. Writes benchmarks/results/ingest.json, prints one JSON line.
+grows with the dataset, not with the bag, is the target. The full run also
+ingests a camera robot's bag of ``--camera-gb`` GB (default 2): the same
+topics plus 640x480 RGB images at 30 Hz that the spec does not read, in a
+process of its own, and reports its peak resident memory and Python peak
+against the bag and the dataset. Writes benchmarks/results/ingest.json, prints one JSON line.
 
     python benchmarks/ingest_bench.py [--quick] [--out PATH]
 """
@@ -78,6 +82,71 @@ def write_bag(path: Path, storage: str, steps: int) -> int:
     return n
 
 
+def write_camera_bag(path: Path, gigabytes: float) -> int:
+    """A reacher-shaped log plus /camera/image_raw (sensor_msgs/Image, 640x480 rgb8, 30 Hz) the
+    spec does not read, until the bag holds ``gigabytes``; mcap, chunks uncompressed (images do
+    not compress). Returns the control steps written."""
+    store = typestore_with({"oil_msgs/msg/EpisodeEvent": EVENT_MSG})
+    T = store.types
+    topics = {"/joint_states": "sensor_msgs/msg/JointState", "/target": "geometry_msgs/msg/PointStamped",
+              "/reacher/commands": "std_msgs/msg/Float64MultiArray", "/reward": "std_msgs/msg/Float64",
+              "/episode": "oil_msgs/msg/EpisodeEvent", "/camera/image_raw": "sensor_msgs/msg/Image"}
+    bag = BagWriter(path, "mcap", store)
+    for t, mt in topics.items():
+        bag.add_topic(t, mt)
+    bag.open()
+    rng = np.random.default_rng(0)
+    pixels = rng.integers(0, 255, 640 * 480 * 3, dtype=np.uint8)
+    layout = T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
+    written, k, period = 0, 0, 20_000_000
+
+    def header(t):
+        return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9),
+                                        frame_id="")
+
+    def event(t, kind, ep):
+        return T["oil_msgs/msg/EpisodeEvent"](header=header(t), event=kind, episode=ep, task="reacher", label="",
+                                              source="bench", seed=ep, outcome="truncated" if kind else "", steps=50,
+                                              episode_return=0.0)
+
+    while written < gigabytes * 1e9:
+        t = 10**9 + k * period
+        ep, step = divmod(k, 50)
+        if step == 0:
+            if k:
+                bag.write("/episode", t, store.serialize_cdr(event(t, 1, ep - 1), topics["/episode"]))
+            bag.write("/episode", t, store.serialize_cdr(event(t, 0, ep), topics["/episode"]))
+        if k:
+            bag.write("/reward", t, store.serialize_cdr(T["std_msgs/msg/Float64"](data=-0.5), topics["/reward"]))
+        for topic, msg in (
+                ("/target", T["geometry_msgs/msg/PointStamped"](header=header(t), point=T["geometry_msgs/msg/Point"](x=0.1, y=0.1, z=0.0))),
+                ("/joint_states", T["sensor_msgs/msg/JointState"](header=header(t), name=["joint0", "joint1"],
+                                                                  position=rng.standard_normal(2),
+                                                                  velocity=rng.standard_normal(2), effort=np.zeros(2))),
+                ("/reacher/commands", T["std_msgs/msg/Float64MultiArray"](layout=layout, data=rng.uniform(-1, 1, 2)))):
+            bag.write(topic, t, store.serialize_cdr(msg, topics[topic]))
+        if k % 5 in (0, 2, 3):  # 30 of the 50 steps per second: 30 Hz
+            raw = store.serialize_cdr(T["sensor_msgs/msg/Image"](header=header(t), height=480, width=640,
+                                                                 encoding="rgb8", is_bigendian=0, step=640 * 3,
+                                                                 data=pixels), topics["/camera/image_raw"])
+            bag.write("/camera/image_raw", t, raw)
+            written += len(raw)
+        k += 1
+    bag.write("/episode", 10**9 + k * period, store.serialize_cdr(event(10**9 + k * period, 1, k // 50), topics["/episode"]))
+    bag.close()
+    return k
+
+
+def measure_ingest(bag: str, out: str) -> tuple[int, int]:
+    """(Python peak bytes, peak resident bytes) of one ingest, in a fresh process."""
+    import resource
+
+    tracemalloc.start()
+    ingest([Path(bag)], config_path("reacher"), Path(out))
+    _, peak = tracemalloc.get_traced_memory()
+    return peak, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
 def rosbags_loop(path: Path) -> tuple[float, int]:
     t0 = time.perf_counter()
     n = 0
@@ -96,6 +165,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--camera-gb", type=float, default=2.0, help="full run: the camera bag's size (0: none)")
     args = ap.parse_args()
     steps = 2_000 if args.quick else 40_000
     # Memory against size: the same ingest of a bag four times larger.
@@ -141,7 +211,31 @@ def main() -> int:
             results[storage].update({"big_bag_bytes": dir_bytes(big), "big_dataset_bytes": dir_bytes(work / f"big_{storage}.oilds"),
                                      "big_ingest_peak_python_bytes": big_peak,
                                      "big_peak_over_bag": round(big_peak / dir_bytes(big), 2)})
-    emit({"benchmark": "ingest", "quick": args.quick, "storage": results}, args.out)
+    record = {"benchmark": "ingest", "quick": args.quick, "storage": results}
+    if not args.quick and args.camera_gb > 0:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        bag = work / "camera_mcap"
+        t0 = time.perf_counter()
+        steps = write_camera_bag(bag, args.camera_gb)
+        write_s = time.perf_counter() - t0
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            t0 = time.perf_counter()
+            peak, rss = pool.submit(measure_ingest, str(bag), str(work / "camera.oilds")).result()
+            ingest_s = time.perf_counter() - t0
+        bag_bytes, ds_bytes = dir_bytes(bag), dir_bytes(work / "camera.oilds")
+        record["camera_bag"] = {
+            "bag_bytes": bag_bytes, "control_steps": steps, "dataset_bytes": ds_bytes,
+            "ingest_peak_python_bytes": peak, "ingest_peak_resident_bytes": rss,
+            "peak_resident_over_bag": round(rss / bag_bytes, 3), "peak_python_over_dataset": round(peak / ds_bytes, 2),
+            "write_s": round(write_s, 1), "ingest_s": round(ingest_s, 1),
+            "note": "images the spec does not read, 30 Hz 640x480 rgb8; resident = ru_maxrss of the ingest's own "
+                    "process (the interpreter, numpy and torch-free imports included)"}
+        import shutil
+
+        shutil.rmtree(work, ignore_errors=True)
+    emit(record, args.out)
     return 0
 
 

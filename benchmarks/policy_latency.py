@@ -48,7 +48,7 @@ def observation_messages(spec, stamp_ns: int) -> list:
 
     out = []
     for src in spec.observation:
-        if src.is_joint_state:
+        if src.type == "sensor_msgs/msg/JointState":
             msg = JointState(name=list(src.joints), position=[0.05] * len(src.joints),
                              velocity=[0.01] * len(src.joints))
         elif src.type == "geometry_msgs/msg/PointStamped":

@@ -386,3 +386,15 @@ def test_stale_samples_are_dropped_or_kept_flagged(tmp_path):
         ds = Dataset.load(tmp_path / f"{policy}.oilds")
         assert len(ds) == kept and report["counts"]["stale_samples"] == 6
         assert ds.stale.sum() == (6 if policy == "keep" else 0)
+
+
+def test_mcap_pages_dropped_as_read_change_nothing(tmp_path, monkeypatch):
+    """The reader hands back the mapping's pages every _RELEASE_BYTES (a big bag's memory stays
+    about one chunk: benchmarks/ingest_bench.py's camera bag); with it every page, the same dataset."""
+    from oil_nodes import bagread
+
+    bag = BAGS / "reacher_mixed_mcap"
+    ingest([bag], CONFIG / "reacher.yaml", tmp_path / "a.oilds")
+    monkeypatch.setattr(bagread, "_RELEASE_BYTES", 1)
+    ingest([bag], CONFIG / "reacher.yaml", tmp_path / "b.oilds")
+    assert Dataset.load(tmp_path / "a.oilds").sha256 == Dataset.load(tmp_path / "b.oilds").sha256

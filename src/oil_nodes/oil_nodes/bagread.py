@@ -34,6 +34,7 @@ OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_DATA_END = 0x03, 0x04, 0x05, 0x0
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _RECORD = struct.Struct("<BQ")
 _MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_RELEASE_BYTES = 64 << 20  # read mcap pages are dropped every this many bytes
 
 
 class UnsupportedBag(Exception):
@@ -185,7 +186,7 @@ def _mcap_batches(path: Path, topics: set[str], recovered: dict | None = None) -
     with open(path, "rb") as f:
         if path.stat().st_size < len(MCAP_MAGIC) or f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise UnsupportedBag("not an mcap file")
-        # Mapped, not read: memory holds one chunk at a time, not the file.
+        # Mapped, not read, and pages dropped once read: memory holds about a chunk, not the file.
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
             try:
                 yield from _mcap_records(data, topics, path)
@@ -232,8 +233,15 @@ def _mcap_records(data, topics: set[str], path: Path, scan: dict | None = None) 
     # Message records: top level (unchunked files) or inside chunks. Chunks hold
     # their own channel records before first use, so one walk sees every channel.
     pos, end = len(MCAP_MAGIC), len(data)
+    released = 0  # pages of the mapping before this are handed back
     while pos < end:
         out: dict[int, tuple[list, list]] = {}
+        if hasattr(data, "madvise") and pos - released >= _RELEASE_BYTES:
+            # Mapped pages that were read stay resident (and count in the process's memory)
+            # until the kernel needs them; a bag is read once, so they are dropped as we go.
+            upto = pos - pos % mmap.PAGESIZE
+            data.madvise(mmap.MADV_DONTNEED, released, upto - released)
+            released = upto
         if pos + 9 > end:
             raise TruncatedBag(path, pos, end)
         op, length = _RECORD.unpack_from(data, pos)
