@@ -567,7 +567,8 @@ class _SpecParser:
         checkpoints). A type that both define, or a bag's definition carries as a
         dependency, must have the same fields in both."""
         own: dict[str, str] = {}
-        for name, item in self.mapping(value if value is not None else {}, "types", set(value or {}), []).items():
+        value = {} if value is None else value
+        for name, item in self.mapping(value, "types", set(value) if isinstance(value, dict) else set(), []).items():
             key, name = f"types.{name}", msgtypes.normalize(name)
             if isinstance(item, dict) and set(item) == {"msg"}:
                 own[name] = self.string(item["msg"], f"{key}.msg")

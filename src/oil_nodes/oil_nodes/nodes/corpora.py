@@ -51,7 +51,8 @@ from oil_nodes.nodes.record import oil_msg_files, spec_topics
 from oil_nodes.nodes.simmsgs import event_message, state_messages
 from oil_nodes.sim.bridge import BridgeSession, EpisodeEnd, EpisodeStart
 from oil_nodes.sim.corpora import PlannedEpisode
-from oil_nodes.sim.paper_corpora import CORPORA, LEARNER, POOLS, TRANSITIONS, Pools, compositions, make_actor
+from oil_nodes.sim.paper_corpora import (CORPORA, LEARNER, POOLS, TRANSITIONS, Pools, compare_histories, compositions,
+                                         make_actor, real_history)
 from oil_nodes.sim.tasks import make_task
 
 
@@ -262,6 +263,9 @@ def make_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots
         rows[n] = summarize(manifest, Dataset.load(dataset_path))
         say(f"  {task_name}_{n}: {rows[n]['transitions']} transitions, {rows[n]['episodes']} episodes, "
             f"mean return {rows[n]['behaviour_return']['mean']}")
+    if "final" in manifests:  # how close the regenerated history is to the learner's own
+        regenerated = [e["return"] for e in manifests["final"]["episodes"]]
+        rows["final"]["history_comparison"] = compare_histories(real_history(pools.log)[:len(regenerated)], regenerated)
     return {"task": task_name, "learner": LEARNER[task_name], "snapshots_used": pools.chosen,
             "write_s": round(written_s, 1), "total_s": round(time.monotonic() - t0, 1), "corpora": rows}
 
