@@ -137,14 +137,18 @@ def write_camera_bag(path: Path, gigabytes: float) -> int:
     return k
 
 
-def measure_ingest(bag: str, out: str) -> tuple[int, int]:
-    """(Python peak bytes, peak resident bytes) of one ingest, in a fresh process."""
+def measure_ingest(bag: str, out: str) -> tuple[int, int, int]:
+    """(Python peak bytes, peak resident bytes, resident bytes before it) of one ingest, in a fresh
+    process (the modules it needs imported first, so that the difference is the ingest's own)."""
     import resource
 
+    import oil_nodes.ingest  # noqa: F401
+
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     tracemalloc.start()
     ingest([Path(bag)], config_path("reacher"), Path(out))
     _, peak = tracemalloc.get_traced_memory()
-    return peak, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    return peak, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, before
 
 
 def rosbags_loop(path: Path) -> tuple[float, int]:
@@ -222,16 +226,17 @@ def main() -> int:
         write_s = time.perf_counter() - t0
         with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
             t0 = time.perf_counter()
-            peak, rss = pool.submit(measure_ingest, str(bag), str(work / "camera.oilds")).result()
+            peak, rss, before = pool.submit(measure_ingest, str(bag), str(work / "camera.oilds")).result()
             ingest_s = time.perf_counter() - t0
         bag_bytes, ds_bytes = dir_bytes(bag), dir_bytes(work / "camera.oilds")
         record["camera_bag"] = {
             "bag_bytes": bag_bytes, "control_steps": steps, "dataset_bytes": ds_bytes,
-            "ingest_peak_python_bytes": peak, "ingest_peak_resident_bytes": rss,
-            "peak_resident_over_bag": round(rss / bag_bytes, 3), "peak_python_over_dataset": round(peak / ds_bytes, 2),
-            "write_s": round(write_s, 1), "ingest_s": round(ingest_s, 1),
+            "ingest_peak_python_bytes": peak, "ingest_peak_resident_bytes": rss, "resident_before_bytes": before,
+            "resident_growth_bytes": rss - before, "resident_growth_over_bag": round((rss - before) / bag_bytes, 4),
+            "peak_python_over_dataset": round(peak / ds_bytes, 2), "write_s": round(write_s, 1),
+            "ingest_s": round(ingest_s, 1),
             "note": "images the spec does not read, 30 Hz 640x480 rgb8; resident = ru_maxrss of the ingest's own "
-                    "process (the interpreter, numpy and torch-free imports included)"}
+                    "process, before (its modules imported) and at the end"}
         import shutil
 
         shutil.rmtree(work, ignore_errors=True)

@@ -26,7 +26,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from oil_nodes.spec import POSE_FIELDS  # noqa: F401  (the order of a pose's 7 numbers)
 
@@ -119,6 +118,8 @@ class TfTree:
 
     @staticmethod
     def _compose(up, down, arrays, times) -> np.ndarray:
+        from scipy.spatial.transform import Rotation  # here: only specs with frames pay for the import
+
         n = len(times)
         rot, trans = Rotation.identity(n), np.zeros((n, 3))
 
