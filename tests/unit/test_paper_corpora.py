@@ -31,8 +31,9 @@ def test_a_take_wants_episodes_until_both_counts_are_reached():
 
 def test_the_medium_snapshot_is_the_one_before_the_expert_nearest_a_third_of_its_return():
     row = {"task": "t", "expert": {"index": 5, "return": 3000.0},
-           "snapshots": [{"index": i, "return": r} for i, r in enumerate([10, 400, 900, 1200, 2000, 3100, 980])]}
-    assert choose_snapshots(row) == {"expert": 5, "medium": 2}  # 900 beats 1200; the 980 after the expert is not a candidate
+           "snapshots": [{"index": i, "return": r} for i, r in enumerate([1000, 400, 900, 1200, 2000, 3100, 980])]}
+    # 900 beats 1200; neither the untrained policy (1000: standing still) nor the 980 after the expert is a candidate
+    assert choose_snapshots(row) == {"expert": 5, "medium": 2}
     with pytest.raises(ValueError, match="no snapshot before the expert"):
         choose_snapshots({"task": "t", "expert": {"index": 0, "return": 1.0}, "snapshots": [{"index": 0, "return": 1.0}]})
 

@@ -10,8 +10,9 @@ Every corpus is drawn from four seeded pools of episodes per task:
   ``compare_histories`` says how close this is to the real history.
 * ``expert``: the expert snapshot (the best on the selection seeds, in
   ``benchmarks/results/learners.json``), stochastic actions;
-* ``medium``: the snapshot before the expert whose return is nearest a third
-  of the expert's held-out return, stochastic actions;
+* ``medium``: the snapshot after the untrained one and before the expert
+  whose return is nearest a third of the expert's held-out return,
+  stochastic actions;
 * ``random``: uniform random actions in the actuator box.
 
 Episode i of a pool always has seed ``SEED_BASE[pool] + i`` (apart from the
@@ -107,11 +108,13 @@ def read_log(snapshots: Path, learner: str) -> dict[str, Any]:
 
 def choose_snapshots(scores: dict[str, Any]) -> dict[str, int]:
     """{"expert": index, "medium": index} from a learner's row of learners.json:
-    the expert it names, and the snapshot before it whose return is nearest a
-    third of the expert's held-out return."""
+    the expert it names, and the snapshot between the untrained one and the
+    expert whose return is nearest a third of the expert's held-out return.
+    Snapshot 0 is never the medium one: it is the random end of the history
+    (the ant's stands still, deterministically, for the alive bonus: 996)."""
     expert = int(scores["expert"]["index"])
     target = scores["expert"]["return"] / 3.0
-    before = [s for s in scores["snapshots"] if s["index"] < expert]
+    before = [s for s in scores["snapshots"] if 0 < s["index"] < expert]
     if not before:
         raise ValueError(f"learner of {scores['task']}: no snapshot before the expert ({expert}) to be the medium one")
     medium = min(before, key=lambda s: (abs(s["return"] - target), s["index"]))
