@@ -128,9 +128,28 @@ def run_part(part: dict) -> dict:
 
 def atomic_json(path: Path, doc: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     tmp.write_text(json.dumps(doc, indent=1) + "\n")
     os.replace(tmp, path)
+
+
+def record_part(path: Path, key: str, behaviour: dict, sha256: str, algo: str, result: dict, meta: dict) -> dict:
+    """Add one finished part to the results file, as it is on disk now: two runs (say, two
+    tasks on two cores) may write to it; a lock makes each read-modify-write whole."""
+    import fcntl
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(f".{path.name}.lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        doc = json.loads(path.read_text()) if path.is_file() else {"benchmark": "paper", "corpora": {}}
+        row = doc["corpora"].setdefault(key, {"algorithms": {}})
+        row["behaviour"], row["dataset_sha256"] = behaviour, sha256
+        row["algorithms"][algo] = result
+        row["algorithms"] = {a: row["algorithms"][a] for a in ALGOS if a in row["algorithms"]}
+        doc.update(meta)
+        atomic_json(path, doc)
+        write_table(doc, path.with_suffix(".md"))
+    return doc
 
 
 def write_table(doc: dict, path: Path) -> None:
@@ -180,9 +199,9 @@ def main(argv=None) -> int:
                       file=sys.stderr)
                 continue
             name = f"{task_name}/{corpus}"
-            row = doc["corpora"].setdefault(name, {"algorithms": {}})
-            row["behaviour"] = behaviour(task, Dataset.load(path))
-            row["dataset_sha256"] = Dataset.load(path).sha256
+            row = doc["corpora"].get(name, {"algorithms": {}})
+            dataset = Dataset.load(path)
+            about = {"behaviour": behaviour(task, dataset), "dataset_sha256": dataset.sha256}
             for algo in PLAN[corpus]:
                 if algo not in args.algos:
                     continue
@@ -190,7 +209,7 @@ def main(argv=None) -> int:
                 if done and done["seeds"] == seeds and not args.force:
                     skipped += 1
                     continue
-                parts.append({"key": name, "task": task_name, "algo": algo, "seeds": seeds, "episodes": episodes,
+                parts.append({**about, "key": name, "task": task_name, "algo": algo, "seeds": seeds, "episodes": episodes,
                               "config": budget(task_name, corpus, algo, args.dwbc_steps, args.quick),
                               "dataset": str(path), "out": str(work / f"{task_name}_{corpus}_{algo}_{{seed}}.safetensors")})
     print(f"paper_bench: {len(parts)} part(s) to run, {skipped} done before", file=sys.stderr, flush=True)
@@ -199,18 +218,12 @@ def main(argv=None) -> int:
         futures = {pool.submit(run_part, p): p for p in parts}
         for i, future in enumerate(as_completed(futures), start=1):
             p, r = futures[future], future.result()
-            doc["corpora"][p["key"]]["algorithms"][p["algo"]] = r
-            doc["corpora"][p["key"]]["algorithms"] = {a: doc["corpora"][p["key"]]["algorithms"][a] for a in ALGOS
-                                                       if a in doc["corpora"][p["key"]]["algorithms"]}
-            doc.update(quick=args.quick, eval_seeds=[EVAL_SEED0, EVAL_SEED0 + episodes - 1], paper=PAPER)
-            atomic_json(args.out, doc)  # every finished part at once: a stopped run loses at most the parts running
-            write_table(doc, args.out.with_suffix(".md"))
+            # every finished part at once: a stopped run loses at most the parts running
+            record_part(args.out, p["key"], p["behaviour"], p["dataset_sha256"], p["algo"], r,
+                        {"quick": args.quick, "eval_seeds": [EVAL_SEED0, EVAL_SEED0 + episodes - 1], "paper": PAPER})
             print(f"  [{i}/{len(parts)}] {p['key']:<28} {p['algo']:<9} return {r['return_mean']:.1f} ± "
                   f"{r['return_std']:.1f} (normalized {r['normalized_mean']:.1f}), {r['train_s']:.0f} s",
                   file=sys.stderr, flush=True)
-    doc.update(quick=args.quick, paper=PAPER)
-    atomic_json(args.out, doc)
-    write_table(doc, args.out.with_suffix(".md"))
     print(json.dumps({"benchmark": "paper", "parts_run": len(parts), "parts_skipped": skipped,
                       "wall_s": round(time.monotonic() - t0, 1), "out": str(args.out)}))
     return 0
