@@ -106,6 +106,18 @@ def behaviour(task, ds: Dataset) -> dict:
             "normalized_best_1pct": round(float(task.normalized_score(best.mean())), 2)}
 
 
+def die_with_parent() -> None:
+    """A worker ends when the run that started it does (killed, not Ctrl-C'd: SIGTERM reaches
+    only the parent), instead of training on for an hour (Linux's PR_SET_PDEATHSIG)."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the worker may outlive a killed run
+        pass
+
+
 def run_part(part: dict) -> dict:
     """Train one part's seeds (batched) and score each seed's policy in closed loop (a worker process)."""
     t0 = time.perf_counter()
@@ -214,7 +226,8 @@ def main(argv=None) -> int:
                               "dataset": str(path), "out": str(work / f"{task_name}_{corpus}_{algo}_{{seed}}.safetensors")})
     print(f"paper_bench: {len(parts)} part(s) to run, {skipped} done before", file=sys.stderr, flush=True)
     t0 = time.monotonic()
-    with ProcessPoolExecutor(max(1, args.jobs), mp_context=multiprocessing.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max(1, args.jobs), mp_context=multiprocessing.get_context("spawn"),
+                             initializer=die_with_parent) as pool:
         futures = {pool.submit(run_part, p): p for p in parts}
         for i, future in enumerate(as_completed(futures), start=1):
             p, r = futures[future], future.result()
