@@ -1,9 +1,11 @@
 """What every benchmark script shares: print the figures as one JSON line and
 write them atomically to benchmarks/results/."""
 
+import fcntl
 import json
 import os
 from pathlib import Path
+from typing import Callable
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -15,6 +17,26 @@ def emit(record: dict, out: Path) -> None:
     tmp.write_text(line + "\n")
     os.replace(tmp, out)
     print(line)
+
+
+def atomic_json(path: Path, doc: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def update_results(path: Path, change: Callable[[dict], None], empty: dict) -> dict:
+    """Apply ``change`` to the results file as it is on disk now (``empty`` if there is none)
+    and write it back atomically. Runs in parallel (two tasks on two cores) may update the
+    same file part by part: a lock makes each read-modify-write whole."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(f".{path.name}.lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        doc = json.loads(path.read_text()) if path.is_file() else json.loads(json.dumps(empty))
+        change(doc)
+        atomic_json(path, doc)
+    return doc
 
 
 def ros_environment(domain_base: int = 110) -> None:

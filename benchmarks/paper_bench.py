@@ -33,7 +33,6 @@ import argparse
 import json
 import math
 import multiprocessing
-import os
 import sys
 import tempfile
 import time
@@ -42,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import RESULTS
+from common import RESULTS, update_results
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
 from oil_nodes.sim import evaluate, make_task
@@ -138,30 +137,17 @@ def run_part(part: dict) -> dict:
             "train_s": round(train_s, 1), "eval_episodes": part["episodes"]}
 
 
-def atomic_json(path: Path, doc: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    os.replace(tmp, path)
-
-
 def record_part(path: Path, key: str, behaviour: dict, sha256: str, algo: str, result: dict, meta: dict) -> dict:
-    """Add one finished part to the results file, as it is on disk now: two runs (say, two
-    tasks on two cores) may write to it; a lock makes each read-modify-write whole."""
-    import fcntl
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.with_name(f".{path.name}.lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        doc = json.loads(path.read_text()) if path.is_file() else {"benchmark": "paper", "corpora": {}}
+    """Add one finished part to the results file (two runs may write to it)."""
+    def change(doc: dict) -> None:
         row = doc["corpora"].setdefault(key, {"algorithms": {}})
         row["behaviour"], row["dataset_sha256"] = behaviour, sha256
         row["algorithms"][algo] = result
         row["algorithms"] = {a: row["algorithms"][a] for a in ALGOS if a in row["algorithms"]}
         doc.update(meta)
-        atomic_json(path, doc)
         write_table(doc, path.with_suffix(".md"))
-    return doc
+
+    return update_results(path, change, {"benchmark": "paper", "corpora": {}})
 
 
 def write_table(doc: dict, path: Path) -> None:

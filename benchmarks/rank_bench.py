@@ -1,79 +1,164 @@
 #!/usr/bin/env python3
-"""Offline policy ranking: the DWBC discriminator against expert NLL and action MSE.
+"""Offline policy ranking: the DWBC discriminator against expert NLL, action MSE and FQE.
 
-For each task's mixed corpus (the one with expert-labelled episodes): train
-the candidate set of oil_nodes.ranking.train_candidates (BC variants, COIL
-stages, DWBC at several training steps, several seeds), score every candidate
-offline by each criterion on the expert-labelled transitions (the judge is
-DWBC seed 0's discriminator), evaluate it in closed loop (in-process MuJoCo,
-the sim_bridge's physics; the policy_server tests show ROS gives the same) on
-held-out seeds, and report per criterion the Spearman and Kendall rank
-correlation with the closed-loop scores and the regret of its top pick.
+For each task's corpus with expert-labelled episodes: train the candidate set
+of oil_nodes.ranking.train_candidates (BC variants, COIL stages, DWBC at
+several training steps, several seeds), score every candidate offline by each
+criterion (the judge is DWBC seed 0's discriminator), evaluate it in closed
+loop (in-process MuJoCo, the sim_bridge's physics; the policy_server tests
+show ROS gives the same) on held-out seeds, and report per criterion the
+Spearman and Kendall rank correlation with the closed-loop scores and the
+regret of its top pick.
+
+Two settings:
+
+* the bundled corpora (reacher, inverted_double_pendulum; ``mixed`` bags):
+  every expert episode is trained on and scored on, as in the seed;
+* the locomotion corpora (``--locomotion``; ``expert_random_7`` of ``make
+  corpora``, DWBC's Setting 1 with 7 labelled experts): the last 3 labelled
+  experts are held out of every candidate's and the judge's training (so they
+  learn from 4, as DWBC's X = 60 setting) and ranking scores on those 3; FQE
+  (``oil_nodes.fqe``, one Q network per candidate) runs beside the
+  discriminator criteria. 3 seeds of DWBC, BC-all and BC-expert with
+  snapshots along training, so that the closed-loop returns spread widely.
+  Each task is written to the results file when it finishes, and a task
+  already there is skipped (``--force`` reruns it), so two runs with
+  different ``--tasks`` can share the file and the two cores.
 
 Writes benchmarks/results/ranking.json (printed as one JSON line) and
 ranking.md (the tables).
 
     python benchmarks/rank_bench.py [--quick] [--out PATH]
+    python benchmarks/rank_bench.py --locomotion [--tasks hopper walker2d ...] [--workers 2]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from common import RESULTS, emit
+from scipy import stats
+
+from common import RESULTS, update_results
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import ingest
-from oil_nodes.ranking import (FULL_BUDGET, QUICK_BUDGET, OfflineScorer, compare, criteria_table, table,
-                                train_candidates)
+from oil_nodes.fqe import fqe
+from oil_nodes.ranking import (FQE_CRITERION, FULL_BUDGET, QUICK_BUDGET, OfflineScorer, compare, criteria_table,
+                                table, train_candidates)
 from oil_nodes.sim import evaluate, make_task
 from oil_nodes.sim.tasks import config_path
 
 REPO = Path(__file__).resolve().parents[1]
 EVAL_SEED0 = 6000  # apart from the corpora's, the references' and algo_bench's seeds
 EVAL_EPISODES = {"reacher": 20, "inverted_double_pendulum": 10}
+LOCOMOTION = ("hopper", "walker2d", "halfcheetah", "ant")
+LOCOMOTION_CORPUS, HELD_OUT = "expert_random_7", 3
+LOCOMOTION_EPISODES = 10  # of up to 1000 steps
+FQE_STEPS = 10_000
+# Short runs (the papers' budgets are for the tables, paper_bench): candidates should spread.
+LOCOMOTION_BUDGET = {"bc_steps": 20_000, "dwbc_steps": 30_000, "seeds": [0, 1, 2], "bc_expert_snapshot": True,
+                     "coil": {"num_trajectories": 2, "loops_per_trajectory": 100, "max_stages": 40},
+                     "coil_snapshot_every": 10, "bcnd": {"members": 5, "iterations": 2, "steps_per_iteration": 5_000}}
 
 
-def rank_task(task_name: str, quick: bool, work: Path) -> tuple[dict, str]:
+def score(task_name: str, dataset: Dataset, candidates: list, judge: str, episodes: int, fqe_steps: int,
+          log) -> dict:
+    """Every criterion (FQE beside) and the closed loop for each candidate; the figures."""
+    scorer = OfflineScorer(Checkpoint.load(judge), dataset)  # on the judge's held-out experts, if any
+    loaded = [Checkpoint.load(c.checkpoint) for c in candidates]
+    t_fqe = time.perf_counter()
+    values = fqe(dataset, loaded, steps=fqe_steps,
+                 progress=lambda i, n: log(f"FQE step {i}/{n}") if i % 2000 == 0 else None)
+    fqe_s = time.perf_counter() - t_fqe
+    task = make_task(task_name)
+    seeds = range(EVAL_SEED0, EVAL_SEED0 + episodes)
+    for c, ck, value in zip(candidates, loaded, values):
+        c.offline = {**scorer.scores(ck), FQE_CRITERION: float(value)}
+        c.closed_loop = float(evaluate(task, ck.act, seeds).normalized_score)
+        log(f"{c.name}: closed loop {c.closed_loop:.1f}")
+    nll = [c.offline["expert_nll"] for c in candidates]
+    # Does d see more than expert NLL does? Its rank agreement with it, per discriminator criterion.
+    agreement = {k: float(stats.spearmanr([c.offline[k] for c in candidates], nll).statistic)
+                 for k in ("dwbc_discriminator", "dwbc_logit", "dwbc_own_actions")}
+    return {"candidates": len(candidates), "episodes": episodes, "judge": "DWBC seed 0 final",
+            "holdout_episodes": scorer.holdout, "fqe": {"steps": fqe_steps, "seconds": round(fqe_s, 1)},
+            "criteria": compare(candidates), "spearman_with_expert_nll": agreement,
+            "scores": {c.name: {"closed_loop": c.closed_loop, **c.offline} for c in candidates},
+            "table": table(candidates)}
+
+
+def rank_task(task_name: str, quick: bool, work: Path) -> dict:
+    """A bundled corpus: every expert episode trained on and scored on, as in the seed."""
     t0 = time.perf_counter()
     dataset_path = work / f"{task_name}_mixed.oilds"
     ingest([REPO / "bags" / f"{task_name}_mixed_mcap"], config_path(task_name), dataset_path)
     log = lambda text: print(f"  {task_name}: {text}", file=sys.stderr, flush=True)  # noqa: E731
     candidates, judge = train_candidates(dataset_path, work / task_name, QUICK_BUDGET if quick else FULL_BUDGET, log)
-    scorer = OfflineScorer(Checkpoint.load(judge), Dataset.load(dataset_path))
-    task = make_task(task_name)
-    episodes = 3 if quick else EVAL_EPISODES[task_name]
-    for c in candidates:
-        ck = Checkpoint.load(c.checkpoint)
-        c.offline = scorer.scores(ck)
-        c.closed_loop = float(evaluate(task, ck.act, range(EVAL_SEED0, EVAL_SEED0 + episodes)).normalized_score)
-        log(f"{c.name}: closed loop {c.closed_loop:.1f}")
-    figures = {"candidates": len(candidates), "episodes": episodes, "judge": "DWBC seed 0 final",
-               "criteria": compare(candidates), "seconds": round(time.perf_counter() - t0, 1),
-               "scores": {c.name: {"closed_loop": c.closed_loop, **c.offline} for c in candidates}}
-    return figures, table(candidates)
+    figures = score(task_name, Dataset.load(dataset_path), candidates, judge,
+                    3 if quick else EVAL_EPISODES[task_name], 200 if quick else FQE_STEPS, log)
+    return {"corpus": "mixed", **figures, "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def rank_locomotion(task_name: str, corpora: Path, work: Path, workers: int) -> dict:
+    """A locomotion task: candidates and judge trained with the last HELD_OUT labelled experts
+    held out, and ranked on those."""
+    t0 = time.perf_counter()
+    dataset_path = corpora / f"{task_name}_{LOCOMOTION_CORPUS}.oilds"
+    dataset = Dataset.load(dataset_path)
+    experts = [i for i, label in enumerate(dataset.labels()) if label == "expert"]
+    holdout = experts[-HELD_OUT:]
+    log = lambda text: print(f"  {task_name}: {text}", file=sys.stderr, flush=True)  # noqa: E731
+    log(f"{len(experts)} labelled experts, {holdout} held out; training the candidates")
+    candidates, judge = train_candidates(dataset_path, work / task_name, LOCOMOTION_BUDGET, log, workers=workers,
+                                         holdout=holdout)
+    figures = score(task_name, dataset, candidates, judge, LOCOMOTION_EPISODES, FQE_STEPS, log)
+    return {"corpus": LOCOMOTION_CORPUS, "budget": LOCOMOTION_BUDGET, **figures,
+            "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def write_tables(doc: dict, path: Path) -> None:
+    parts = []
+    for name, f in doc["tasks"].items():
+        held = f", episodes {f['holdout_episodes']} held out" if f.get("holdout_episodes") else ""
+        parts.append(f"## {name} ({f.get('corpus', 'mixed')} corpus{held})\n\n{f.get('table', '(table not kept)')}\n\n"
+                     f"{criteria_table(f['criteria'])}")
+    path.write_text("\n\n".join(parts) + "\n")
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the reacher only, tiny budgets (what the tests run)")
+    ap.add_argument("--locomotion", action="store_true", help="the locomotion corpora (make corpora) instead")
+    ap.add_argument("--tasks", nargs="+", choices=LOCOMOTION, default=list(LOCOMOTION), help="with --locomotion")
+    ap.add_argument("--workers", type=int, default=2, help="training processes")
+    ap.add_argument("--force", action="store_true", help="rerun locomotion tasks already in the results")
+    ap.add_argument("--corpora-dir", type=Path, default=REPO / "out" / "corpora")
     ap.add_argument("--out", type=Path, default=RESULTS / "ranking.json")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="oil_rank_bench_"))
-    tasks = ["reacher"] if args.quick else ["reacher", "inverted_double_pendulum"]
-    results = {"benchmark": "ranking", "quick": args.quick, "tasks": {}}
-    tables = []
-    for task_name in tasks:
-        results["tasks"][task_name], text = rank_task(task_name, args.quick, work)
-        crit = results["tasks"][task_name]["criteria"]
-        tables.append(f"## {task_name} (mixed corpus)\n\n{text}\n\n{criteria_table(crit)}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".md").write_text("\n\n".join(tables) + "\n")
-    emit(results, args.out)
+    done = json.loads(args.out.read_text())["tasks"] if args.out.is_file() else {}
+    if args.locomotion:
+        jobs = [(t, lambda t=t: rank_locomotion(t, args.corpora_dir, work, args.workers)) for t in args.tasks
+                if args.force or t not in done]
+    else:
+        jobs = [(t, lambda t=t: rank_task(t, args.quick, work))
+                for t in (["reacher"] if args.quick else ["reacher", "inverted_double_pendulum"])]
+    doc = {"benchmark": "ranking", "quick": args.quick, "tasks": done}
+    for task_name, run in jobs:
+        figures = run()
+
+        def change(d: dict, name=task_name, entry=figures) -> None:  # each task as it finishes
+            d["tasks"][name] = entry
+            d["quick"] = args.quick
+            write_tables(d, args.out.with_suffix(".md"))
+
+        doc = update_results(args.out, change, {"benchmark": "ranking", "quick": args.quick, "tasks": {}})
+    print(json.dumps(doc))
     return 0
 
 

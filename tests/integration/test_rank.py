@@ -19,6 +19,9 @@ from oil_nodes.train import train
 from rosutil import ros_node
 from simsys import logs, sim_system
 
+HELD_OUT = 1  # reacher_mixed's second expert episode
+ALL_CRITERIA = {"dwbc_discriminator", "dwbc_logit", "dwbc_own_actions", "expert_nll", "action_mse"}
+
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
@@ -27,8 +30,10 @@ def trained(tmp_path_factory):
     ingest([REPO / "bags" / "reacher_mixed_mcap"], CONFIG / "reacher.yaml", ds)
     runs = {"judge": ("dwbc", {"steps": 300}), "bc_short": ("bc", {"steps": 30}), "bc": ("bc", {"steps": 400}),
             "bc_expert": ("bc_expert", {"steps": 400})}
-    paths = {name: train(ds, algo, work / f"{name}.safetensors", config)["checkpoint"]
+    # One of the two expert episodes held out of every run: the one ranking scores on.
+    paths = {name: train(ds, algo, work / f"{name}.safetensors", config, holdout=[HELD_OUT])["checkpoint"]
              for name, (algo, config) in runs.items()}
+    paths["saw_it"] = train(ds, "bc", work / "saw_it.safetensors", {"steps": 30})["checkpoint"]
     return ds, paths
 
 
@@ -49,9 +54,14 @@ def test_rank_job_scores_offline_and_in_closed_loop(tmp_path, ros_domain, traine
         local = evaluate(task, Checkpoint.load(c["checkpoint"]).act, range(40, 43)).normalized_score
         assert abs(c["closed_loop"] - local) <= 5.0, (c, local)
         assert 0 < c["dwbc_discriminator"] < 1 and c["action_mse"] <= 0
-    assert set(record["criteria"]) == {"dwbc_discriminator", "expert_nll", "action_mse"}
+    assert set(record["criteria"]) == ALL_CRITERIA and record["holdout_episodes"] == [HELD_OUT]
     text = (tmp_path / "rank.log").read_text()
     assert "| candidate |" in text and "| dwbc_discriminator |" in text
+    # A candidate that was trained on the held-out expert episode is refused by name.
+    job = procs.start("rank", {"dataset": str(ds), "judge": paths["judge"], "candidates": [paths["saw_it"]],
+                               "output": str(tmp_path / "refused.json")}, tmp_path / "refused.log")
+    assert job.wait(120) == 1
+    assert f"candidate {paths['saw_it']} was trained on episodes [{HELD_OUT}]" in (tmp_path / "refused.log").read_text()
 
 
 def test_rank_action_offline_and_a_judge_without_discriminator(tmp_path, ros_domain, trained):
@@ -71,8 +81,7 @@ def test_rank_action_offline_and_a_judge_without_discriminator(tmp_path, ros_dom
             result, feedback = run(paths["judge"])
             assert result.success, result.message
             assert [f.feedback.candidates_done for f in feedback] == [1, 2]
-            assert len(result.scores) == 6 and {s.criterion for s in result.scores} == {
-                "dwbc_discriminator", "expert_nll", "action_mse"}
+            assert len(result.scores) == 10 and {s.criterion for s in result.scores} == ALL_CRITERIA
             assert all(s.offline_rank in (1, 2) and math.isnan(s.closed_loop_score) for s in result.scores)
             assert not result.criteria  # nothing evaluated, nothing to correlate
             bad, _ = run(paths["bc"])

@@ -53,10 +53,12 @@ def test_job_publishes_progress_and_saves(tmp_path, ros_domain, dataset):
 
 def test_job_with_seeds_writes_a_checkpoint_per_seed(tmp_path, dataset):
     job = subprocess.run(trainer_cmd(f"dataset:={dataset}", "algorithm:=dwbc", f"output:={tmp_path / 'dwbc.safetensors'}",
-                                     "seeds:=[0, 1]", "config.steps:=60"), capture_output=True, text=True, timeout=120)
+                                     "seeds:=[0, 1]", "config.steps:=60", "holdout_episodes:=[1, 5]"),
+                         capture_output=True, text=True, timeout=120)
     assert job.returncode == 0, job.stdout + job.stderr
     paths = [tmp_path / f"dwbc.seed{k}.safetensors" for k in (0, 1)]
     assert [Checkpoint.load(p).meta["seed"] for p in paths] == [0, 1]
+    assert [Checkpoint.load(p).holdout_episodes for p in paths] == [[1, 5], [1, 5]]
     assert "seeds 0, 1" in job.stdout + job.stderr
 
 
@@ -99,11 +101,12 @@ def test_train_action_feedback_result_and_cancel(tmp_path, ros_domain, dataset):
             assert list(result.checkpoint_paths) == [result.checkpoint_path]
             # Several seeds in one goal: one batched run, one checkpoint per seed.
             goal = Train.Goal(dataset_path=str(dataset), algorithm="bc", output_path=str(tmp_path / "s{seed}.safetensors"),
-                              config_yaml="{steps: 100}", seeds=[3, 8])
+                              config_yaml="{steps: 100}", seeds=[3, 8], holdout_episodes=[2])
             handle = send_goal(executor, client, goal, timeout_s=60)
             result = wait_future(executor, handle.get_result_async(), 120, "result").result
             assert result.success and list(result.checkpoint_paths) == [str(tmp_path / f"s{k}.safetensors") for k in (3, 8)]
             assert [Checkpoint.load(p).meta["seed"] for p in result.checkpoint_paths] == [3, 8]
+            assert all(Checkpoint.load(p).holdout_episodes == [2] for p in result.checkpoint_paths)
             # A long goal, cancelled: the job stops and leaves a resumable checkpoint.
             feedback.clear()
             goal = Train.Goal(dataset_path=str(dataset), algorithm="bc", output_path=str(tmp_path / "b.safetensors"),

@@ -62,7 +62,8 @@ def save_checkpoint(path: str | Path, algorithm: Any, dataset: Any, metrics: dic
         "scaler": algorithm.scaler.to_dict(),
         "spec": spec.to_dict(),
         "dataset": {"id": getattr(dataset, "id", ""), "sha256": getattr(dataset, "sha256", ""),
-                    "path": str(getattr(dataset, "path", ""))},
+                    "path": str(getattr(dataset, "path", "")),
+                    "holdout_episodes": list(getattr(dataset, "meta", {}).get("holdout_episodes", []))},
         "metrics": metrics or {},
         "resumable": bool(resumable),
     }
@@ -152,6 +153,11 @@ class Checkpoint:
     @property
     def metrics(self) -> dict:
         return self.meta["metrics"]
+
+    @property
+    def holdout_episodes(self) -> list[int]:
+        """The dataset's episodes its training left out (indices into the dataset's episode table)."""
+        return [int(i) for i in self.meta.get("dataset", {}).get("holdout_episodes", [])]
 
     @property
     def resumable(self) -> bool:

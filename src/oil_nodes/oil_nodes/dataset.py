@@ -234,5 +234,32 @@ class Dataset:
     def labels(self) -> list[str]:
         return [e.label for e in self.episodes]
 
+    def holdout_episodes(self) -> list[int]:
+        """The episodes ``holding_out`` left out (indices into the dataset on disk); [] for a whole dataset."""
+        return list(self.meta.get("holdout_episodes", []))
+
+    def holding_out(self, episodes: Sequence[int]) -> "Dataset":
+        """This dataset without ``episodes`` (indices into its episode table), in
+        memory: what training sees when some episodes are kept back to rank
+        policies on (``rank``'s held-out experts). Statistics are those of the
+        rest; ``id`` and ``sha256`` stay those of the dataset on disk, and
+        ``holdout_episodes()`` names what was left out."""
+        held = sorted({int(i) for i in episodes})
+        n = len(self.episodes)
+        missing = [i for i in held if not 0 <= i < n]
+        if missing:
+            raise DatasetError(f"dataset {self.path}: held-out episodes {missing} do not exist "
+                               f"(it has {n}, numbered 0 to {n - 1})")
+        if not held:
+            return self
+        kept = [e for i, e in enumerate(self.episodes) if i not in set(held)]
+        rows = np.concatenate([np.arange(e.start, e.stop) for e in kept] + [np.zeros(0, np.int64)])
+        arrays = {name: np.asarray(getattr(self, name))[rows] for name in ARRAYS}
+        starts = np.cumsum([0] + [e.length for e in kept])[:-1]
+        meta = {**self.meta, "transitions": int(rows.size), "holdout_episodes": held,
+                "episodes": [{**e.__dict__, "start": int(start)} for e, start in zip(kept, starts)],
+                "stats": statistics(arrays["observations"], arrays["actions"])}
+        return Dataset(self.path, meta, arrays)
+
     def __repr__(self) -> str:
         return f"Dataset({str(self.path)!r}, task={self.spec.task!r}, episodes={len(self.episodes)}, transitions={len(self)})"

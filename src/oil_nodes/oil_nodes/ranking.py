@@ -34,25 +34,42 @@ from scipy import stats
 
 from oil_nodes.checkpoint import Checkpoint, CheckpointError
 from oil_nodes.dataset import Dataset
+from oil_nodes.fqe import fqe
 from oil_nodes.learn.dwbc import Discriminator
 from oil_nodes.train import resumable_path, seed_output, train
 
-CRITERIA = ("dwbc_discriminator", "expert_nll", "action_mse")
+# Every criterion is "higher is better". The seed's form first: mean clipped d on the held-out
+# expert (s, a) with the candidate's log pi.
+CRITERIA = ("dwbc_discriminator", "dwbc_logit", "dwbc_own_actions", "expert_nll", "action_mse")
+FQE_CRITERION = "fqe"
+OWN_ACTION_STATES = 20_000  # dataset states d judges a candidate's own actions in (an even subsample)
 
 
 class RankingError(ValueError):
-    """A judge without a discriminator, a dataset without expert labels, or specs that differ."""
+    """A judge without a discriminator, a dataset without expert labels, specs that differ,
+    or a candidate trained on the episodes held out to rank it."""
 
 
-def expert_transitions(dataset: Dataset) -> tuple[np.ndarray, np.ndarray]:
-    """Observations and actions (spec units) of the episodes labelled expert."""
-    rows = [np.arange(e.start, e.stop) for e in dataset.episodes if e.label == "expert"]
-    if not rows:
+def expert_episodes(dataset: Dataset, holdout: Sequence[int] = ()) -> list[int]:
+    """The episodes ranking scores on: the held-out ones (each must be labelled expert), or with
+    none held out, every expert-labelled episode."""
+    labels = dataset.labels()
+    if holdout:
+        bad = [i for i in holdout if not 0 <= i < len(labels) or labels[i] != "expert"]
+        if bad:
+            raise RankingError(f"dataset {dataset.path}: held-out episodes {bad} are not expert-labelled episodes "
+                               f"of it; hold out expert episodes (those labelled expert: "
+                               f"{[i for i, l in enumerate(labels) if l == 'expert']})")
+        return sorted(int(i) for i in holdout)
+    chosen = [i for i, label in enumerate(labels) if label == "expert"]
+    if not chosen:
         raise RankingError(f"dataset {dataset.path}: no episode is labelled expert; ranking scores candidates on "
                            f"expert-labelled transitions")
-    index = np.concatenate(rows)
-    return np.asarray(dataset.observations[index], dtype=np.float64), np.asarray(dataset.actions[index],
-                                                                                  dtype=np.float64)
+    return chosen
+
+
+def rows_of(dataset: Dataset, episodes: Sequence[int]) -> np.ndarray:
+    return np.concatenate([np.arange(dataset.episodes[i].start, dataset.episodes[i].stop) for i in episodes])
 
 
 def _check_spec(what: str, checkpoint: Checkpoint, dataset: Dataset) -> None:
@@ -62,24 +79,51 @@ def _check_spec(what: str, checkpoint: Checkpoint, dataset: Dataset) -> None:
 
 
 class OfflineScorer:
-    """Scores candidates on a dataset's expert transitions; the judge is a DWBC checkpoint."""
+    """Scores candidates on a dataset's held-out expert episodes (``holdout``; default: those
+    the judge's training left out; with none, every expert-labelled one); the judge is a DWBC
+    checkpoint. Criteria (``CRITERIA``):
 
-    def __init__(self, judge: Checkpoint, dataset: Dataset):
+    * ``dwbc_discriminator``: the seed's form, the mean of d (clipped to the judge's [0.1, 0.9])
+      over the held-out expert (s, a), with the candidate's log pi(a|s) as d's third input;
+    * ``dwbc_logit``: the same before the sigmoid and the clip, log(d / (1 - d)), so that
+      candidates that all fit the expert data do not tie at the clip;
+    * ``dwbc_own_actions``: the mean logit of d on the candidate's own deterministic action
+      pi(s), and its log pi there, in every dataset state (an even subsample, D_o included):
+      does it act like the expert where the data is not expert?
+    * ``expert_nll``: the mean log-likelihood of the held-out expert actions (i.e. -NLL);
+    * ``action_mse``: minus the mean squared error of its deterministic action on them.
+    """
+
+    def __init__(self, judge: Checkpoint, dataset: Dataset, holdout: Sequence[int] | None = None):
         tensors = judge.discriminator_tensors()
         if not tensors or "discriminator_config" not in judge.meta:
             raise RankingError(f"judge {judge.path}: no discriminator (algorithm {judge.algorithm}); "
                                f"train one with algorithm dwbc")
         _check_spec("judge", judge, dataset)
         self.judge, self.dataset = judge, dataset
+        self.holdout = sorted(int(i) for i in (judge.holdout_episodes if holdout is None else holdout))
         self.discriminator = Discriminator(**judge.meta["discriminator_config"])
         try:
             self.discriminator.load_state_dict(tensors)
         except RuntimeError as exc:
             raise CheckpointError(f"checkpoint {judge.path}: discriminator weights do not fit: {exc}") from None
         self.discriminator.eval()
-        self.obs, self.act = expert_transitions(dataset)
+        self.episodes = expert_episodes(dataset, self.holdout)
+        self._check_unseen("judge", judge)
+        rows = rows_of(dataset, self.episodes)
+        self.obs = np.asarray(dataset.observations[rows], dtype=np.float64)
+        self.act = np.asarray(dataset.actions[rows], dtype=np.float64)
         self._judge_obs = self._tensor(judge.normalizer.normalize(self.obs))
         self._judge_act = self._tensor(judge.scaler.to_unit(self.act))
+        every = np.linspace(0, len(dataset) - 1, min(len(dataset), OWN_ACTION_STATES)).astype(np.int64)
+        self.states = np.asarray(dataset.observations[every], dtype=np.float64)
+        self._judge_states = self._tensor(judge.normalizer.normalize(self.states))
+
+    def _check_unseen(self, what: str, checkpoint: Checkpoint) -> None:
+        seen = sorted(set(self.holdout) - set(checkpoint.holdout_episodes))
+        if seen:
+            raise RankingError(f"{what} {checkpoint.path} was trained on episodes {seen}, which are held out to "
+                               f"rank on; train it with holdout_episodes {self.holdout}")
 
     @staticmethod
     def _tensor(x: np.ndarray) -> torch.Tensor:
@@ -88,13 +132,21 @@ class OfflineScorer:
     @torch.no_grad()
     def scores(self, candidate: Checkpoint) -> dict[str, float]:
         _check_spec("candidate", candidate, self.dataset)
+        self._check_unseen("candidate", candidate)
         policy = candidate.policy.cpu()
         obs_n = self._tensor(candidate.normalizer.normalize(self.obs))
         act_unit = self._tensor(candidate.scaler.to_unit(self.act))
         log_pi = policy.log_prob_per_dim(obs_n, act_unit)
-        d = self.discriminator(self._judge_obs, self._judge_act, log_pi)
+        d_args = (self._judge_obs, self._judge_act, log_pi)
+        own_action = candidate.act_batch(self.states)  # spec units
+        own_log_pi = policy.log_prob_per_dim(self._tensor(candidate.normalizer.normalize(self.states)),
+                                             self._tensor(candidate.scaler.to_unit(own_action)))
+        own_d = self.discriminator.logit(self._judge_states, self._tensor(self.judge.scaler.to_unit(own_action)),
+                                         own_log_pi)
         error = candidate.act_batch(self.obs) - self.act
-        return {"dwbc_discriminator": float(d.mean()),
+        return {"dwbc_discriminator": float(self.discriminator(*d_args).mean()),
+                "dwbc_logit": float(self.discriminator.logit(*d_args).mean()),
+                "dwbc_own_actions": float(own_d.mean()),
                 "expert_nll": float(log_pi.sum(-1).mean()),  # mean log-likelihood, i.e. -NLL
                 "action_mse": -float((error ** 2).sum(-1).mean())}
 
@@ -115,11 +167,16 @@ def rank_order(values: Sequence[float]) -> list[int]:
     return ranks.tolist()
 
 
+def criteria_of(candidates: Sequence[Candidate]) -> list[str]:
+    """The criteria the candidates were scored by, in ``CRITERIA`` order (FQE last, where it ran)."""
+    return [k for k in CRITERIA + (FQE_CRITERION,) if candidates and k in candidates[0].offline]
+
+
 def compare(candidates: Sequence[Candidate]) -> dict[str, dict[str, float]]:
     """Per criterion: Spearman and Kendall against the closed-loop scores, and the regret of its top pick."""
     closed = np.array([c.closed_loop for c in candidates])
     out = {}
-    for criterion in CRITERIA:
+    for criterion in criteria_of(candidates):
         offline = np.array([c.offline[criterion] for c in candidates])
         spearman = stats.spearmanr(offline, closed).statistic
         kendall = stats.kendalltau(offline, closed).statistic
@@ -129,18 +186,23 @@ def compare(candidates: Sequence[Candidate]) -> dict[str, dict[str, float]]:
     return out
 
 
+HEADINGS = {"dwbc_discriminator": "discriminator", "dwbc_logit": "d logit", "dwbc_own_actions": "d on own actions",
+            "expert_nll": "expert log-lik", "action_mse": "-action MSE", "fqe": "FQE"}
+
+
 def table(candidates: Sequence[Candidate]) -> str:
     """Markdown: each candidate's scores and ranks, best closed-loop first (best discriminator
     score first where there are no closed-loop scores)."""
-    ranks = {k: rank_order([c.offline[k] for c in candidates]) for k in CRITERIA}
+    criteria = criteria_of(candidates)
+    ranks = {k: rank_order([c.offline[k] for c in candidates]) for k in criteria}
     evaluated = not any(math.isnan(c.closed_loop) for c in candidates)
-    closed_rank = rank_order([c.closed_loop for c in candidates]) if evaluated else ranks[CRITERIA[0]]
-    lines = ["| candidate | closed loop (rank) | discriminator (rank) | expert log-lik (rank) | -action MSE (rank) |",
-             "|---|---|---|---|---|"]
+    closed_rank = rank_order([c.closed_loop for c in candidates]) if evaluated else ranks[criteria[0]]
+    lines = ["| candidate | closed loop (rank) | " + " | ".join(f"{HEADINGS[k]} (rank)" for k in criteria) + " |",
+             "|---|---|" + "---|" * len(criteria)]
     for i in sorted(range(len(candidates)), key=lambda i: closed_rank[i]):
         c = candidates[i]
         closed = f"{c.closed_loop:.1f} ({closed_rank[i]})" if evaluated else "not evaluated"
-        lines.append(f"| {c.name} | {closed} | " + " | ".join(f"{c.offline[k]:.4g} ({ranks[k][i]})" for k in CRITERIA)
+        lines.append(f"| {c.name} | {closed} | " + " | ".join(f"{c.offline[k]:.4g} ({ranks[k][i]})" for k in criteria)
                      + " |")
     return "\n".join(lines)
 
@@ -154,17 +216,20 @@ def criteria_table(criteria: dict[str, dict]) -> str:
 
 def rank(dataset: str | Path, judge: str | Path, checkpoints: Sequence[str | Path],
          closed_loop: Callable[[Candidate], float] | None = None,
-         progress: Callable[[int, Candidate], None] | None = None) -> tuple[list[Candidate], dict | None]:
-    """Score each checkpoint offline (and with ``closed_loop``, in closed loop); returns the
+         progress: Callable[[int, Candidate], None] | None = None, holdout: Sequence[int] | None = None,
+         fqe_steps: int = 0) -> tuple[list[Candidate], dict | None]:
+    """Score each checkpoint offline (on the held-out expert episodes: ``holdout``, default the
+    judge's; with ``fqe_steps``, by FQE too), and with ``closed_loop`` in closed loop; returns the
     candidates and, where evaluated, ``compare``'s figures."""
-    scorer = OfflineScorer(Checkpoint.load(judge), Dataset.load(dataset))
-    candidates = []
-    for i, path in enumerate(checkpoints, start=1):
-        c = Candidate(Path(path).stem, str(path))
-        c.offline = scorer.scores(Checkpoint.load(path))
+    scorer = OfflineScorer(Checkpoint.load(judge), Dataset.load(dataset), holdout)
+    loaded = [Checkpoint.load(path) for path in checkpoints]
+    candidates = [Candidate(Path(path).stem, str(path), scorer.scores(ck)) for path, ck in zip(checkpoints, loaded)]
+    if fqe_steps > 0:
+        for c, value in zip(candidates, fqe(scorer.dataset, loaded, steps=fqe_steps)):
+            c.offline[FQE_CRITERION] = float(value)
+    for i, c in enumerate(candidates, start=1):
         if closed_loop is not None:
             c.closed_loop = float(closed_loop(c))
-        candidates.append(c)
         if progress is not None:
             progress(i, c)
     return candidates, compare(candidates) if closed_loop is not None and len(candidates) > 1 else None
@@ -173,7 +238,8 @@ def rank(dataset: str | Path, judge: str | Path, checkpoints: Sequence[str | Pat
 def train_snapshots(dataset: str | Path, algorithm: str, output: str | Path, config: dict, seeds: int | Sequence[int],
                     take: Callable[[dict, dict | None], bool], name: str,
                     progress: Callable[[dict], None] | None = None,
-                    snapshot_seeds: Sequence[int] | None = None) -> list[tuple[str, str]]:
+                    snapshot_seeds: Sequence[int] | None = None,
+                    holdout: Sequence[int] = ()) -> list[tuple[str, str]]:
     """Train once (several seeds: one batched run), keeping the policy wherever
     ``take(progress, previous)`` says (a COIL stage ending, a DWBC step count);
     returns [(label, checkpoint)] seed by seed, each seed's final checkpoint
@@ -200,7 +266,7 @@ def train_snapshots(dataset: str | Path, algorithm: str, output: str | Path, con
     while True:
         state["stop"] = False
         result = train(dataset, algorithm, output, config, seeds=seeds, resume=resume, progress=on_progress,
-                       should_stop=lambda: state["stop"])
+                       should_stop=lambda: state["stop"], holdout=holdout)
         if result["finished"]:
             return [item for s, path in zip(seeds, result["checkpoints"])
                     for item in snaps[s] + [(f"{name.format(seed=s)} final", path)]]
@@ -237,6 +303,7 @@ class TrainingRun:
     seeds: list[int]
     take: dict = field(default_factory=dict)
     snapshot_seeds: list[int] = field(default_factory=list)
+    holdout: list[int] = field(default_factory=list)  # episodes no run trains on
 
 
 def _take(rule: dict, p: dict, previous: dict | None) -> bool:
@@ -248,18 +315,23 @@ def _take(rule: dict, p: dict, previous: dict | None) -> bool:
 
 
 def candidate_runs(budget: dict = FULL_BUDGET) -> list[TrainingRun]:
-    """The candidate set's runs, in the order the candidates are listed (the judge first)."""
+    """The candidate set's runs, in the order the candidates are listed (the judge first).
+    ``budget["seeds"]`` (default [0, 1]) are the seeds of DWBC, BC-all and BC-expert; the
+    others take the first; ``budget["bc_expert_snapshot"]`` adds BC-expert at a tenth of its steps."""
     n_bc, n_dwbc = budget["bc_steps"], budget["dwbc_steps"]
+    seeds = list(budget.get("seeds", [0, 1]))
+    first = seeds[:1]
     return [
-        TrainingRun("DWBC seed {seed}", "dwbc", {"steps": n_dwbc, "log_every": max(1, n_dwbc // 10)}, [0, 1],
-                    {"steps": [n_dwbc // 5, n_dwbc // 2]}, [0]),
-        TrainingRun("BC-all seed {seed}", "bc", {"steps": n_bc, "log_every": max(1, n_bc // 10)}, [0, 1],
-                    {"steps": [n_bc // 10]}, [0]),
-        TrainingRun("BC-expert seed {seed}", "bc_expert", {"steps": n_bc}, [0, 1]),
-        TrainingRun("BC-top10% seed {seed}", "bc_topk", {"steps": n_bc, "top_percent": 10.0}, [0]),
-        TrainingRun("COIL seed {seed}", "coil", budget["coil"], [0], {"coil_stage_every": budget["coil_snapshot_every"]},
-                    [0]),
-        TrainingRun("BCND seed {seed}", "bcnd", budget["bcnd"], [0]),
+        TrainingRun("DWBC seed {seed}", "dwbc", {"steps": n_dwbc, "log_every": max(1, n_dwbc // 10)}, seeds,
+                    {"steps": [n_dwbc // 5, n_dwbc // 2]}, first),
+        TrainingRun("BC-all seed {seed}", "bc", {"steps": n_bc, "log_every": max(1, n_bc // 10)}, seeds,
+                    {"steps": [n_bc // 10]}, first),
+        TrainingRun("BC-expert seed {seed}", "bc_expert", {"steps": n_bc}, seeds,
+                    {"steps": [n_bc // 10]} if budget.get("bc_expert_snapshot") else {}, first),
+        TrainingRun("BC-top10% seed {seed}", "bc_topk", {"steps": n_bc, "top_percent": 10.0}, first),
+        TrainingRun("COIL seed {seed}", "coil", budget["coil"], first, {"coil_stage_every": budget["coil_snapshot_every"]},
+                    first),
+        TrainingRun("BCND seed {seed}", "bcnd", budget["bcnd"], first),
     ]
 
 
@@ -284,7 +356,8 @@ def _train_run(run: TrainingRun, dataset: str, work: str, messages: Any = None) 
     report(f"training {label} ...")
     stem = run.name.replace(" ", "_").replace("{seed}", "{seed}")
     taken = train_snapshots(dataset, run.algorithm, Path(work) / f"{stem}.safetensors", run.config, run.seeds,
-                            lambda p, prev: _take(run.take, p, prev), run.name, progress, run.snapshot_seeds)
+                            lambda p, prev: _take(run.take, p, prev), run.name, progress, run.snapshot_seeds,
+                            run.holdout)
     report(f"  {label}: {history[-1]['step'] if history else 0} steps in {time.monotonic() - t0:.0f} s, "
            f"{len(taken)} checkpoint(s)")
     curves = {}
@@ -296,15 +369,17 @@ def _train_run(run: TrainingRun, dataset: str, work: str, messages: Any = None) 
 def train_candidates(dataset: str | Path, work: str | Path, budget: dict = FULL_BUDGET,
                      report: Callable[[str], None] = print,
                      curves: dict[str, list[dict]] | None = None,
-                     workers: int | None = None) -> tuple[list[Candidate], str]:
+                     workers: int | None = None, holdout: Sequence[int] = ()) -> tuple[list[Candidate], str]:
     """Train the candidate set on ``dataset``; returns (candidates, the judge: DWBC seed 0's final checkpoint).
     ``curves`` (if given) collects each final run's progress, by candidate name (the first seed of a
     batched run). The runs (seeds of one algorithm batched together) go to ``workers`` processes (default:
     one per core, at most 2; 1: in this process), and the candidates come out in the same order whatever
-    finishes first."""
+    finishes first. No run trains on the episodes ``holdout`` (kept back to rank on)."""
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
     runs = candidate_runs(budget)
+    for r in runs:
+        r.holdout = [int(i) for i in holdout]
     workers = min(2, os.cpu_count() or 1) if workers is None else int(workers)
     if workers <= 1:
         class Direct:

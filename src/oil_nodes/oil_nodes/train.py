@@ -117,14 +117,17 @@ def validate(name: str, dataset: Dataset, config: dict) -> dict:
 def train(dataset_path: str | Path, algorithm: str, output: str | Path, config: dict | None = None, seed: int = 0,
           device: str = "cpu", resume: str | Path | Sequence[str | Path] | None = None,
           progress: Callable[[dict], None] | None = None, should_stop: Callable[[], bool] = lambda: False,
-          policy_id: str | None = None, seeds: Sequence[int] | None = None) -> dict[str, Any]:
+          policy_id: str | None = None, seeds: Sequence[int] | None = None,
+          holdout: Sequence[int] | None = None) -> dict[str, Any]:
     """Run a job; returns {"finished", "checkpoint", "metrics"} of the first seed, and
-    "seeds", "checkpoints" and "member_metrics" of every seed."""
+    "seeds", "checkpoints" and "member_metrics" of every seed. ``holdout``: episodes
+    (indices into the dataset's episode table) training never sees, kept back for
+    ``rank`` to score policies on; the checkpoints name them."""
     seeds = [int(s) for s in (seeds if seeds else [seed])]
     if len(set(seeds)) != len(seeds):
         raise TrainError(f"seeds {seeds}: each seed once")
     try:
-        dataset = Dataset.load(dataset_path)
+        dataset = Dataset.load(dataset_path).holding_out(holdout or [])
     except DatasetError as exc:
         raise TrainError(str(exc)) from None
     full = validate(algorithm, dataset, config or {})
@@ -133,7 +136,12 @@ def train(dataset_path: str | Path, algorithm: str, output: str | Path, config: 
     resume_paths = _resume_paths(resume, seeds)
     if resume_paths:
         try:
-            algo.load_state_dicts([Checkpoint.load(p).resume_state() for p in resume_paths])
+            states = [Checkpoint.load(p) for p in resume_paths]
+            for ck in states:
+                if ck.holdout_episodes != dataset.holdout_episodes():
+                    raise ValueError(f"{ck.path} held out episodes {ck.holdout_episodes}, this run "
+                                     f"{dataset.holdout_episodes()}; resume with the same holdout")
+            algo.load_state_dicts([ck.resume_state() for ck in states])
         except (CheckpointError, ValueError, KeyError) as exc:
             raise TrainError(f"cannot resume from {', '.join(map(str, resume_paths))}: {exc}") from None
     result = algo.run(progress, should_stop)

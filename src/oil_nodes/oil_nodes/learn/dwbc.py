@@ -145,12 +145,16 @@ class Discriminator(nn.Module):
         return {"obs_dim": self.obs_dim, "act_dim": self.act_dim, "clip": list(self.clip),
                 "logpi_per_dim": self.logpi_per_dim, "logpi_normalize": self.logpi_normalize}
 
-    def forward(self, obs_n: Tensor, act_unit: Tensor, log_pi_per_dim: Tensor) -> Tensor:
-        """[B]: d in [clip]."""
+    def logit(self, obs_n: Tensor, act_unit: Tensor, log_pi_per_dim: Tensor) -> Tensor:
+        """[B]: log(d / (1 - d)) before the sigmoid and the clip."""
         f = logpi_features(log_pi_per_dim, self.logpi_per_dim, self.logpi_normalize)
         h = torch.cat([F.relu(self.fc1_1(torch.cat([obs_n, act_unit], -1)), inplace=True),
                        F.relu(self.fc1_2(f), inplace=True)], -1)
-        return torch.sigmoid(self.fc3(F.relu(self.fc2(h), inplace=True))).squeeze(-1).clamp(*self.clip)
+        return self.fc3(F.relu(self.fc2(h), inplace=True)).squeeze(-1)
+
+    def forward(self, obs_n: Tensor, act_unit: Tensor, log_pi_per_dim: Tensor) -> Tensor:
+        """[B]: d in [clip]."""
+        return torch.sigmoid(self.logit(obs_n, act_unit, log_pi_per_dim)).clamp(*self.clip)
 
 
 def logpi_features(log_pi_per_dim: Tensor, per_dim: bool = True, normalize: bool = True) -> Tensor:

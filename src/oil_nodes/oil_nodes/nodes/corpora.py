@@ -305,6 +305,8 @@ def main(argv=None) -> int:
     doc = json.loads(args.results.read_text()) if args.results.exists() else {"benchmark": "corpora", "tasks": {}}
     for t, r in results.items():
         r["transitions_per_pool"] = args.transitions
+        if set(names) != set(CORPORA):  # a task's times are those of all its corpora; a part's are in last_run
+            del r["write_s"], r["total_s"]
         doc["tasks"].setdefault(t, {"corpora": {}})
         doc["tasks"][t]["corpora"].update(r.pop("corpora"))
         doc["tasks"][t].update(r)

@@ -3,9 +3,16 @@
     ros2 run oil_nodes rank --ros-args -p dataset:=data/robot.oilds -p judge:=policies/dwbc.safetensors \\
         -p candidates:="['policies/bc.safetensors', 'policies/coil.safetensors']"
 
-Each candidate is scored on the dataset's expert-labelled transitions by the
-judge's discriminator (the DWBC seed's offline policy selection), by the
-expert data's log-likelihood and by action MSE. With ``evaluate_episodes``
+Each candidate is scored on expert episodes that neither it nor the judge
+was trained on: ``holdout_episodes`` (default: those the judge's training
+held out, trainer's ``holdout_episodes``; with none held out, every
+expert-labelled episode, which the candidates have seen). The criteria: the
+judge's discriminator (the DWBC seed's offline policy selection: its mean d,
+and its logit before the clip), d on the candidate's own actions in every
+dataset state, the expert data's log-likelihood, action MSE, and with
+``fqe_steps`` > 0 fitted Q evaluation (minutes per candidate set: it fits one
+Q network per candidate). A candidate trained on a held-out episode is
+refused by name. With ``evaluate_episodes``
 > 0 each is also scored in closed loop: swapped into a running policy_server
 (~/load) while a running sim_bridge evaluates it (~/evaluate), and the table
 says how well each offline criterion predicted the closed-loop ranking
@@ -28,14 +35,15 @@ import rclpy
 from rclpy.action import ActionServer
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 
 from oil_msgs.action import Rank
 from oil_msgs.msg import PolicyScore
-from oil_nodes.checkpoint import CheckpointError
+from oil_nodes.checkpoint import Checkpoint, CheckpointError
 from oil_nodes.dataset import DatasetError
 from oil_nodes.nodes.clients import SimClient
 from oil_nodes.nodes.runner import run_node
-from oil_nodes.ranking import CRITERIA, RankingError, criteria_table, rank, rank_order, table
+from oil_nodes.ranking import RankingError, criteria_of, criteria_table, rank, rank_order, table
 
 
 class Ranker(Node):
@@ -44,6 +52,8 @@ class Ranker(Node):
         self.declare_parameter("dataset", "")
         self.declare_parameter("judge", "")  # a DWBC checkpoint
         self.declare_parameter("candidates", [""])
+        self.declare_parameter("holdout_episodes", [], ParameterDescriptor(type=ParameterType.PARAMETER_INTEGER_ARRAY))
+        self.declare_parameter("fqe_steps", 0)  # 0: no FQE
         self.declare_parameter("evaluate_episodes", 0)  # 0: offline only
         self.declare_parameter("first_seed", 0)
         self.declare_parameter("output", "ranking.json")
@@ -61,7 +71,8 @@ class Ranker(Node):
             self.get_logger().info("serving the rank action")
             return
         job = dict(dataset=p("dataset"), judge=p("judge"), checkpoints=[c for c in p("candidates") if c],
-                   episodes=int(p("evaluate_episodes")), first_seed=int(p("first_seed")))
+                   episodes=int(p("evaluate_episodes")), first_seed=int(p("first_seed")),
+                   holdout=[int(i) for i in p("holdout_episodes")] or None, fqe_steps=int(p("fqe_steps")))
         for name in ("dataset", "judge"):
             if not job[name]:
                 raise ValueError(f"parameter {name}: required (or serve:=true)")
@@ -87,11 +98,14 @@ class Ranker(Node):
                          f"{c.offline['dwbc_discriminator']:.4f}{closed}")
 
             candidates, criteria = rank(job["dataset"], job["judge"], job["checkpoints"],
-                                        self.closed_loop(job["episodes"], job["first_seed"]), progress)
+                                        self.closed_loop(job["episodes"], job["first_seed"]), progress,
+                                        job["holdout"], job["fqe_steps"])
             print(table(candidates), flush=True)
             if criteria:
                 print("\n" + criteria_table(criteria), flush=True)
-            record = {"dataset": job["dataset"], "judge": job["judge"], "criteria": criteria,
+            holdout = job["holdout"] if job["holdout"] is not None else Checkpoint.load(job["judge"]).holdout_episodes
+            record = {"dataset": job["dataset"], "judge": job["judge"], "holdout_episodes": holdout,
+                      "criteria": criteria,
                       "candidates": [{"name": c.name, "checkpoint": c.checkpoint, "closed_loop": c.closed_loop,
                                       **c.offline} for c in candidates]}
             tmp = f"{output}.partial-{os.getpid()}"
@@ -126,7 +140,7 @@ class Ranker(Node):
             return result
         stamp = self.get_clock().now().to_msg()
         closed_ranks = rank_order([c.closed_loop for c in candidates]) if criteria else [0] * len(candidates)
-        for criterion in CRITERIA:
+        for criterion in criteria_of(candidates):
             for c, r, cr in zip(candidates, rank_order([c.offline[criterion] for c in candidates]), closed_ranks):
                 score = PolicyScore(policy_id=c.name, checkpoint=c.checkpoint, criterion=criterion,
                                     offline_score=c.offline[criterion], offline_rank=r,

@@ -17,8 +17,10 @@ Hyperparameters: parameters under ``config.`` (``-p config.steps:=20000``, or
 a ``config:`` mapping in the parameter file), over those of ``config_file``
 (a YAML file of them). ``seeds`` (a list; empty: ``seed``) trains several
 seeds together as one batched model and writes one checkpoint per seed
-(``{seed}`` in ``output`` and ``resume_from``, or ``<stem>.seed<k>``); the
-train action's goal has the same ``seeds``.
+(``{seed}`` in ``output`` and ``resume_from``, or ``<stem>.seed<k>``).
+``holdout_episodes`` (a list of episode indices) keeps those episodes out of
+training, for ``rank`` to score the policies on; the checkpoints name them.
+The train action's goal has the same ``seeds`` and ``holdout_episodes``.
 """
 
 from __future__ import annotations
@@ -100,8 +102,9 @@ class Trainer(Node):
         declare("output", "policy.safetensors")
         declare("resume_from", "")
         declare("seed", 0)
-        if not self.has_parameter("seeds"):  # a list of seeds trained together; empty: [seed]
-            self.declare_parameter("seeds", [], ParameterDescriptor(type=ParameterType.PARAMETER_INTEGER_ARRAY))
+        for name in ("seeds", "holdout_episodes"):  # seeds trained together (empty: [seed]); episodes kept back
+            if not self.has_parameter(name):
+                self.declare_parameter(name, [], ParameterDescriptor(type=ParameterType.PARAMETER_INTEGER_ARRAY))
         declare("device", "cpu")  # cpu, cuda or auto
         declare("serve", False)  # action server instead of one job
         declare("wait_for_subscribers", False)  # a job first waits until ~/progress has a subscriber
@@ -124,7 +127,7 @@ class Trainer(Node):
         job = dict(dataset_path=p("dataset"), algorithm=p("algorithm"), output=p("output"),
                    config={**load_config("", p("config_file")), **self.config_parameters()}, seed=int(p("seed")),
                    seeds=[int(s) for s in (p("seeds") or [])] or None, device=p("device"),
-                   resume=p("resume_from") or None)
+                   resume=p("resume_from") or None, holdout=[int(i) for i in (p("holdout_episodes") or [])])
         self.wait_for_subscribers = bool(p("wait_for_subscribers"))
         self.worker = threading.Thread(target=self.run_job, args=(job,), daemon=True)
         self.worker.start()
@@ -183,6 +186,7 @@ class Trainer(Node):
                 outcome["result"] = train(
                     goal.dataset_path, goal.algorithm or "coil", goal.output_path or "policy.safetensors",
                     load_config(goal.config_yaml, ""), resume=goal.resume_from or None, seeds=list(goal.seeds) or None,
+                    holdout=list(goal.holdout_episodes),
                     progress=lambda p: self.on_progress(p, Path(goal.output_path or "policy").stem, goal.algorithm),
                     should_stop=lambda: stop.is_set() or self.stop.is_set())
             except (TrainError, ValueError) as exc:

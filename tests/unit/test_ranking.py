@@ -1,0 +1,116 @@
+"""Ranking on held-out experts: datasets holding episodes out, training that never sees them,
+the criteria (the discriminator's forms, FQE) and candidates refused for having seen them."""
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import CONFIG, REPO
+from oil_nodes.checkpoint import Checkpoint
+from oil_nodes.dataset import Dataset, DatasetError, statistics
+from oil_nodes.fqe import fqe
+from oil_nodes.ingest import ingest
+from oil_nodes.learn.dwbc import Discriminator
+from oil_nodes.ranking import CRITERIA, OfflineScorer, RankingError, rank
+from oil_nodes.train import TrainError, resumable_path, train
+
+
+@pytest.fixture(scope="module")
+def reacher(tmp_path_factory):
+    work = tmp_path_factory.mktemp("ranking")
+    path = work / "reacher_mixed.oilds"
+    ingest([REPO / "bags" / "reacher_mixed_mcap"], CONFIG / "reacher.yaml", path)
+    ds = Dataset.load(path)
+    experts = [i for i, label in enumerate(ds.labels()) if label == "expert"]
+    assert len(experts) == 2
+    return work, path, ds, experts
+
+
+def test_holding_out_leaves_the_episodes_out(reacher):
+    _, _, ds, experts = reacher
+    held = ds.holding_out([experts[1], 7])
+    kept = [i for i in range(ds.num_episodes) if i not in (experts[1], 7)]
+    rows = np.concatenate([np.arange(ds.episodes[i].start, ds.episodes[i].stop) for i in kept])
+    assert held.holdout_episodes() == sorted([experts[1], 7]) and ds.holdout_episodes() == []
+    assert len(held) == rows.size == len(ds) - ds.episodes[experts[1]].length - ds.episodes[7].length
+    for name in ("observations", "actions", "rewards", "terminals"):
+        np.testing.assert_array_equal(getattr(held, name), np.asarray(getattr(ds, name))[rows])
+    assert [e.index for e in held.episodes] == [ds.episodes[i].index for i in kept]
+    for e, i in zip(held.episodes, kept):  # rebased onto the new arrays, the same transitions
+        np.testing.assert_array_equal(held.observations[e.start:e.stop], ds.episode(i).observations)
+    assert held.stats == statistics(held.observations, held.actions) != ds.stats
+    assert held.sha256 == ds.sha256 and ds.holding_out([]) is ds
+    with pytest.raises(DatasetError, match=r"held-out episodes \[99\] do not exist"):
+        ds.holding_out([99])
+
+
+def test_training_never_sees_held_out_episodes(reacher):
+    work, path, ds, experts = reacher
+    out = train(path, "bc_expert", work / "e.safetensors", {"steps": 20}, holdout=[experts[1]])
+    ck = Checkpoint.load(out["checkpoint"])
+    assert ck.holdout_episodes == [experts[1]]
+    # The normaliser is that of the data trained on, not of the whole dataset.
+    np.testing.assert_allclose(ck.normalizer.mean, ds.holding_out([experts[1]]).stats["observations"]["mean"])
+    with pytest.raises(TrainError, match="needs episodes labelled expert"):
+        train(path, "bc_expert", work / "none.safetensors", {"steps": 20}, holdout=experts)
+    stopped = train(path, "bc", work / "r.safetensors", {"steps": 50}, holdout=[3], should_stop=lambda: True)
+    assert not stopped["finished"]
+    with pytest.raises(TrainError, match="resume with the same holdout"):
+        train(path, "bc", work / "r.safetensors", {"steps": 50}, holdout=[4],
+              resume=resumable_path(work / "r.safetensors"))
+
+
+def test_rank_scores_held_out_experts_and_refuses_candidates_that_saw_them(reacher):
+    work, path, ds, experts = reacher
+    held = [experts[1]]
+    judge = train(path, "dwbc", work / "judge.safetensors", {"steps": 200}, holdout=held)["checkpoint"]
+    fair = train(path, "bc", work / "fair.safetensors", {"steps": 100}, holdout=held)["checkpoint"]
+    saw = train(path, "bc", work / "saw.safetensors", {"steps": 100})["checkpoint"]
+    scorer = OfflineScorer(Checkpoint.load(judge), ds)  # the judge's holdout by default
+    assert scorer.holdout == held and scorer.episodes == held
+    np.testing.assert_array_equal(scorer.obs, ds.episode(experts[1]).observations)
+    scores = scorer.scores(Checkpoint.load(fair))
+    assert set(scores) == set(CRITERIA) and all(np.isfinite(v) for v in scores.values())
+    assert 0.1 <= scores["dwbc_discriminator"] <= 0.9
+    with pytest.raises(RankingError, match=rf"candidate {saw} was trained on episodes \[{experts[1]}\]"):
+        scorer.scores(Checkpoint.load(saw))
+    with pytest.raises(RankingError, match=r"held-out episodes \[3\] are not expert-labelled"):
+        OfflineScorer(Checkpoint.load(judge), ds, holdout=[3])
+    # A judge that held nothing out scores on every expert episode, as the seed does.
+    open_judge = train(path, "dwbc", work / "open_judge.safetensors", {"steps": 50})["checkpoint"]
+    assert OfflineScorer(Checkpoint.load(open_judge), ds).episodes == experts
+    candidates, _ = rank(path, judge, [fair, judge], fqe_steps=50)
+    assert [c.name for c in candidates] == ["fair", "judge"]
+    assert all(set(c.offline) == set(CRITERIA) | {"fqe"} for c in candidates)
+
+
+def test_discriminator_logit_is_d_before_the_sigmoid_and_clip():
+    torch.manual_seed(0)
+    d = Discriminator(3, 2)
+    obs, act, lp = torch.randn(64, 3) * 5, torch.rand(64, 2) * 2 - 1, torch.randn(64, 2) * 10
+    logit = d.logit(obs, act, lp)
+    torch.testing.assert_close(d(obs, act, lp), torch.sigmoid(logit).clamp(0.1, 0.9))
+
+
+def constant_reward(ds: Dataset, terminal_every_step: bool, cut: bool) -> Dataset:
+    """The reacher dataset with reward 1 per step, episodes ending terminal (or every step
+    terminal, or cut by a time limit)."""
+    arrays = {name: np.array(getattr(ds, name)) for name in ("observations", "actions", "stale", "timestamps")}
+    arrays["rewards"] = np.ones(len(ds))
+    last = np.zeros(len(ds), dtype=bool)
+    last[[e.stop - 1 for e in ds.episodes]] = True
+    arrays["terminals"] = np.ones(len(ds), dtype=bool) if terminal_every_step else (last & (not cut))
+    arrays["timeouts"] = last & cut
+    return Dataset(ds.path, ds.meta, arrays)
+
+
+def test_fqe_values_follow_discounting_and_terminals(reacher):
+    work, path, ds, _ = reacher
+    policy = Checkpoint.load(train(path, "bc", work / "fqe_bc.safetensors", {"steps": 50})["checkpoint"])
+    gamma, length = 0.9, ds.episodes[0].length
+    value = lambda data: fqe(data, [policy, policy], steps=1500, gamma=gamma, lr=1e-3, target_every=25)  # noqa: E731
+    ends = value(constant_reward(ds, False, False))  # sum of gamma^t over a 50-step episode: about 9.95
+    np.testing.assert_allclose(ends, (1 - gamma ** length) / (1 - gamma), rtol=0.1)
+    np.testing.assert_allclose(value(constant_reward(ds, True, False)), 1.0, rtol=0.1)  # every step ends it
+    # Cut episodes bootstrap past the cut (their last transition has no next state and is left out).
+    np.testing.assert_allclose(value(constant_reward(ds, False, True)), 1 / (1 - gamma), rtol=0.1)
