@@ -7,23 +7,14 @@ import os
 from pathlib import Path
 from typing import Callable
 
+from oil_nodes.atomic import write_json
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def emit(record: dict, out: Path) -> None:
-    line = json.dumps(record)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(line + "\n")
-    os.replace(tmp, out)
-    print(line)
-
-
-def atomic_json(path: Path, doc: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    os.replace(tmp, path)
+    write_json(out, record, indent=None)
+    print(json.dumps(record))
 
 
 def update_results(path: Path, change: Callable[[dict], None], empty: dict) -> dict:
@@ -35,7 +26,7 @@ def update_results(path: Path, change: Callable[[dict], None], empty: dict) -> d
         fcntl.flock(lock, fcntl.LOCK_EX)
         doc = json.loads(path.read_text()) if path.is_file() else json.loads(json.dumps(empty))
         change(doc)
-        atomic_json(path, doc)
+        write_json(path, doc)
     return doc
 
 

@@ -74,6 +74,8 @@ from typing import Any
 
 import numpy as np
 
+from oil_nodes.atomic import write_text
+
 ROOT = Path(__file__).resolve().parent.parent
 FORMAT = "oil-learner-snapshot/1"
 
@@ -162,12 +164,6 @@ LEARNERS: dict[str, Learner] = {
 
 # --------------------------------------------------------------------------
 # Files.
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _atomic_save(path: Path, save) -> None:
@@ -294,7 +290,7 @@ class _History:
         })
         self.pending_returns, self.pending_lengths = [], []
         self.next_index += 1
-        _atomic_write_text(self.log_path, json.dumps(self.log_document(), indent=1) + "\n")
+        write_text(self.log_path, json.dumps(self.log_document(), indent=1) + "\n")
 
     def save_state(self, model, vecnorm, wall_s: float) -> None:
         _atomic_save(self.state_dir / "model.zip", lambda p: model.save(str(p)))
@@ -309,7 +305,7 @@ class _History:
             "wall_s": wall_s,
             "chunks": self.chunks,
         }
-        _atomic_write_text(self.state_path, json.dumps(state) + "\n")
+        write_text(self.state_path, json.dumps(state) + "\n")
 
 
 def _make_env(learner: Learner, seed: int):
@@ -517,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
         comparison = compare_history(args.snapshots, args.task)
         results.setdefault(args.task, {})["history_comparison"] = comparison
         args.results.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_write_text(args.results, json.dumps(results, indent=1) + "\n")
+        write_text(args.results, json.dumps(results, indent=1) + "\n")
         print(json.dumps({k: comparison[k] for k in ("episodes", "transitions", "mean", "ks_distance")}))
         return 0
     if args.evaluate:
@@ -526,7 +522,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, scores in evaluate_learners(args.snapshots, tasks).items():
             results[name] = {**results.get(name, {}), **scores}  # keeps a history_comparison
         args.results.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_write_text(args.results, json.dumps(results, indent=1) + "\n")
+        write_text(args.results, json.dumps(results, indent=1) + "\n")
         print(json.dumps({t: {"env_steps": r["env_steps"], "expert": r["expert"]} for t, r in results.items()}))
         return 0
     if args.task is None:

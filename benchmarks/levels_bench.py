@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -28,6 +26,7 @@ except ImportError:  # not installed: use the source tree
 
 import numpy as np
 
+from oil_nodes.atomic import write_text
 from oil_nodes.sim import LEVELS, TASKS, evaluate, make_demonstrator, make_task, random_policy
 from oil_nodes.sim.tasks import BUNDLED, normalized_score
 
@@ -113,11 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     line = json.dumps({"benchmark": "demonstrator_levels", "tasks": results}, sort_keys=True)
     print(line)
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=args.out.parent, prefix=args.out.name, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            f.write(line + "\n")
-        os.replace(tmp, args.out)
+        write_text(args.out, line + "\n")
     return 0
 
 

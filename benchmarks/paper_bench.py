@@ -120,7 +120,13 @@ def die_with_parent() -> None:
 def run_part(part: dict) -> dict:
     """Train one part's seeds (batched) and score each seed's policy in closed loop (a worker process)."""
     t0 = time.perf_counter()
-    out = train(part["dataset"], part["algo"], part["out"], part["config"], seeds=part["seeds"])
+    curves: list[list[dict]] = [[] for _ in part["seeds"]]
+
+    def progress(p: dict) -> None:  # each seed's losses at every log (DWBC: d and the weights' means)
+        for curve, losses in zip(curves, p.get("member_losses", [p["losses"]])):
+            curve.append({"step": p["step"], **{k: round(v, 5) for k, v in losses.items()}})
+
+    out = train(part["dataset"], part["algo"], part["out"], part["config"], seeds=part["seeds"], progress=progress)
     train_s = time.perf_counter() - t0
     task = make_task(part["task"])
     seeds = range(EVAL_SEED0, EVAL_SEED0 + part["episodes"])
@@ -128,7 +134,7 @@ def run_part(part: dict) -> dict:
     for seed, path in zip(part["seeds"], out["checkpoints"]):
         s = evaluate(task, Checkpoint.load(path).act, seeds)
         per_seed.append({"seed": seed, "return": round(s.mean, 2), "normalized": round(s.normalized_score, 2),
-                         "returns": [round(r, 2) for r in s.returns]})
+                         "returns": [round(r, 2) for r in s.returns], "curve": curves[len(per_seed)][::10]})
     returns = [p["return"] for p in per_seed]
     normalized = [p["normalized"] for p in per_seed]
     return {"key": part["key"], "config": part["config"], "seeds": part["seeds"], "per_seed": per_seed,

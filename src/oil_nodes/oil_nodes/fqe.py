@@ -78,7 +78,7 @@ def fqe(dataset: Any, candidates: Sequence[Any], steps: int = 20_000, gamma: flo
     reward = as_tensor(np.asarray(dataset.rewards, dtype=np.float64))
     # Every candidate's action at every state, once: [K, N, act_dim] (unit scale, as Q sees actions).
     pi = torch.stack([as_tensor(scaler.to_unit(c.act_batch(obs_raw))) for c in candidates])
-    K, (N, act_dim) = len(candidates), act.shape
+    K, act_dim = len(candidates), act.shape[1]
     rows_t, nxt_t = torch.as_tensor(rows, device=dev), torch.as_tensor(nxt, device=dev)
     not_done = as_tensor(~done)
     q = Stack([seeded_init(seed * 1000 + k, lambda: q_network(obs.shape[1] + act_dim, hidden))

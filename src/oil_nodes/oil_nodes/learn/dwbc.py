@@ -255,8 +255,11 @@ class DWBC(AlgorithmBase):
         self.policy_optimizer.zero_grad()
         p_loss.sum().backward()
         self.policy_optimizer.step()
+        # The weights' means: how much of the policy's gradient the labelled set carries against
+        # the unlabelled one (the code's expert weight falls to about 0.94 once d_e reaches the clip).
         losses.update({"policy": p_loss.detach(), "d_expert": d_e.detach().mean(-1),
-                       "d_unlabelled": d_o.detach().mean(-1)})
+                       "d_unlabelled": d_o.detach().mean(-1), "weight_expert": w_e.mean(-1),
+                       "weight_unlabelled": w_o.mean(-1)})
         return losses
 
     def run(self, callback: Callable[[dict], None] | None = None, should_stop: Callable[[], bool] = lambda: False) -> dict:

@@ -14,7 +14,6 @@ episode (seed, level, label, steps, return, normalized score).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import sys
@@ -27,6 +26,7 @@ from rosbags.rosbag2 import Reader
 
 from oil_msgs.msg import EpisodeEvent
 from oil_nodes import procs
+from oil_nodes.atomic import write_json
 from oil_nodes.nodes.clients import SimClient, set_parameter
 from oil_nodes.nodes.rosmsg import EVENT_QOS
 from oil_nodes.sim.corpora import CORPORA, PlannedEpisode, plan
@@ -56,9 +56,7 @@ def collect(task: str, episodes: list[PlannedEpisode], out_dir: Path, name: str,
             raise FileExistsError(f"bag {path} exists; remove it first")
     record = _record(task, episodes, bags, name, log, episode_timeout_s, snapshots)
     manifest = out_dir / f"{name}.json"
-    tmp = manifest.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(record, indent=1) + "\n")
-    os.replace(tmp, manifest)
+    write_json(manifest, record)
     return record
 
 

@@ -45,14 +45,15 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray
 
 from oil_msgs.msg import EpisodeEvent
+from oil_nodes.atomic import write_json
 from oil_nodes.bagio import BagWriter, typestore_with
 from oil_nodes.nodes.collect import episode_row
 from oil_nodes.nodes.record import oil_msg_files, spec_topics
 from oil_nodes.nodes.simmsgs import event_message, state_messages
 from oil_nodes.sim.bridge import BridgeSession, EpisodeEnd, EpisodeStart
 from oil_nodes.sim.corpora import PlannedEpisode
-from oil_nodes.sim.paper_corpora import (CORPORA, LEARNER, POOLS, TRANSITIONS, Pools, compare_histories, compositions,
-                                         make_actor, real_history)
+from oil_nodes.sim.paper_corpora import (CORPORA, LEARNER, POOLS, TRANSITIONS, LevelActors, Pools, compare_histories,
+                                         compositions, real_history)
 from oil_nodes.sim.tasks import make_task
 
 
@@ -77,17 +78,15 @@ class Roller:
     """Rolls planned episodes out in-process as `sim_bridge` and the `demonstrator` would run them."""
 
     def __init__(self, task, snapshots: Path):
-        self.task, self.snapshots = task, snapshots
+        self.task = task
         self.session = BridgeSession(task)
         self.reward_topic = task.spec.reward.topic if task.spec.reward else "/reward"
         self.action_topic = task.spec.action.topic
-        self.level, self.actor = None, None
+        self.actors = LevelActors(task, snapshots)
 
     def roll(self, ep: PlannedEpisode) -> RolledEpisode:
         task, session = self.task, self.session
-        if ep.level != self.level:  # consecutive episodes mostly share a level: make its actor once
-            self.level, self.actor = ep.level, make_actor(task.name, ep.level, task.spec, snapshots=self.snapshots)
-        actor = self.actor
+        actor = self.actors(ep.level)
         out = RolledEpisode(ep)
         actor.reset(ep.seed)  # the demonstrator reseeds on START
         out.start_ns = session.reset(ep.seed, ep.label, f"demonstrator:{ep.level}").stamp_ns
@@ -151,12 +150,6 @@ class BagOut:
                     "writer": "corpora (direct)", "episodes": self.rows}
         write_json(self.path.parent / f"{name}.json", manifest)
         return manifest
-
-
-def write_json(path: Path, doc: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    os.replace(tmp, path)
 
 
 def write_bag(task_name: str, episodes: list[PlannedEpisode], out_dir: Path, name: str, snapshots: Path,

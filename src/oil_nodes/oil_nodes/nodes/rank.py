@@ -23,13 +23,10 @@ writes ``output`` (JSON) and exits; with ``serve:=true`` it serves the
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import sys
 import threading
 import traceback
-from pathlib import Path
 
 import rclpy
 from rclpy.action import ActionServer
@@ -39,6 +36,7 @@ from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 
 from oil_msgs.action import Rank
 from oil_msgs.msg import PolicyScore
+from oil_nodes.atomic import write_json
 from oil_nodes.checkpoint import Checkpoint, CheckpointError
 from oil_nodes.dataset import DatasetError
 from oil_nodes.nodes.clients import SimClient
@@ -108,9 +106,7 @@ class Ranker(Node):
                       "criteria": criteria,
                       "candidates": [{"name": c.name, "checkpoint": c.checkpoint, "closed_loop": c.closed_loop,
                                       **c.offline} for c in candidates]}
-            tmp = f"{output}.partial-{os.getpid()}"
-            Path(tmp).write_text(json.dumps(record, indent=1, allow_nan=True) + "\n")
-            os.replace(tmp, output)
+            write_json(output, record)
             log.info(f"wrote {output}")
         except (RankingError, CheckpointError, DatasetError, RuntimeError, TimeoutError) as exc:
             print(f"error: {exc}", file=sys.stderr)

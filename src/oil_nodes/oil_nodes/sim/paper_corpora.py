@@ -188,14 +188,25 @@ def make_actor(task_name: str, level: str, spec: Any, seed: int = 0, snapshots: 
     raise ValueError(f"task {task_name}: level {level!r} is not 'random' or 'snapshot:<learner>/<file>'")
 
 
+class LevelActors:
+    """``make_actor`` by level, the last one kept: consecutive episodes of a plan mostly share
+    a level, so each run of them loads its snapshot once."""
+
+    def __init__(self, task: Any, snapshots: Path | None):
+        self.task, self.snapshots = task, snapshots
+        self.level, self.actor = None, None
+
+    def __call__(self, level: str) -> Any:
+        if level != self.level:
+            self.level, self.actor = level, make_actor(self.task.name, level, self.task.spec, snapshots=self.snapshots)
+        return self.actor
+
+
 def rollouts(task: Any, plan: Sequence[PlannedEpisode], snapshots: Path) -> Iterator[tuple[PlannedEpisode, Any]]:
-    """(planned episode, its actor) in plan order, each level's actor made once
-    while consecutive episodes share it."""
-    level, actor = None, None
+    """(planned episode, its actor) in plan order."""
+    actors = LevelActors(task, snapshots)
     for ep in plan:
-        if ep.level != level:
-            level, actor = ep.level, make_actor(task.name, ep.level, task.spec, snapshots=snapshots)
-        yield ep, actor
+        yield ep, actors(ep.level)
 
 
 def run_plan(task: Any, snapshots: Path, plan: Sequence[PlannedEpisode],

@@ -1,0 +1,25 @@
+"""Files written whole or not at all: under a temporary name beside the
+destination, then renamed over it (a kill mid-write leaves the old file)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def write_json(path: str | Path, doc: Any, indent: int | None = 1) -> Path:
+    return write_text(path, json.dumps(doc, indent=indent, allow_nan=True) + "\n")
