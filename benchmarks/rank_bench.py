@@ -62,6 +62,7 @@ LOCOMOTION_EPISODES = 10  # of up to 1000 steps
 FQE_STEPS = 10_000
 # Short runs (the papers' budgets are for the tables, paper_bench): candidates should spread.
 LOCOMOTION_BUDGET = {"bc_steps": 20_000, "dwbc_steps": 30_000, "seeds": [0, 1, 2], "bc_expert_snapshot": True,
+                     "snapshot_every_seed": True,
                      "coil": {"num_trajectories": 2, "loops_per_trajectory": 100, "max_stages": 40},
                      "coil_snapshot_every": 10, "bcnd": {"members": 5, "iterations": 2, "steps_per_iteration": 5_000}}
 

@@ -334,6 +334,9 @@ def test_trainer_lines(shell, workdir):
     assert again.algorithm == "dwbc" and again.policy_id != first.policy_id
     shell.run(readme_line("ros2 run oil_nodes trainer --ros-args -p dataset:=data/reacher_mixed.oilds -p algorithm:=bc"))
     assert sorted(p.name for p in policies.glob("bc.seed*.safetensors")) == [f"bc.seed{k}.safetensors" for k in range(5)]
+    shell.run(readme_line("ros2 run oil_nodes trainer --ros-args -p dataset:=data/reacher_mixed.oilds -p holdout_episodes"))
+    judge = Checkpoint.load(policies / "judge.safetensors")
+    assert judge.algorithm == "dwbc" and judge.holdout_episodes == [1]
     server = shell.start(readme_line("ros2 run oil_nodes trainer --ros-args -p serve:=true"))
     shell.wait_output(server, r"serving")
     out = shell.run(readme_line("ros2 action send_goal /trainer/train"))

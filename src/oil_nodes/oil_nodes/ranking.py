@@ -1,13 +1,20 @@
 """Offline policy ranking: which candidate to try on the robot first.
 
 The DWBC seed's offline policy selection: a trained DWBC discriminator
-d(s, a, log pi) scores a candidate policy by its mean over the expert-labelled
-(s, a) of a dataset, with the candidate's own log pi(a|s) as the third input
-(a policy that makes the expert's actions likely looks expert to d). Two
-criteria people use without a discriminator are computed beside it on the
-same transitions: the expert data's log-likelihood under the candidate
-(negative NLL) and the negative mean squared error of its deterministic
-action. Every criterion is "higher is better".
+d(s, a, log pi) scores a candidate policy by its mean over expert (s, a), with
+the candidate's own log pi(a|s) as the third input (a policy that makes the
+expert's actions likely looks expert to d). That d sees a candidate only
+through log pi on expert pairs, the information expert NLL has, so two forms
+that use more of it are computed beside it: d's logit before its clip, and d
+on the candidate's own actions in every state of the dataset. Expert NLL,
+action MSE and, optionally, fitted Q evaluation (``oil_nodes.fqe``) are the
+criteria people use without a discriminator. Every criterion is "higher is
+better".
+
+Expert pairs that the judge or a candidate was trained on say little about
+them, so ranking scores on held-out expert episodes: train everything with
+``holdout`` (``train``, the trainer's ``holdout_episodes``) and the scorer
+takes the judge's held-out episodes, refusing a candidate that saw them.
 
 With closed-loop scores (the sim_bridge's normalized score, or in-process
 evaluation, which the policy_server tests show to be the same), ``compare``
@@ -317,17 +324,20 @@ def _take(rule: dict, p: dict, previous: dict | None) -> bool:
 def candidate_runs(budget: dict = FULL_BUDGET) -> list[TrainingRun]:
     """The candidate set's runs, in the order the candidates are listed (the judge first).
     ``budget["seeds"]`` (default [0, 1]) are the seeds of DWBC, BC-all and BC-expert; the
-    others take the first; ``budget["bc_expert_snapshot"]`` adds BC-expert at a tenth of its steps."""
+    others take the first. Snapshots along training are kept of the first seed (of every seed
+    with ``budget["snapshot_every_seed"]``); ``budget["bc_expert_snapshot"]`` adds BC-expert at
+    a tenth of its steps."""
     n_bc, n_dwbc = budget["bc_steps"], budget["dwbc_steps"]
     seeds = list(budget.get("seeds", [0, 1]))
     first = seeds[:1]
+    snap = seeds if budget.get("snapshot_every_seed") else first
     return [
         TrainingRun("DWBC seed {seed}", "dwbc", {"steps": n_dwbc, "log_every": max(1, n_dwbc // 10)}, seeds,
-                    {"steps": [n_dwbc // 5, n_dwbc // 2]}, first),
+                    {"steps": [n_dwbc // 5, n_dwbc // 2]}, snap),
         TrainingRun("BC-all seed {seed}", "bc", {"steps": n_bc, "log_every": max(1, n_bc // 10)}, seeds,
-                    {"steps": [n_bc // 10]}, first),
+                    {"steps": [n_bc // 10]}, snap),
         TrainingRun("BC-expert seed {seed}", "bc_expert", {"steps": n_bc}, seeds,
-                    {"steps": [n_bc // 10]} if budget.get("bc_expert_snapshot") else {}, first),
+                    {"steps": [n_bc // 10]} if budget.get("bc_expert_snapshot") else {}, snap),
         TrainingRun("BC-top10% seed {seed}", "bc_topk", {"steps": n_bc, "top_percent": 10.0}, first),
         TrainingRun("COIL seed {seed}", "coil", budget["coil"], first, {"coil_stage_every": budget["coil_snapshot_every"]},
                     first),
