@@ -71,17 +71,17 @@ def test_rank_action_offline_and_a_judge_without_discriminator(tmp_path, ros_dom
         with ros_node("client", ros_domain) as (node, executor):
             action = ActionClient(node, Rank, "/rank/rank")
 
-            def run(judge):
+            def run(judge, **fields):
                 feedback = []
                 goal = Rank.Goal(dataset=str(ds), judge_checkpoint=judge,
-                                 candidate_checkpoints=[paths["bc"], paths["bc_expert"]])
+                                 candidate_checkpoints=[paths["bc"], paths["bc_expert"]], **fields)
                 handle = send_goal(executor, action, goal, feedback.append)
                 return wait_future(executor, handle.get_result_async(), 120, "result").result, feedback
 
-            result, feedback = run(paths["judge"])
+            result, feedback = run(paths["judge"], holdout_episodes=[HELD_OUT], fqe_steps=20)
             assert result.success, result.message
             assert [f.feedback.candidates_done for f in feedback] == [1, 2]
-            assert len(result.scores) == 10 and {s.criterion for s in result.scores} == ALL_CRITERIA
+            assert len(result.scores) == 12 and {s.criterion for s in result.scores} == ALL_CRITERIA | {"fqe"}
             assert all(s.offline_rank in (1, 2) and math.isnan(s.closed_loop_score) for s in result.scores)
             assert not result.criteria  # nothing evaluated, nothing to correlate
             bad, _ = run(paths["bc"])

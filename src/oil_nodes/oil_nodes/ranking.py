@@ -49,6 +49,9 @@ from oil_nodes.train import resumable_path, seed_output, train
 # expert (s, a) with the candidate's log pi.
 CRITERIA = ("dwbc_discriminator", "dwbc_logit", "dwbc_own_actions", "expert_nll", "action_mse")
 FQE_CRITERION = "fqe"
+# What rank sorts by without closed-loop scores: at scale (benchmarks/results/ranking.md, held-out
+# experts) it predicted the closed loop best of the criteria, at no cost beyond the judge.
+DEFAULT_CRITERION = "dwbc_own_actions"
 OWN_ACTION_STATES = 20_000  # dataset states d judges a candidate's own actions in (an even subsample)
 
 
@@ -198,12 +201,12 @@ HEADINGS = {"dwbc_discriminator": "discriminator", "dwbc_logit": "d logit", "dwb
 
 
 def table(candidates: Sequence[Candidate]) -> str:
-    """Markdown: each candidate's scores and ranks, best closed-loop first (best discriminator
-    score first where there are no closed-loop scores)."""
+    """Markdown: each candidate's scores and ranks, best closed-loop first (best by
+    ``DEFAULT_CRITERION`` first where there are no closed-loop scores)."""
     criteria = criteria_of(candidates)
     ranks = {k: rank_order([c.offline[k] for c in candidates]) for k in criteria}
     evaluated = not any(math.isnan(c.closed_loop) for c in candidates)
-    closed_rank = rank_order([c.closed_loop for c in candidates]) if evaluated else ranks[criteria[0]]
+    closed_rank = rank_order([c.closed_loop for c in candidates]) if evaluated else ranks[DEFAULT_CRITERION]
     lines = ["| candidate | closed loop (rank) | " + " | ".join(f"{HEADINGS[k]} (rank)" for k in criteria) + " |",
              "|---|---|" + "---|" * len(criteria)]
     for i in sorted(range(len(candidates)), key=lambda i: closed_rank[i]):

@@ -41,7 +41,7 @@ from oil_nodes.checkpoint import Checkpoint, CheckpointError
 from oil_nodes.dataset import DatasetError
 from oil_nodes.nodes.clients import SimClient
 from oil_nodes.nodes.runner import run_node
-from oil_nodes.ranking import RankingError, criteria_of, criteria_table, rank, rank_order, table
+from oil_nodes.ranking import DEFAULT_CRITERION, RankingError, criteria_of, criteria_table, rank, rank_order, table
 
 
 class Ranker(Node):
@@ -92,8 +92,8 @@ class Ranker(Node):
         try:
             def progress(i, c):
                 closed = f", closed loop {c.closed_loop:.1f}" if not math.isnan(c.closed_loop) else ""
-                log.info(f"[{i}/{len(job['checkpoints'])}] {c.name}: discriminator "
-                         f"{c.offline['dwbc_discriminator']:.4f}{closed}")
+                log.info(f"[{i}/{len(job['checkpoints'])}] {c.name}: {DEFAULT_CRITERION} "
+                         f"{c.offline[DEFAULT_CRITERION]:.4f}{closed}")
 
             candidates, criteria = rank(job["dataset"], job["judge"], job["checkpoints"],
                                         self.closed_loop(job["episodes"], job["first_seed"]), progress,
@@ -124,12 +124,13 @@ class Ranker(Node):
         def progress(i, c):
             goal_handle.publish_feedback(Rank.Feedback(
                 candidates_done=i, candidates_total=total, last_candidate=c.checkpoint,
-                last_offline_score=c.offline["dwbc_discriminator"], last_closed_loop_score=c.closed_loop))
+                last_offline_score=c.offline[DEFAULT_CRITERION], last_closed_loop_score=c.closed_loop))
 
         result = Rank.Result()
         try:
             candidates, criteria = rank(goal.dataset, goal.judge_checkpoint, list(goal.candidate_checkpoints),
-                                        self.closed_loop(int(goal.evaluate_episodes), int(goal.first_seed)), progress)
+                                        self.closed_loop(int(goal.evaluate_episodes), int(goal.first_seed)), progress,
+                                        list(goal.holdout_episodes) or None, int(goal.fqe_steps))
         except (RankingError, CheckpointError, DatasetError, RuntimeError, TimeoutError) as exc:
             goal_handle.abort()
             result.success, result.message = False, str(exc)
