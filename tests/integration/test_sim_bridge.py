@@ -154,6 +154,7 @@ def read_bag(path):
     with AnyReader([path]) as reader:
         topics = {c.topic: c.msgtype for c in reader.connections}
         counts = {t: 0 for t in topics}
+        stamps = {"/joint_states": set(), "/target": set()}
         events, last = [], -1
         monotonic = True
         for conn, t, raw in reader.messages():
@@ -162,8 +163,11 @@ def read_bag(path):
             last = t
             if conn.topic == "/episode":
                 events.append(reader.deserialize(raw, conn.msgtype))
+            if conn.topic in stamps:
+                stamp = reader.deserialize(raw, conn.msgtype).header.stamp
+                stamps[conn.topic].add((stamp.sec, stamp.nanosec))
         defs = {c.topic: c.msgdef.data for c in reader.connections}
-    return topics, counts, events, monotonic, defs
+    return topics, counts, events, monotonic, defs, {t: len(s) for t, s in stamps.items()}
 
 
 def test_recorded_bags_read_back_with_topics_counts_and_markers(tmp_path, ros_domain):
@@ -173,13 +177,16 @@ def test_recorded_bags_read_back_with_topics_counts_and_markers(tmp_path, ros_do
     assert [e["seed"] for e in log["episodes"]] == [5, 6, 7]
     steps = sum(e["steps"] for e in log["episodes"])
     for storage in ("mcap", "db3"):
-        topics, counts, events, monotonic, defs = read_bag(tmp_path / "bags" / f"tiny_{storage}")
+        topics, counts, events, monotonic, defs, distinct = read_bag(tmp_path / "bags" / f"tiny_{storage}")
         assert topics == {"/joint_states": "sensor_msgs/msg/JointState", "/target": "geometry_msgs/msg/PointStamped",
                           "/reacher/commands": "std_msgs/msg/Float64MultiArray", "/reward": "std_msgs/msg/Float64",
                           "/episode": "oil_msgs/msg/EpisodeEvent"}
         assert monotonic
-        # One state per step plus each episode's initial state; a reward per step.
-        assert counts["/joint_states"] == counts["/target"] == steps + 3
+        # One state per step plus each episode's initial state; a reward per step. A state the
+        # demonstrator did not answer within resend_after_s (a busy machine) is sent again with the
+        # same stamp, so the distinct stamps are what must add up.
+        assert distinct["/joint_states"] == distinct["/target"] == steps + 3
+        assert counts["/joint_states"] >= steps + 3 and counts["/target"] >= steps + 3
         assert counts["/reward"] == steps
         assert counts["/reacher/commands"] >= steps
         starts = [e for e in events if e.event == 0]
@@ -200,7 +207,7 @@ def test_bundled_bags_match_their_collection_log(name):
     labels = {e["label"] for e in episodes}
     assert labels == ({"expert", "unlabelled"} if name.endswith("mixed") else {"unlabelled"})
     for storage in ("mcap", "db3"):
-        topics, counts, events, monotonic, _ = read_bag(REPO / "bags" / f"{name}_{storage}")
+        topics, counts, events, monotonic, _, _ = read_bag(REPO / "bags" / f"{name}_{storage}")
         assert monotonic
         ends = [e for e in events if e.event == 1]
         assert [(e.seed, e.steps) for e in ends] == [(e["seed"], e["steps"]) for e in episodes]
