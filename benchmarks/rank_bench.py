@@ -93,13 +93,14 @@ def score(task_name: str, dataset: Dataset, candidates: list, judge: str, episod
             "table": table(candidates)}
 
 
-def rank_task(task_name: str, quick: bool, work: Path) -> dict:
+def rank_task(task_name: str, quick: bool, work: Path, workers: int) -> dict:
     """A bundled corpus: every expert episode trained on and scored on, as in the seed."""
     t0 = time.perf_counter()
     dataset_path = work / f"{task_name}_mixed.oilds"
     ingest([REPO / "bags" / f"{task_name}_mixed_mcap"], config_path(task_name), dataset_path)
     log = lambda text: print(f"  {task_name}: {text}", file=sys.stderr, flush=True)  # noqa: E731
-    candidates, judge = train_candidates(dataset_path, work / task_name, QUICK_BUDGET if quick else FULL_BUDGET, log)
+    candidates, judge = train_candidates(dataset_path, work / task_name, QUICK_BUDGET if quick else FULL_BUDGET, log,
+                                         workers=workers)
     figures = score(task_name, Dataset.load(dataset_path), candidates, judge,
                     3 if quick else EVAL_EPISODES[task_name], 200 if quick else FQE_STEPS, log)
     return {"corpus": "mixed", **figures, "seconds": round(time.perf_counter() - t0, 1)}
@@ -147,7 +148,7 @@ def main() -> int:
         jobs = [(t, lambda t=t: rank_locomotion(t, args.corpora_dir, work, args.workers)) for t in args.tasks
                 if args.force or t not in done]
     else:
-        jobs = [(t, lambda t=t: rank_task(t, args.quick, work))
+        jobs = [(t, lambda t=t: rank_task(t, args.quick, work, args.workers))
                 for t in (["reacher"] if args.quick else ["reacher", "inverted_double_pendulum"])]
     doc = {"benchmark": "ranking", "quick": args.quick, "tasks": done}
     for task_name, run in jobs:
