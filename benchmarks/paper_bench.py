@@ -25,6 +25,11 @@ same arguments. ``paper.md`` is the table, with the papers' numbers beside.
 
     python benchmarks/paper_bench.py [--tasks hopper ...] [--corpora final ...] [--algos coil ...]
                                      [--seeds 5] [--jobs 1] [--dwbc-steps 500000] [--quick]
+
+A variant (``--variant NAME --config '{"d_update_every": 100}'``) trains the
+algorithms with those options over their budget and is recorded apart, under
+the corpus's ``variants`` (and paper.md's second table), so the main table
+keeps the defaults: that is how the evidence for a default is kept.
 """
 
 from __future__ import annotations
@@ -137,19 +142,25 @@ def run_part(part: dict) -> dict:
                          "returns": [round(r, 2) for r in s.returns], "curve": curves[len(per_seed)][::10]})
     returns = [p["return"] for p in per_seed]
     normalized = [p["normalized"] for p in per_seed]
-    return {"key": part["key"], "config": part["config"], "seeds": part["seeds"], "per_seed": per_seed,
+    return {"key": part["key"], "config": part["config"], "options": part["options"], "seeds": part["seeds"],
+            "per_seed": per_seed,
             "return_mean": round(float(np.mean(returns)), 2), "return_std": round(float(np.std(returns)), 2),
             "normalized_mean": round(float(np.mean(normalized)), 2), "normalized_std": round(float(np.std(normalized)), 2),
             "train_s": round(train_s, 1), "eval_episodes": part["episodes"]}
 
 
-def record_part(path: Path, key: str, behaviour: dict, sha256: str, algo: str, result: dict, meta: dict) -> dict:
-    """Add one finished part to the results file (two runs may write to it)."""
+def record_part(path: Path, key: str, behaviour: dict, sha256: str, algo: str, result: dict, meta: dict,
+                variant: str | None = None) -> dict:
+    """Add one finished part to the results file (two runs may write to it); a variant's
+    part goes under the corpus's ``variants``, as ``"<variant>/<algo>"``."""
     def change(doc: dict) -> None:
         row = doc["corpora"].setdefault(key, {"algorithms": {}})
         row["behaviour"], row["dataset_sha256"] = behaviour, sha256
-        row["algorithms"][algo] = result
-        row["algorithms"] = {a: row["algorithms"][a] for a in ALGOS if a in row["algorithms"]}
+        if variant is None:
+            row["algorithms"][algo] = result
+            row["algorithms"] = {a: row["algorithms"][a] for a in ALGOS if a in row["algorithms"]}
+        else:
+            row.setdefault("variants", {})[f"{variant}/{algo}"] = result
         doc.update(meta)
         write_table(doc, path.with_suffix(".md"))
 
@@ -173,6 +184,14 @@ def write_table(doc: dict, path: Path) -> None:
     rows += ["", "Raw return, mean ± std over seeds (D4RL-normalized mean in brackets), each seed scored on "
              f"{EVAL_EPISODES} held-out episodes. Budgets and per-seed scores: paper.json. "
              "DWBC's own Setting-1 numbers are in its paper (arXiv 2207.10050, Table 1) only."]
+    variants = [(name, label, r) for name, row in sorted(doc["corpora"].items())
+                for label, r in sorted(row.get("variants", {}).items())]
+    if variants:
+        rows += ["", "Variants (options over the budget, beside the defaults above; per seed in paper.json):", "",
+                 "| task / corpus | variant / algorithm | options | return | per seed |", "|---|---|---|---|---|"]
+        rows += [f"| {name} | {label} | {json.dumps(r['options'])} | {r['return_mean']:.0f} ± {r['return_std']:.0f} "
+                 f"({r['normalized_mean']:.1f}) | {', '.join(str(round(p['return'])) for p in r['per_seed'])} |"
+                 for name, label, r in variants]
     path.write_text("\n".join(rows) + "\n")
 
 
@@ -188,7 +207,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=RESULTS / "paper.json")
     ap.add_argument("--quick", action="store_true", help="tiny budgets, one seed, two episodes (what the tests run)")
     ap.add_argument("--force", action="store_true", help="rerun parts that are done")
+    ap.add_argument("--variant", help="record the run apart under this name (with --config)")
+    ap.add_argument("--config", type=json.loads, default={}, help="JSON options over every algorithm's budget")
     args = ap.parse_args(argv)
+    if bool(args.variant) != bool(args.config):
+        ap.error("--variant and --config go together: a run with other options is recorded apart, by name")
     seeds = [0] if args.quick else list(range(args.seeds))
     episodes = 2 if args.quick else EVAL_EPISODES
     doc = json.loads(args.out.read_text()) if args.out.is_file() else {"benchmark": "paper", "corpora": {}}
@@ -204,17 +227,21 @@ def main(argv=None) -> int:
                 continue
             name = f"{task_name}/{corpus}"
             row = doc["corpora"].get(name, {"algorithms": {}})
+            done_parts = row["algorithms"] if args.variant is None else {
+                label.rsplit("/", 1)[1]: r for label, r in row.get("variants", {}).items()
+                if label.rsplit("/", 1)[0] == args.variant}
             dataset = Dataset.load(path)
             about = {"behaviour": behaviour(task, dataset), "dataset_sha256": dataset.sha256}
-            for algo in PLAN[corpus]:
+            for algo in PLAN[corpus] if args.variant is None else ALGOS:  # a variant may try any algorithm
                 if algo not in args.algos:
                     continue
-                done = row["algorithms"].get(algo)
+                done = done_parts.get(algo)
                 if done and done["seeds"] == seeds and not args.force:
                     skipped += 1
                     continue
                 parts.append({**about, "key": name, "task": task_name, "algo": algo, "seeds": seeds, "episodes": episodes,
-                              "config": budget(task_name, corpus, algo, args.dwbc_steps, args.quick),
+                              "config": {**budget(task_name, corpus, algo, args.dwbc_steps, args.quick), **args.config},
+                              "options": args.config,
                               "dataset": str(path), "out": str(work / f"{task_name}_{corpus}_{algo}_{{seed}}.safetensors")})
     print(f"paper_bench: {len(parts)} part(s) to run, {skipped} done before", file=sys.stderr, flush=True)
     t0 = time.monotonic()
@@ -225,7 +252,8 @@ def main(argv=None) -> int:
             p, r = futures[future], future.result()
             # every finished part at once: a stopped run loses at most the parts running
             record_part(args.out, p["key"], p["behaviour"], p["dataset_sha256"], p["algo"], r,
-                        {"quick": args.quick, "eval_seeds": [EVAL_SEED0, EVAL_SEED0 + episodes - 1], "paper": PAPER})
+                        {"quick": args.quick, "eval_seeds": [EVAL_SEED0, EVAL_SEED0 + episodes - 1], "paper": PAPER},
+                        args.variant)
             print(f"  [{i}/{len(parts)}] {p['key']:<28} {p['algo']:<9} return {r['return_mean']:.1f} ± "
                   f"{r['return_std']:.1f} (normalized {r['normalized_mean']:.1f}), {r['train_s']:.0f} s",
                   file=sys.stderr, flush=True)

@@ -93,7 +93,8 @@ def test_train_bench_quick(tmp_path):
 
 def test_paper_bench_quick_resumes(tmp_path):
     """On two tiny hopper corpora written like `make corpora`'s: every planned algorithm runs,
-    is scored beside the behaviour and the paper's numbers, and a second run has nothing left."""
+    is scored beside the behaviour and the paper's numbers, and a second run has nothing left;
+    a variant's run goes beside the defaults."""
     from oil_nodes.ingest import ingest
     from oil_nodes.nodes.corpora import write_bag
     from oil_nodes.sim.corpora import PlannedEpisode
@@ -127,3 +128,13 @@ def test_paper_bench_quick_resumes(tmp_path):
             assert len(r["per_seed"]) == 1 and len(r["per_seed"][0]["returns"]) == 2 and r["train_s"] > 0
     assert doc["paper"]["hopper/final"]["coil"][0] == 2872.5
     assert "hopper/final" in (tmp_path / "paper.md").read_text()
+    # A variant (other options) is recorded apart and leaves the defaults' table as it was.
+    before = er["algorithms"]["dwbc"]
+    proc = subprocess.run(command[:6] + ["expert_random_4", "--corpora-dir", corpora, "--out", out, "--algos", "dwbc",
+                                         "--variant", "d_every_1", "--config", '{"d_update_every": 1}'],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    er = json.loads(out.read_text())["corpora"]["hopper/expert_random_4"]
+    assert er["algorithms"]["dwbc"] == before and list(er["variants"]) == ["d_every_1/dwbc"]
+    assert er["variants"]["d_every_1/dwbc"]["config"]["d_update_every"] == 1
+    assert "d_every_1/dwbc" in (tmp_path / "paper.md").read_text()
