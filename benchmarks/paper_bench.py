@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from common import RESULTS, update_results
+from dwbc_weights import weights_by_source
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
 from oil_nodes.sim import evaluate, make_task
@@ -136,10 +137,14 @@ def run_part(part: dict) -> dict:
     task = make_task(part["task"])
     seeds = range(EVAL_SEED0, EVAL_SEED0 + part["episodes"])
     per_seed = []
+    dataset = Dataset.load(part["dataset"]) if part["algo"] == "dwbc" else None
     for seed, path in zip(part["seeds"], out["checkpoints"]):
-        s = evaluate(task, Checkpoint.load(path).act, seeds)
+        checkpoint = Checkpoint.load(path)
+        s = evaluate(task, checkpoint.act, seeds)
         per_seed.append({"seed": seed, "return": round(s.mean, 2), "normalized": round(s.normalized_score, 2),
                          "returns": [round(r, 2) for r in s.returns], "curve": curves[len(per_seed)][::10]})
+        if dataset is not None:  # where its weight went: is D_o misjudged? (dwbc_weights.py)
+            per_seed[-1]["weights_by_source"] = weights_by_source(dataset, checkpoint)
     returns = [p["return"] for p in per_seed]
     normalized = [p["normalized"] for p in per_seed]
     return {"key": part["key"], "config": part["config"], "options": part["options"], "seeds": part["seeds"],

@@ -127,6 +127,13 @@ def test_paper_bench_quick_resumes(tmp_path):
         for r in row["algorithms"].values():
             assert len(r["per_seed"]) == 1 and len(r["per_seed"][0]["returns"]) == 2 and r["train_s"] > 0
     assert doc["paper"]["hopper/final"]["coil"][0] == 2872.5
+    # DWBC's weight by who acted: the labelled set, then D_o's expert and random episodes, D_o's shares summing to 1.
+    weights = er["algorithms"]["dwbc"]["per_seed"][0]["weights_by_source"]
+    assert list(weights) == ["labelled expert (D_e)", f"unlabelled demonstrator:{expert}", "unlabelled demonstrator:random"]
+    assert weights["labelled expert (D_e)"]["transitions"] == sum(
+        e["length"] for e in json.loads((corpora / "hopper_expert_random_4.oilds" / "meta.json").read_text())["episodes"]
+        if e["label"] == "expert")
+    assert abs(sum(g["unlabelled_weight_share"] for g in list(weights.values())[1:]) - 1) < 1e-3
     assert "hopper/final" in (tmp_path / "paper.md").read_text()
     # A variant (other options) is recorded apart and leaves the defaults' table as it was.
     before = er["algorithms"]["dwbc"]
