@@ -145,6 +145,8 @@ def run_part(part: dict) -> dict:
                          "returns": [round(r, 2) for r in s.returns], "curve": curves[len(per_seed)][::10]})
         if dataset is not None:  # where its weight went: is D_o misjudged? (dwbc_weights.py)
             per_seed[-1]["weights_by_source"] = weights_by_source(dataset, checkpoint)
+        if part["algo"] == "coil":
+            per_seed[-1]["curriculum"] = curriculum(checkpoint.metrics)
     returns = [p["return"] for p in per_seed]
     normalized = [p["normalized"] for p in per_seed]
     return {"key": part["key"], "config": part["config"], "options": part["options"], "seeds": part["seeds"],
@@ -152,6 +154,16 @@ def run_part(part: dict) -> dict:
             "return_mean": round(float(np.mean(returns)), 2), "return_std": round(float(np.std(returns)), 2),
             "normalized_mean": round(float(np.mean(normalized)), 2), "normalized_std": round(float(np.std(normalized)), 2),
             "train_s": round(train_s, 1), "eval_episodes": part["episodes"]}
+
+
+def curriculum(metrics: dict, points: int = 100) -> dict:
+    """COIL's curriculum in brief: how it ended, and the picked trajectories' mean return
+    stage by stage (at most ``points`` stages, evenly spread): does it climb the history?"""
+    stages = metrics["stages"]
+    every = stages[:: max(1, math.ceil(len(stages) / points))]
+    return {"stages": len(stages), "stop_reason": metrics["stop_reason"], "pool_left": metrics["pool_size"],
+            "return_filter": round(metrics["return_filter"], 2),
+            "picked_return": [[s["stage"], s["start_step"], round(float(np.mean(s["picked_returns"])), 1)] for s in every]}
 
 
 def record_part(path: Path, key: str, behaviour: dict, sha256: str, algo: str, result: dict, meta: dict,
