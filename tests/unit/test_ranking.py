@@ -79,8 +79,8 @@ def test_rank_scores_held_out_experts_and_refuses_candidates_that_saw_them(reach
     # A judge that held nothing out scores on every expert episode, as the seed does.
     open_judge = train(path, "dwbc", work / "open_judge.safetensors", {"steps": 50})["checkpoint"]
     assert OfflineScorer(Checkpoint.load(open_judge), ds).episodes == experts
-    candidates, _ = rank(path, judge, [fair, judge], fqe_steps=50)
-    assert [c.name for c in candidates] == ["fair", "judge"]
+    candidates, _, scored_on = rank(path, judge, [fair, judge], fqe_steps=50)
+    assert [c.name for c in candidates] == ["fair", "judge"] and scored_on == held
     assert all(set(c.offline) == set(CRITERIA) | {"fqe"} for c in candidates)
 
 

@@ -227,10 +227,10 @@ def criteria_table(criteria: dict[str, dict]) -> str:
 def rank(dataset: str | Path, judge: str | Path, checkpoints: Sequence[str | Path],
          closed_loop: Callable[[Candidate], float] | None = None,
          progress: Callable[[int, Candidate], None] | None = None, holdout: Sequence[int] | None = None,
-         fqe_steps: int = 0) -> tuple[list[Candidate], dict | None]:
+         fqe_steps: int = 0) -> tuple[list[Candidate], dict | None, list[int]]:
     """Score each checkpoint offline (on the held-out expert episodes: ``holdout``, default the
     judge's; with ``fqe_steps``, by FQE too), and with ``closed_loop`` in closed loop; returns the
-    candidates and, where evaluated, ``compare``'s figures."""
+    candidates, ``compare``'s figures where evaluated, and the episodes it scored on."""
     scorer = OfflineScorer(Checkpoint.load(judge), Dataset.load(dataset), holdout)
     loaded = [Checkpoint.load(path) for path in checkpoints]
     candidates = [Candidate(Path(path).stem, str(path), scorer.scores(ck)) for path, ck in zip(checkpoints, loaded)]
@@ -242,7 +242,7 @@ def rank(dataset: str | Path, judge: str | Path, checkpoints: Sequence[str | Pat
             c.closed_loop = float(closed_loop(c))
         if progress is not None:
             progress(i, c)
-    return candidates, compare(candidates) if closed_loop is not None and len(candidates) > 1 else None
+    return candidates, compare(candidates) if closed_loop is not None and len(candidates) > 1 else None, scorer.episodes
 
 
 def train_snapshots(dataset: str | Path, algorithm: str, output: str | Path, config: dict, seeds: int | Sequence[int],

@@ -37,7 +37,7 @@ from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from oil_msgs.action import Rank
 from oil_msgs.msg import PolicyScore
 from oil_nodes.atomic import write_json
-from oil_nodes.checkpoint import Checkpoint, CheckpointError
+from oil_nodes.checkpoint import CheckpointError
 from oil_nodes.dataset import DatasetError
 from oil_nodes.nodes.clients import SimClient
 from oil_nodes.nodes.runner import run_node
@@ -95,14 +95,13 @@ class Ranker(Node):
                 log.info(f"[{i}/{len(job['checkpoints'])}] {c.name}: {DEFAULT_CRITERION} "
                          f"{c.offline[DEFAULT_CRITERION]:.4f}{closed}")
 
-            candidates, criteria = rank(job["dataset"], job["judge"], job["checkpoints"],
+            candidates, criteria, scored_on = rank(job["dataset"], job["judge"], job["checkpoints"],
                                         self.closed_loop(job["episodes"], job["first_seed"]), progress,
                                         job["holdout"], job["fqe_steps"])
             print(table(candidates), flush=True)
             if criteria:
                 print("\n" + criteria_table(criteria), flush=True)
-            holdout = job["holdout"] if job["holdout"] is not None else Checkpoint.load(job["judge"]).holdout_episodes
-            record = {"dataset": job["dataset"], "judge": job["judge"], "holdout_episodes": holdout,
+            record = {"dataset": job["dataset"], "judge": job["judge"], "holdout_episodes": scored_on,
                       "criteria": criteria,
                       "candidates": [{"name": c.name, "checkpoint": c.checkpoint, "closed_loop": c.closed_loop,
                                       **c.offline} for c in candidates]}
@@ -128,7 +127,7 @@ class Ranker(Node):
 
         result = Rank.Result()
         try:
-            candidates, criteria = rank(goal.dataset, goal.judge_checkpoint, list(goal.candidate_checkpoints),
+            candidates, criteria, _ = rank(goal.dataset, goal.judge_checkpoint, list(goal.candidate_checkpoints),
                                         self.closed_loop(int(goal.evaluate_episodes), int(goal.first_seed)), progress,
                                         list(goal.holdout_episodes) or None, int(goal.fqe_steps))
         except (RankingError, CheckpointError, DatasetError, RuntimeError, TimeoutError) as exc:
