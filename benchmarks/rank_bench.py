@@ -47,9 +47,7 @@ from common import RESULTS, update_results
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import ingest
-from oil_nodes.fqe import fqe
-from oil_nodes.ranking import (FQE_CRITERION, FULL_BUDGET, QUICK_BUDGET, OfflineScorer, compare, criteria_table,
-                                table, train_candidates)
+from oil_nodes.ranking import FULL_BUDGET, QUICK_BUDGET, criteria_table, rank, table, train_candidates
 from oil_nodes.sim import evaluate, make_task
 from oil_nodes.sim.tasks import config_path
 
@@ -67,28 +65,30 @@ LOCOMOTION_BUDGET = {"bc_steps": 20_000, "dwbc_steps": 30_000, "seeds": [0, 1, 2
                      "coil_snapshot_every": 10, "bcnd": {"members": 5, "iterations": 2, "steps_per_iteration": 5_000}}
 
 
-def score(task_name: str, dataset: Dataset, candidates: list, judge: str, episodes: int, fqe_steps: int,
+def score(task_name: str, dataset_path: Path, candidates: list, judge: str, episodes: int, fqe_steps: int,
           log) -> dict:
-    """Every criterion (FQE beside) and the closed loop for each candidate; the figures."""
-    scorer = OfflineScorer(Checkpoint.load(judge), dataset)  # on the judge's held-out experts, if any
-    loaded = [Checkpoint.load(c.checkpoint) for c in candidates]
-    t_fqe = time.perf_counter()
-    values = fqe(dataset, loaded, steps=fqe_steps,
-                 progress=lambda i, n: log(f"FQE step {i}/{n}") if i % 2000 == 0 else None)
-    fqe_s = time.perf_counter() - t_fqe
+    """Every criterion (FQE beside) and the closed loop for each candidate (``ranking.rank``, on
+    the judge's held-out experts if any); the figures."""
     task = make_task(task_name)
     seeds = range(EVAL_SEED0, EVAL_SEED0 + episodes)
-    for c, ck, value in zip(candidates, loaded, values):
-        c.offline = {**scorer.scores(ck), FQE_CRITERION: float(value)}
-        c.closed_loop = float(evaluate(task, ck.act, seeds).normalized_score)
-        log(f"{c.name}: closed loop {c.closed_loop:.1f}")
+    t0, offline_s = time.perf_counter(), []
+
+    def closed_loop(c) -> float:  # in-process MuJoCo; rank() calls it once every offline score is in
+        if not offline_s:
+            offline_s.append(time.perf_counter() - t0)
+        return evaluate(task, Checkpoint.load(c.checkpoint).act, seeds).normalized_score
+
+    candidates, criteria, scored_on = rank(
+        dataset_path, judge, [c.checkpoint for c in candidates], closed_loop,
+        progress=lambda i, c: log(f"{c.name}: closed loop {c.closed_loop:.1f}"), fqe_steps=fqe_steps,
+        names=[c.name for c in candidates], fqe_progress=lambda i, n: log(f"FQE step {i}/{n}") if i % 2000 == 0 else None)
     nll = [c.offline["expert_nll"] for c in candidates]
     # Does d see more than expert NLL does? Its rank agreement with it, per discriminator criterion.
     agreement = {k: float(stats.spearmanr([c.offline[k] for c in candidates], nll).statistic)
                  for k in ("dwbc_discriminator", "dwbc_logit", "dwbc_own_actions")}
     return {"candidates": len(candidates), "episodes": episodes, "judge": "DWBC seed 0 final",
-            "holdout_episodes": scorer.holdout, "fqe": {"steps": fqe_steps, "seconds": round(fqe_s, 1)},
-            "criteria": compare(candidates), "spearman_with_expert_nll": agreement,
+            "scored_on_episodes": scored_on, "fqe": {"steps": fqe_steps, "offline_seconds": round(offline_s[0], 1)},
+            "criteria": criteria, "spearman_with_expert_nll": agreement,
             "scores": {c.name: {"closed_loop": c.closed_loop, **c.offline} for c in candidates},
             "table": table(candidates)}
 
@@ -101,8 +101,8 @@ def rank_task(task_name: str, quick: bool, work: Path, workers: int) -> dict:
     log = lambda text: print(f"  {task_name}: {text}", file=sys.stderr, flush=True)  # noqa: E731
     candidates, judge = train_candidates(dataset_path, work / task_name, QUICK_BUDGET if quick else FULL_BUDGET, log,
                                          workers=workers)
-    figures = score(task_name, Dataset.load(dataset_path), candidates, judge,
-                    3 if quick else EVAL_EPISODES[task_name], 200 if quick else FQE_STEPS, log)
+    figures = score(task_name, dataset_path, candidates, judge, 3 if quick else EVAL_EPISODES[task_name],
+                    200 if quick else FQE_STEPS, log)
     return {"corpus": "mixed", **figures, "seconds": round(time.perf_counter() - t0, 1)}
 
 
@@ -118,8 +118,8 @@ def rank_locomotion(task_name: str, corpora: Path, work: Path, workers: int) -> 
     log(f"{len(experts)} labelled experts, {holdout} held out; training the candidates")
     candidates, judge = train_candidates(dataset_path, work / task_name, LOCOMOTION_BUDGET, log, workers=workers,
                                          holdout=holdout)
-    figures = score(task_name, dataset, candidates, judge, LOCOMOTION_EPISODES, FQE_STEPS, log)
-    return {"corpus": LOCOMOTION_CORPUS, "budget": LOCOMOTION_BUDGET, **figures,
+    figures = score(task_name, dataset_path, candidates, judge, LOCOMOTION_EPISODES, FQE_STEPS, log)
+    return {"corpus": LOCOMOTION_CORPUS, "budget": LOCOMOTION_BUDGET, "holdout_episodes": holdout, **figures,
             "seconds": round(time.perf_counter() - t0, 1)}
 
 

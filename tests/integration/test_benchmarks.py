@@ -70,6 +70,7 @@ def test_rank_bench_quick(tmp_path):
     line = run_bench("rank_bench.py", tmp_path)
     reacher = line["tasks"]["reacher"]
     assert reacher["candidates"] >= 12 and len(reacher["scores"]) == reacher["candidates"]
+    assert "DWBC seed 0 final" in reacher["scores"]  # the candidates' labels, not their files' names
     for criterion in ("dwbc_discriminator", "expert_nll", "action_mse"):
         c = reacher["criteria"][criterion]
         assert -1 <= c["spearman"] <= 1 and -1 <= c["kendall"] <= 1 and c["regret"] >= 0

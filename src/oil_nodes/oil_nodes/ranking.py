@@ -227,15 +227,18 @@ def criteria_table(criteria: dict[str, dict]) -> str:
 def rank(dataset: str | Path, judge: str | Path, checkpoints: Sequence[str | Path],
          closed_loop: Callable[[Candidate], float] | None = None,
          progress: Callable[[int, Candidate], None] | None = None, holdout: Sequence[int] | None = None,
-         fqe_steps: int = 0) -> tuple[list[Candidate], dict | None, list[int]]:
+         fqe_steps: int = 0, names: Sequence[str] | None = None,
+         fqe_progress: Callable[[int, int], None] | None = None) -> tuple[list[Candidate], dict | None, list[int]]:
     """Score each checkpoint offline (on the held-out expert episodes: ``holdout``, default the
     judge's; with ``fqe_steps``, by FQE too), and with ``closed_loop`` in closed loop; returns the
-    candidates, ``compare``'s figures where evaluated, and the episodes it scored on."""
+    candidates (named ``names``, default the files' stems), ``compare``'s figures where
+    evaluated, and the episodes it scored on."""
     scorer = OfflineScorer(Checkpoint.load(judge), Dataset.load(dataset), holdout)
     loaded = [Checkpoint.load(path) for path in checkpoints]
-    candidates = [Candidate(Path(path).stem, str(path), scorer.scores(ck)) for path, ck in zip(checkpoints, loaded)]
+    names = [Path(path).stem for path in checkpoints] if names is None else list(names)
+    candidates = [Candidate(name, str(path), scorer.scores(ck)) for name, path, ck in zip(names, checkpoints, loaded)]
     if fqe_steps > 0:
-        for c, value in zip(candidates, fqe(scorer.dataset, loaded, steps=fqe_steps)):
+        for c, value in zip(candidates, fqe(scorer.dataset, loaded, steps=fqe_steps, progress=fqe_progress)):
             c.offline[FQE_CRITERION] = float(value)
     for i, c in enumerate(candidates, start=1):
         if closed_loop is not None:
