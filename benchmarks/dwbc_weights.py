@@ -98,7 +98,7 @@ def main(argv=None) -> int:
     if args.record:
         def change(doc: dict) -> None:
             row = doc["corpora"][args.record]
-            part = row["algorithms"]["dwbc"] if args.variant is None else row["variants"][f"{args.variant}/dwbc"]
+            part = (row["algorithms"] if args.variant is None else row["variants"][args.variant])["dwbc"]
             for seed in part["per_seed"]:
                 if seed["seed"] in by_seed:
                     seed["weights_by_source"] = by_seed[seed["seed"]]

@@ -169,7 +169,7 @@ def curriculum(metrics: dict, points: int = 100) -> dict:
 def record_part(path: Path, key: str, behaviour: dict, sha256: str, algo: str, result: dict, meta: dict,
                 variant: str | None = None) -> dict:
     """Add one finished part to the results file (two runs may write to it); a variant's
-    part goes under the corpus's ``variants``, as ``"<variant>/<algo>"``."""
+    part goes under the corpus's ``variants[variant][algo]``."""
     def change(doc: dict) -> None:
         row = doc["corpora"].setdefault(key, {"algorithms": {}})
         row["behaviour"], row["dataset_sha256"] = behaviour, sha256
@@ -177,7 +177,7 @@ def record_part(path: Path, key: str, behaviour: dict, sha256: str, algo: str, r
             row["algorithms"][algo] = result
             row["algorithms"] = {a: row["algorithms"][a] for a in ALGOS if a in row["algorithms"]}
         else:
-            row.setdefault("variants", {})[f"{variant}/{algo}"] = result
+            row.setdefault("variants", {}).setdefault(variant, {})[algo] = result
         doc.update(meta)
         write_table(doc, path.with_suffix(".md"))
 
@@ -201,8 +201,8 @@ def write_table(doc: dict, path: Path) -> None:
     rows += ["", "Raw return, mean ± std over seeds (D4RL-normalized mean in brackets), each seed scored on "
              f"{EVAL_EPISODES} held-out episodes. Budgets and per-seed scores: paper.json. "
              "DWBC's own Setting-1 numbers are in its paper (arXiv 2207.10050, Table 1) only."]
-    variants = [(name, label, r) for name, row in sorted(doc["corpora"].items())
-                for label, r in sorted(row.get("variants", {}).items())]
+    variants = [(name, f"{variant} / {algo}", r) for name, row in sorted(doc["corpora"].items())
+                for variant, parts in sorted(row.get("variants", {}).items()) for algo, r in parts.items()]
     if variants:
         rows += ["", "Variants (options over the budget, beside the defaults above; per seed in paper.json):", "",
                  "| task / corpus | variant / algorithm | options | return | per seed |", "|---|---|---|---|---|"]
@@ -244,9 +244,7 @@ def main(argv=None) -> int:
                 continue
             name = f"{task_name}/{corpus}"
             row = doc["corpora"].get(name, {"algorithms": {}})
-            done_parts = row["algorithms"] if args.variant is None else {
-                label.rsplit("/", 1)[1]: r for label, r in row.get("variants", {}).items()
-                if label.rsplit("/", 1)[0] == args.variant}
+            done_parts = row["algorithms"] if args.variant is None else row.get("variants", {}).get(args.variant, {})
             dataset = Dataset.load(path)
             about = {"behaviour": behaviour(task, dataset), "dataset_sha256": dataset.sha256}
             for algo in PLAN[corpus] if args.variant is None else ALGOS:  # a variant may try any algorithm

@@ -145,6 +145,6 @@ def test_paper_bench_quick_resumes(tmp_path):
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     er = json.loads(out.read_text())["corpora"]["hopper/expert_random_4"]
-    assert er["algorithms"]["dwbc"] == before and list(er["variants"]) == ["d_every_1/dwbc"]
-    assert er["variants"]["d_every_1/dwbc"]["config"]["d_update_every"] == 1
-    assert "d_every_1/dwbc" in (tmp_path / "paper.md").read_text()
+    assert er["algorithms"]["dwbc"] == before and list(er["variants"]) == ["d_every_1"]
+    assert er["variants"]["d_every_1"]["dwbc"]["config"]["d_update_every"] == 1
+    assert "d_every_1 / dwbc" in (tmp_path / "paper.md").read_text()
