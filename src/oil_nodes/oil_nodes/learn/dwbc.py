@@ -45,7 +45,8 @@ Without ``d_clip``, d is kept in [1e-6, 1 - 1e-6] for the logs; the paper
 weights can then turn negative on D_e (where d(1-d) < eta/alpha), which is
 the paper's formula taken at its word.
 
-Defaults: see ``DEFAULTS_NOTE`` (set from quick runs on our mixed corpora).
+Defaults: see ``DEFAULTS_NOTE`` (set from quick runs on our mixed corpora, and checked at
+the papers' scale on hopper expert_random_4).
 """
 
 from __future__ import annotations
@@ -78,7 +79,20 @@ zeroed: DWBC becomes BC-expert) and swung between seeds (85, 53, 86). Quick
 runs could not separate the code's weights from the paper's with clipping
 (79 vs 80 reacher, 6 vs 4 pendulum); the paper's weights without clipping
 diverge (-150: the expert weight alpha - eta/(d(1-d)) turns negative as
-d -> 1)."""
+d -> 1).
+
+At the papers' scale the defaults stand (hopper expert_random_4: 4 labelled
+experts, 6 unlabelled ones and 1000 random episodes in D_o; 1e5 steps, 5
+seeds; benchmarks/paper_bench.py and dwbc_weights.py). d_update_every 10
+scored 2235 +- 820 and the code's 100 scored 2088 +- 796, within each other's
+spread, with different seeds weak. Under both, every seed's d is right: about
+0.9 on D_e, 0.81-0.88 on the unlabelled experts and 0.10-0.11 on random
+transitions (under 1 % of which reach d = 0.5), so 98.5-99.2 % of D_o's weight
+falls on the unlabelled experts. The seeds also fit alike (action MSE
+0.026-0.027 on D_e). DWBC thus becomes BC on all the expert episodes, and BC on
+those 10 (2627 +- 321) is itself under BC on the 4 labelled ones: the weak
+seeds are the closed loop's spread, not misjudged data, so no cap on the
+unlabelled weights was adopted."""
 
 
 @dataclass
