@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Where a trained DWBC policy's behaviour-cloning weight goes, by who acted.
 
-The issue with the released code's weights: once d on D_e sits at its 0.9 clip
+The worry about the released code's weights: once d on D_e sits at its 0.9 clip
 the labelled expert weighs about 0.94, an unlabelled sample with d near 0.9
 weighs up to 9, so misjudged unlabelled samples could outweigh the labelled
 set. Whether they do is a question of data, answered here: for each DWBC
