@@ -51,7 +51,8 @@ an option:
   ``policy_init``               (not said)                              "rlkit" fanin init
   ============================  =====================================  ====================================
 
-Defaults (chosen on our reacher/pendulum history corpora, see
+Defaults (chosen on our reacher/pendulum history corpora and checked on the
+locomotion learning histories, see
 ``DEFAULTS_NOTE``): top_n selection, the paper's quantile rule, the paper's
 per-stage filter, ``filter_init="data_min"`` (the paper's V = 0 assumes
 positive returns: on the reacher, whose returns are all negative, the first
@@ -97,7 +98,18 @@ curriculum runs backwards: the least noisy trajectories (the best: skill
 fades noise out) have the highest beta-quantile likelihood under any policy
 whose mean is near theirs, so the best one is picked first and each next one
 is a little worse, until the return filter stops it near the 30th percentile
-of returns; the final policy owes much to the pre-training."""
+of returns; the final policy owes much to the pre-training.
+
+At the papers' scale (the SAC learning histories `final`, with the code's
+medium-replay spec; raw return over 10 held-out episodes per seed) the
+defaults hold: on walker2d (5 seeds) the learned std scores 1829 and the
+code's fixed std 1.0 scores 456; 2000 steps of pre-training score 2126, within
+the seeds' spread. The filter update is the one choice the data splits on: the
+code's once-per-4-stages filter scores 3102 on walker2d (its history has few
+trajectories near its best, and the per-stage filter reaches them after 72-142
+stages and empties the pool) but 2085 on hopper (3 seeds; the per-stage
+default 2888). The per-stage default stays; on a history whose best episodes
+are few, try filter_update "epoch"."""
 
 
 @dataclass
