@@ -74,9 +74,23 @@ COIL_SPECS = {
 }
 COIL_KIND = {"final": "mr", "random": "rd", "medium": "md", "medium_expert": "me"}
 
-# The papers' numbers, raw returns, mean (std) over 5 seeds: the COIL poster's Table 1
-# (NIPS-Poster-COIL.png in apexrl/COIL, read by eye). DWBC's Setting-1 table is in the
-# paper (arXiv 2207.10050, Table 1) only; no public source read here gives it.
+# The papers' numbers, raw returns, mean (std) over 5 seeds: the COIL poster's Tables 1
+# and 2 (NIPS-Poster-COIL.png in apexrl/COIL, read by eye). Table 2 is on D4RL v0, whose
+# random / medium / medium-expert our corpora of those names mirror; its "expert" is
+# D4RL's reference score, and its BC is the authors' run. DWBC's Setting-1 table is in
+# the paper (arXiv 2207.10050, Table 1) only; no public source read here gives it.
+D4RL_V0 = {  # (task, corpus): behaviour, best 1 %, BC (std), COIL (std)
+    ("hopper", "random"): (295.1, 340.4, (330.1, 3.5), (378.5, 15.2)),
+    ("hopper", "medium"): (1018.1, 3076.4, (1690.1, 852.0), (3012.0, 332.2)),
+    ("hopper", "medium_expert"): (1846.8, 3735.7, (3527.4, 504.1), (3615.5, 168.9)),
+    ("walker2d", "random"): (1.1, 25.0, (171.0, 59.3), (320.5, 70.7)),
+    ("walker2d", "medium"): (496.4, 3616.8, (1521.9, 1381.3), (2184.5, 1279.2)),
+    ("walker2d", "medium_expert"): (1059.7, 5133.4, (3488.6, 1815.1), (4012.3, 1463.0)),
+    ("halfcheetah", "random"): (-302.6, -85.4, (-124.3, 60.6), (-0.3, 0.7)),
+    ("halfcheetah", "medium"): (3944.9, 4327.7, (3276.4, 1500.7), (4319.6, 243.7)),
+    ("halfcheetah", "medium_expert"): (8054.4, 12765.4, (633.2, 2152.9), (10535.6, 3334.9)),
+}
+D4RL_EXPERT = {"hopper": 3234.3, "walker2d": 4592.3, "halfcheetah": 12135.0}
 PAPER = {
     "hopper/final": {"source": "COIL poster, Table 1", "expert": 3163.3, "behaviour": 974.5,
                      "bc": [1480.4, 800.2], "coil": [2872.5, 133.9]},
@@ -84,6 +98,9 @@ PAPER = {
                        "bc": [2099.6, 2101.3], "coil": [4391.3, 697.8]},
     "halfcheetah/final": {"source": "COIL poster, Table 1", "expert": 9739.1, "behaviour": 7122.4,
                           "bc": [6125.6, 3910.9], "coil": [9328.5, 1940.6]},
+    **{f"{task}/{corpus}": {"source": "COIL poster, Table 2 (D4RL v0)", "expert": D4RL_EXPERT[task],
+                            "behaviour": behaviour, "best_1pct": best, "bc": list(bc), "coil": list(coil)}
+       for (task, corpus), (behaviour, best, bc, coil) in D4RL_V0.items()},
 }
 
 
@@ -195,7 +212,9 @@ def write_table(doc: dict, path: Path) -> None:
             cells.append(f"{r['return_mean']:.0f} ± {r['return_std']:.0f} ({r['normalized_mean']:.1f})" if r else "")
         paper = PAPER.get(name)
         ref = (f"{paper['source']}: BC {paper['bc'][0]:.0f}, COIL {paper['coil'][0]:.0f}, "
-               f"behaviour {paper['behaviour']:.0f}, expert {paper['expert']:.0f}") if paper else ""
+               f"behaviour {paper['behaviour']:.0f}"
+               + (f", best 1% {paper['best_1pct']:.0f}" if "best_1pct" in paper else "")
+               + f", expert {paper['expert']:.0f}") if paper else ""
         rows.append(f"| {name} | {b['return_mean']:.0f} ({b['normalized_mean']:.1f}) | "
                     f"{b['return_best_1pct']:.0f} ({b['normalized_best_1pct']:.1f}) | " + " | ".join(cells) + f" | {ref} |")
     rows += ["", "Raw return, mean ± std over seeds (D4RL-normalized mean in brackets), each seed scored on "

@@ -128,6 +128,8 @@ def test_paper_bench_quick_resumes(tmp_path):
         for r in row["algorithms"].values():
             assert len(r["per_seed"]) == 1 and len(r["per_seed"][0]["returns"]) == 2 and r["train_s"] > 0
     assert doc["paper"]["hopper/final"]["coil"][0] == 2872.5
+    assert doc["paper"]["hopper/medium"]["source"].startswith("COIL poster, Table 2")
+    assert doc["paper"]["hopper/medium"]["best_1pct"] == 3076.4
     course = final["algorithms"]["coil"]["per_seed"][0]["curriculum"]
     assert course["stages"] >= 1 and course["stop_reason"] and 1 <= len(course["picked_return"]) <= min(course["stages"], 100)
     # DWBC's weight by who acted: the labelled set, then D_o's expert and random episodes, D_o's shares summing to 1.
