@@ -105,11 +105,12 @@ medium-replay spec; raw return over 10 held-out episodes per seed) the
 defaults hold: on walker2d (5 seeds) the learned std scores 1829 and the
 code's fixed std 1.0 scores 456; 2000 steps of pre-training score 2126, within
 the seeds' spread. The filter update is the one choice the data splits on: the
-code's once-per-4-stages filter scores 3102 on walker2d (its history has few
-trajectories near its best, and the per-stage filter reaches them after 72-142
-stages and empties the pool) but 2085 on hopper (3 seeds; the per-stage
-default 2888). The per-stage default stays; on a history whose best episodes
-are few, try filter_update "epoch"."""
+code's once-per-4-stages filter scores 3102 on walker2d (the per-stage filter
+climbs to its best episodes in 72-142 stages and empties the pool after 3.6k-7.1k
+gradient steps; BC on its top 10 % scores 3716) but 2085 on hopper and 7537 on
+halfcheetah (3 seeds each; the per-stage default 2888 and 8766). The per-stage
+default stays; where the curriculum ends before the policy has learned (few
+stages, a high filter), try filter_update "epoch"."""
 
 
 @dataclass
