@@ -50,7 +50,7 @@ from common import RESULTS, update_results
 from dwbc_weights import weights_by_source
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
-from oil_nodes.sim import evaluate, make_task
+from oil_nodes.sim import TASKS as TASK_DEFS, evaluate, make_task
 from oil_nodes.train import train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -77,8 +77,9 @@ COIL_KIND = {"final": "mr", "random": "rd", "medium": "md", "medium_expert": "me
 # The papers' numbers, raw returns, mean (std) over 5 seeds: the COIL poster's Tables 1
 # and 2 (NIPS-Poster-COIL.png in apexrl/COIL, read by eye). Table 2 is on D4RL v0, whose
 # random / medium / medium-expert our corpora of those names mirror; its "expert" is
-# D4RL's reference score, and its BC is the authors' run. DWBC's Setting-1 table is in
-# the paper (arXiv 2207.10050, Table 1) only; no public source read here gives it.
+# D4RL's reference score (our tasks' expert_return), and its BC is the authors' run.
+# DWBC's Setting-1 table is in the paper (arXiv 2207.10050, Table 1) only; no public
+# source read here gives it.
 D4RL_V0 = {  # (task, corpus): behaviour, best 1 %, BC (std), COIL (std)
     ("hopper", "random"): (295.1, 340.4, (330.1, 3.5), (378.5, 15.2)),
     ("hopper", "medium"): (1018.1, 3076.4, (1690.1, 852.0), (3012.0, 332.2)),
@@ -90,7 +91,6 @@ D4RL_V0 = {  # (task, corpus): behaviour, best 1 %, BC (std), COIL (std)
     ("halfcheetah", "medium"): (3944.9, 4327.7, (3276.4, 1500.7), (4319.6, 243.7)),
     ("halfcheetah", "medium_expert"): (8054.4, 12765.4, (633.2, 2152.9), (10535.6, 3334.9)),
 }
-D4RL_EXPERT = {"hopper": 3234.3, "walker2d": 4592.3, "halfcheetah": 12135.0}
 PAPER = {
     "hopper/final": {"source": "COIL poster, Table 1", "expert": 3163.3, "behaviour": 974.5,
                      "bc": [1480.4, 800.2], "coil": [2872.5, 133.9]},
@@ -98,7 +98,7 @@ PAPER = {
                        "bc": [2099.6, 2101.3], "coil": [4391.3, 697.8]},
     "halfcheetah/final": {"source": "COIL poster, Table 1", "expert": 9739.1, "behaviour": 7122.4,
                           "bc": [6125.6, 3910.9], "coil": [9328.5, 1940.6]},
-    **{f"{task}/{corpus}": {"source": "COIL poster, Table 2 (D4RL v0)", "expert": D4RL_EXPERT[task],
+    **{f"{task}/{corpus}": {"source": "COIL poster, Table 2 (D4RL v0)", "expert": TASK_DEFS[task].expert_return,
                             "behaviour": behaviour, "best_1pct": best, "bc": list(bc), "coil": list(coil)}
        for (task, corpus), (behaviour, best, bc, coil) in D4RL_V0.items()},
 }
