@@ -46,7 +46,7 @@ weights can then turn negative on D_e (where d(1-d) < eta/alpha), which is
 the paper's formula taken at its word.
 
 Defaults: see ``DEFAULTS_NOTE`` (set from quick runs on our mixed corpora, and checked at
-the papers' scale on hopper expert_random_4).
+the papers' scale on hopper and walker2d).
 """
 
 from __future__ import annotations
@@ -92,7 +92,10 @@ falls on the unlabelled experts. The seeds also fit alike (action MSE
 0.026-0.027 on D_e). DWBC thus becomes BC on all the expert episodes, and BC on
 those 10 (2627 +- 321) is itself under BC on the 4 labelled ones: the weak
 seeds are the closed loop's spread, not misjudged data, so no cap on the
-unlabelled weights was adopted."""
+unlabelled weights was adopted. The same defaults beat both baselines on
+hopper expert_medium_4 (91.6 against BC-expert's 40.4) and walker2d
+expert_random_4 / expert_medium_4 (59.6 / 84.7 against 50.3 / 56.3; 3 seeds
+each), with d as right there (0.10 on the random or medium episodes)."""
 
 
 @dataclass
