@@ -95,7 +95,10 @@ seeds are the closed loop's spread, not misjudged data, so no cap on the
 unlabelled weights was adopted. The same defaults beat both baselines on
 hopper expert_medium_4 (91.6 against BC-expert's 40.4) and walker2d
 expert_random_4 / expert_medium_4 (59.6 / 84.7 against 50.3 / 56.3; 3 seeds
-each), with d as right there (0.10 on the random or medium episodes)."""
+each), with d as right there (0.10 on the random or medium episodes). On
+hopper expert_medium_7 BC-expert wins (98.3 against 73.3), though the same 7
+labelled episodes give it 66.5 on expert_random_7; DWBC's weakest seed scores
+like the 3 labelled episodes that fall."""
 
 
 @dataclass
