@@ -30,6 +30,15 @@ What it keeps, and where:
   snapshot. Snapshot 0 is the untrained policy at step 0. The episodes that
   the learner ran *after* snapshot k are those listed under snapshot k + 1.
 
+The ``*_history`` learners (``hopper_history``, ``walker2d_history``,
+``halfcheetah_history``: SAC; ``ant_history``: the ant's PPO) also record
+every episode they run, exploration included, in training order:
+``learners/<name>/history/chunk_NNNN.npz`` (committed), one chunk per saved
+state, each episode's reset seed and executed actions, from which
+``SimTask`` replays it exactly (format: ``oil_nodes.sim.learning_history``).
+That record is COIL's ``final`` corpus. They act with float16-rounded actions
+so that the record is exact at 2 bytes an action.
+
 A chunk is saved at every snapshot and when it ends, so killing a learner
 loses at most one snapshot interval. An interrupted run resumes from its last
 saved state; snapshots past that state (written just before the kill) are
@@ -65,7 +74,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -74,7 +82,7 @@ from typing import Any
 
 import numpy as np
 
-from oil_nodes.atomic import write_text
+from oil_nodes.atomic import write_text, write_with
 
 ROOT = Path(__file__).resolve().parent.parent
 FORMAT = "oil-learner-snapshot/1"
@@ -102,6 +110,7 @@ class Learner:
     snapshot_every: int = 50_000
     notes: str = ""
     name: str = ""  # the learner's folder name under learners/ and out/learners/ (default: task)
+    record_history: bool = False  # keep every episode it runs (HistoryRecorder) under learners/<name>/history/
 
     @property
     def key(self) -> str:
@@ -159,18 +168,22 @@ LEARNERS: dict[str, Learner] = {
                                name="halfcheetah_sac"),
     "ant_sac": Learner("ant", "Ant-v5", "sac", 1_000_000, _ZOO_SAC, norm_obs=False, name="ant_sac",
                        env_kwargs={"include_cfrc_ext_in_observation": False}),
+    # The same learners again, recording every episode they run: their histories are the
+    # ``final`` corpora (COIL's setting: one online run's trajectory buffer, in training
+    # order). New runs, so that the snapshots the other corpora are rolled from stay as they are.
+    **{f"{t}_history": Learner(t, env, "sac", 1_000_000, _ZOO_SAC, norm_obs=False, name=f"{t}_history",
+                               record_history=True)
+       for t, env in (("hopper", "Hopper-v5"), ("walker2d", "Walker2d-v5"), ("halfcheetah", "HalfCheetah-v5"))},
+    "ant_history": Learner(
+        "ant", "Ant-v5", "ppo", 2_000_000, _SB3_DEFAULTS, net=(64, 64), log_std_init=0.0, activation="tanh",
+        ortho_init=True, env_kwargs={"include_cfrc_ext_in_observation": False}, name="ant_history",
+        record_history=True, notes="the ant's PPO learner, recording its history",
+    ),
 }
 
 
 # --------------------------------------------------------------------------
 # Files.
-
-
-def _atomic_save(path: Path, save) -> None:
-    """save(tmp_path) then rename, so a kill never leaves a half file under ``path``."""
-    tmp = path.with_name(path.name + ".tmp" + path.suffix)
-    save(tmp)
-    os.replace(tmp, path)
 
 
 def actor_tensors(model) -> dict[str, "np.ndarray"]:
@@ -227,7 +240,7 @@ def write_snapshot(path: Path, model, vecnorm, learner: Learner, index: int, ste
         "action_low": json.dumps([float(x) for x in space.low]),
         "action_high": json.dumps([float(x) for x in space.high]),
     }
-    _atomic_save(path, lambda p: save_file(tensors, str(p), metadata=meta))
+    write_with(path, lambda p: save_file(tensors, str(p), metadata=meta))
 
 
 # --------------------------------------------------------------------------
@@ -247,6 +260,15 @@ class _History:
         self.pending_lengths: list[int] = state.get("pending_lengths", [])
         self.wall_s = float(state.get("wall_s", 0.0))
         self.chunks = int(state.get("chunks", 0))
+        # The recorded history (record_history): episodes and chunk files written so far.
+        self.next_episode = int(state.get("next_episode", 0))
+        self.next_chunk = int(state.get("next_chunk", 0))
+        self.recorder = None  # the HistoryRecorder, once the env is made
+        if learner.record_history:
+            from oil_nodes.sim.learning_history import chunk_files
+
+            for stale in chunk_files(snap_dir)[self.next_chunk:]:  # written after the saved state
+                stale.unlink()
         log = json.loads(self.log_path.read_text()) if self.log_path.exists() else None
         snapshots = log["snapshots"] if log else []
         # Snapshots written after the last saved state (a kill in between) are redone.
@@ -272,6 +294,7 @@ class _History:
             "budget_steps": ln.budget_steps,
             "snapshot_every": ln.snapshot_every,
             "notes": ln.notes,
+            "history": "history/chunk_NNNN.npz (oil_nodes.sim.learning_history)" if ln.record_history else None,
             "snapshots": self.snapshots,
         }
 
@@ -290,13 +313,22 @@ class _History:
         })
         self.pending_returns, self.pending_lengths = [], []
         self.next_index += 1
+        if self.recorder is not None:  # the policy that acts from here on
+            self.recorder.snapshot = index
         write_text(self.log_path, json.dumps(self.log_document(), indent=1) + "\n")
 
     def save_state(self, model, vecnorm, wall_s: float) -> None:
-        _atomic_save(self.state_dir / "model.zip", lambda p: model.save(str(p)))
-        _atomic_save(self.state_dir / "vecnormalize.pkl", lambda p: vecnorm.save(str(p)))
+        write_with(self.state_dir / "model.zip", lambda p: model.save(str(p)))
+        write_with(self.state_dir / "vecnormalize.pkl", lambda p: vecnorm.save(str(p)))
         if hasattr(model, "replay_buffer") and model.replay_buffer is not None:
-            _atomic_save(self.state_dir / "replay_buffer.pkl", lambda p: model.save_replay_buffer(str(p)))
+            write_with(self.state_dir / "replay_buffer.pkl", lambda p: model.save_replay_buffer(str(p)))
+        if self.recorder is not None:
+            from oil_nodes.sim.learning_history import chunk_path, write_chunk
+
+            write_chunk(chunk_path(self.snap_dir, self.next_chunk), self.recorder.flush(),
+                        int(np.prod(model.action_space.shape)))
+            self.next_chunk += 1
+            self.next_episode = self.recorder.next_episode
         state = {
             "num_timesteps": int(model.num_timesteps),
             "next_index": self.next_index,
@@ -304,15 +336,71 @@ class _History:
             "pending_lengths": self.pending_lengths,
             "wall_s": wall_s,
             "chunks": self.chunks,
+            "next_episode": self.next_episode,
+            "next_chunk": self.next_chunk,
         }
         write_text(self.state_path, json.dumps(state) + "\n")
 
 
-def _make_env(learner: Learner, seed: int):
+def _history_recorder():
+    import gymnasium as gym
+
+    from oil_nodes.sim.learning_history import SEED0, RecordedEpisode
+
+    class HistoryRecorder(gym.Wrapper):
+        """Keeps every episode the learner runs (``oil_nodes.sim.learning_history``):
+        resets with its own seed sequence, executes actions rounded to float16 and
+        records them. ``flush()`` hands over the episodes finished since the last one."""
+
+        def __init__(self, env, next_episode: int, steps: int):
+            super().__init__(env)
+            self.next_episode, self.steps = next_episode, steps
+            self.snapshot, self.wall_s = 0, 0.0  # set by the learner's callback
+            self.finished: list[RecordedEpisode] = []
+            self._start: tuple[int, int, int] | None = None  # (seed, start step, snapshot)
+            self._actions: list[np.ndarray] = []
+            self._return = 0.0
+
+        def reset(self, **kwargs):
+            kwargs.pop("seed", None)
+            seed = SEED0 + self.next_episode
+            self.next_episode += 1
+            self._start, self._actions, self._return = (seed, self.steps, self.snapshot), [], 0.0
+            return self.env.reset(seed=seed, **kwargs)
+
+        def step(self, action):
+            executed = np.asarray(action, dtype=np.float32).astype(np.float16)
+            obs, reward, terminated, truncated, info = self.env.step(executed.astype(np.float64))
+            self.steps += 1
+            self._actions.append(executed)
+            self._return += float(reward)
+            if (terminated or truncated) and self._start is not None:
+                seed, start, snap = self._start
+                self.finished.append(RecordedEpisode(seed, start, snap, len(self._actions), self._return,
+                                                     bool(terminated), self.wall_s, np.stack(self._actions)))
+                self._start = None
+            return obs, reward, terminated, truncated, info
+
+        def flush(self) -> list[RecordedEpisode]:
+            out, self.finished = self.finished, []
+            return out
+
+    return HistoryRecorder
+
+
+def _make_env(learner: Learner, seed: int, recorder: dict | None = None):
+    """The learner's vectorised env (one env). With ``recorder`` (``next_episode``
+    and ``steps``) the env is wrapped in a HistoryRecorder, put in ``recorder["env"]``."""
     import gymnasium as gym
     from stable_baselines3.common.env_util import make_vec_env
 
-    return make_vec_env(lambda: gym.make(learner.env_id, **learner.env_kwargs), n_envs=1, seed=seed)
+    def make():
+        env = gym.make(learner.env_id, **learner.env_kwargs)
+        if recorder is not None:
+            env = recorder["env"] = _history_recorder()(env, recorder["next_episode"], recorder["steps"])
+        return env
+
+    return make_vec_env(make, n_envs=1, seed=seed)
 
 
 def build_model(learner: Learner, vecnorm, seed: int, **overrides):
@@ -345,6 +433,8 @@ def _callback(history: _History, vecnorm, chunk_s: float | None, wall0: float, t
                     history.pending_lengths.append(int(info["episode"]["l"]))
             steps = self.model.num_timesteps
             wall = wall0 + time.monotonic() - t0
+            if history.recorder is not None:
+                history.recorder.wall_s = wall
             if steps >= history.next_index * history.learner.snapshot_every:
                 history.snapshot(self.model, vecnorm, steps, wall)
                 history.save_state(self.model, vecnorm, wall)
@@ -365,8 +455,15 @@ def train(learner: Learner, until: int, chunk_s: float | None, state_root: Path,
     snap_dir.mkdir(parents=True, exist_ok=True)
     history = _History(learner, state_dir, snap_dir)
     seed = learner.seed + history.chunks  # a resumed chunk draws fresh, still seeded, randomness
-    env = _make_env(learner, seed)
     resumed = (state_dir / "model.zip").exists() and history.state_path.exists()
+    recorder = None
+    if learner.record_history:
+        steps0 = json.loads(history.state_path.read_text())["num_timesteps"] if resumed else 0
+        recorder = {"next_episode": history.next_episode, "steps": steps0}
+    env = _make_env(learner, seed, recorder)
+    history.recorder = recorder["env"] if recorder else None
+    if history.recorder is not None:
+        history.recorder.snapshot = max(history.next_index - 1, 0)
     if resumed:
         vecnorm = VecNormalize.load(str(state_dir / "vecnormalize.pkl"), env)
         vecnorm.training, vecnorm.norm_reward = True, learner.norm_reward

@@ -155,3 +155,59 @@ def test_an_off_policy_learner_resumes_with_its_replay_buffer(tmp_path):
     assert (log["task"], log["learner"], log["algo"]) == ("hopper", "hopper_sac", "sac")
     assert log["hyperparameters"]["buffer_size"] == 1000
     assert [s["env_steps"] for s in log["snapshots"]] == [0, 200, 400, 600]
+
+
+def test_a_recording_learner_keeps_every_episode_it_ran_and_they_replay_exactly(tmp_path):
+    """hopper_history (SAC, recording): over a stop and a SIGKILL, the history
+    holds each finished episode once, in training order, with the snapshot that
+    was acting; replaying its seed and actions in the SimTask gives the
+    learner's own return, bit for bit."""
+    import signal
+    import time
+
+    from oil_nodes.sim import make_task
+    from oil_nodes.sim.learning_history import SEED0, chunk_files, read_history, replay
+
+    # learning_starts past the budget: uniform actions and no gradient steps, so it runs fast; what
+    # is recorded does not depend on which policy acts.
+    base = [sys.executable, str(SCRIPT), "hopper_history", "--snapshot-every", "200",
+            "--hyper", "learning_starts=5000", "--state", str(tmp_path / "state"), "--snapshots", str(tmp_path / "snap")]
+
+    def run(*args):
+        done = subprocess.run([*base, *args], capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-3000:]
+        return json.loads(done.stdout.strip().splitlines()[-1])
+
+    folder = tmp_path / "snap" / "hopper_history"
+    run("--until-steps", "400")
+    # Killed (no polite signal) during its second chunk, once a chunk past the saved state exists or not:
+    # whatever it wrote after its last saved state is redone.
+    proc = subprocess.Popen([*base, "--until-steps", "5000"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while len(chunk_files(folder)) < 5 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    final = run("--until-steps", "1200")
+    assert final["resumed"] and final["env_steps"] == 1200
+    state = json.loads((tmp_path / "state" / "hopper_history" / "state.json").read_text())
+    assert [p.name for p in chunk_files(folder)] == [f"chunk_{i:04d}.npz" for i in range(state["next_chunk"])]
+    episodes = list(read_history(folder))
+    log = json.loads((folder / "log.json").read_text())
+    assert log["history"] and len(episodes) > 10
+    # Seeds rise; a stop drops the episode it was in, a kill the ones since the saved state.
+    seeds = [e.seed for e in episodes]
+    assert seeds == sorted(set(seeds)) and seeds[0] == SEED0 and seeds[-1] < SEED0 + state["next_episode"]
+    assert all(b.start_step >= a.start_step + a.length for a, b in zip(episodes, episodes[1:]))
+    assert episodes[-1].start_step + episodes[-1].length <= 1200
+    assert [e.snapshot for e in episodes] == sorted(e.snapshot for e in episodes)
+    assert all(e.snapshot < len(log["snapshots"]) for e in episodes)
+    assert all(e.actions.dtype == np.float16 and e.actions.shape == (e.length, 3) for e in episodes)
+    task = make_task("hopper")
+    for e in episodes:
+        ret, steps, result = 0.0, 0, None
+        for action in replay(task, e):
+            result = task.step(action)
+            ret, steps = ret + result.reward, steps + 1
+        assert (ret, steps, result.terminated) == (e.episode_return, e.length, e.terminated), e.seed
+    task.close()

@@ -6,19 +6,26 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 
-def write_text(path: str | Path, text: str) -> Path:
+def write_with(path: str | Path, save: Callable[[Path], Any]) -> Path:
+    """``save(tmp)`` writes the file at ``tmp``; it is then renamed to ``path``. ``tmp``
+    keeps ``path``'s suffix, for writers that add theirs when it is missing (numpy,
+    stable-baselines3)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}{path.suffix}")
     try:
-        tmp.write_text(text)
+        save(tmp)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
     return path
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    return write_with(path, lambda tmp: tmp.write_text(text))
 
 
 def write_json(path: str | Path, doc: Any, indent: int | None = 1) -> Path:
