@@ -254,7 +254,12 @@ class _History:
         self.learner, self.state_dir, self.snap_dir = learner, state_dir, snap_dir
         self.log_path = snap_dir / "log.json"
         self.state_path = state_dir / "state.json"
-        state = json.loads(self.state_path.read_text()) if self.state_path.exists() else {}
+        self.resume_dir = snap_dir / "resume"  # the committed state of a recording learner
+        # out/'s state where this machine has it; else the committed one (another machine, a fresh clone).
+        self.from_committed = not self.state_path.exists() and (self.resume_dir / "state.json").exists()
+        source = self.resume_dir / "state.json" if self.from_committed else self.state_path
+        state = json.loads(source.read_text()) if source.exists() else {}
+        self.num_timesteps = int(state.get("num_timesteps", 0))
         self.next_index = int(state.get("next_index", 0))
         self.pending_returns: list[float] = state.get("pending_returns", [])
         self.pending_lengths: list[int] = state.get("pending_lengths", [])
@@ -339,6 +344,8 @@ class _History:
             "next_episode": self.next_episode,
             "next_chunk": self.next_chunk,
         }
+        if self.recorder is not None:  # beside the history it belongs to, so a commit holds both
+            export_resume(self.resume_dir, model, vecnorm, state)
         write_text(self.state_path, json.dumps(state) + "\n")
 
 
@@ -386,6 +393,100 @@ def _history_recorder():
             return out
 
     return HistoryRecorder
+
+
+# --------------------------------------------------------------------------
+# The committed state of a recording learner: ``learners/<name>/resume/``.
+#
+# out/ does not outlive a machine, and a 1M-step SAC run takes several
+# sessions of this machine kind. The replay buffer (most of the state: 170 MB
+# for walker2d at 1M steps) is the recorded history, replayed; the rest (the
+# networks, their optimisers' moments, the entropy coefficient, VecNormalize's
+# statistics) is a few MB of safetensors, written with every saved state. Not
+# the stable-baselines3 zip: that is a pickle, and nothing committed is loaded
+# through pickle. What a rebuilt run lacks: the transitions of the episodes
+# that stops cut short (in the buffer, not in the history), and the buffer
+# holds the float16-rounded actions the env executed.
+
+
+def _optimizers(model) -> dict[str, Any]:
+    if hasattr(model, "actor") and hasattr(model, "critic"):  # SAC
+        out = {"actor": model.actor.optimizer, "critic": model.critic.optimizer}
+        if getattr(model, "ent_coef_optimizer", None) is not None:
+            out["ent_coef"] = model.ent_coef_optimizer
+        return out
+    return {"policy": model.policy.optimizer}
+
+
+def export_resume(folder: Path, model, vecnorm, state: dict[str, Any]) -> None:
+    import torch
+    from safetensors.torch import save_file
+
+    tensors = {f"policy.{k}": v.detach().cpu().contiguous() for k, v in model.policy.state_dict().items()}
+    if getattr(model, "log_ent_coef", None) is not None:
+        tensors["log_ent_coef"] = model.log_ent_coef.detach().cpu().clone()
+    for name, opt in _optimizers(model).items():
+        for pid, slots in opt.state_dict()["state"].items():
+            for slot, value in slots.items():
+                tensors[f"optim.{name}.{pid}.{slot}"] = torch.as_tensor(value).detach().cpu().clone()
+    rms = getattr(vecnorm, "obs_rms", None)  # VecNormalize keeps none with norm_obs=False
+    if rms is not None:
+        tensors.update({"obs_rms.mean": torch.as_tensor(rms.mean), "obs_rms.var": torch.as_tensor(rms.var),
+                        "obs_rms.count": torch.as_tensor(float(rms.count), dtype=torch.float64)})
+    meta = {"n_updates": str(int(getattr(model, "_n_updates", 0)))}
+    write_with(folder / "state.safetensors", lambda p: save_file(tensors, str(p), metadata=meta))
+    write_text(folder / "state.json", json.dumps(state) + "\n")
+
+
+def restore_resume(folder: Path, model, vecnorm, learner: Learner, snap_dir: Path) -> int:
+    """Load ``export_resume``'s state into a freshly built ``model`` and, for an
+    off-policy learner, refill its replay buffer by replaying the history.
+    Returns the transitions put back in the buffer."""
+    import gymnasium as gym
+    import torch
+    from safetensors import safe_open
+
+    from oil_nodes.sim.learning_history import read_history
+
+    with safe_open(str(folder / "state.safetensors"), framework="pt") as f:
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+        meta = f.metadata()
+    model.policy.load_state_dict({k[len("policy."):]: v for k, v in tensors.items() if k.startswith("policy.")})
+    if "log_ent_coef" in tensors:
+        with torch.no_grad():
+            model.log_ent_coef.copy_(tensors["log_ent_coef"])
+    for name, opt in _optimizers(model).items():
+        saved = opt.state_dict()
+        prefix = f"optim.{name}."
+        slots: dict[int, dict[str, Any]] = {}
+        for key, value in tensors.items():
+            if key.startswith(prefix):
+                pid, slot = key[len(prefix):].split(".", 1)
+                slots.setdefault(int(pid), {})[slot] = value
+        saved["state"] = slots
+        opt.load_state_dict(saved)
+    if "obs_rms.mean" in tensors:
+        rms = vecnorm.obs_rms
+        rms.mean, rms.var = tensors["obs_rms.mean"].numpy().copy(), tensors["obs_rms.var"].numpy().copy()
+        rms.count = float(tensors["obs_rms.count"])
+    model._n_updates = int(meta.get("n_updates", 0))
+    state = json.loads((folder / "state.json").read_text())
+    model.num_timesteps = int(state["num_timesteps"])
+    buffer = getattr(model, "replay_buffer", None)
+    if buffer is None:
+        return 0
+    env = gym.make(learner.env_id, **learner.env_kwargs)
+    filled = 0
+    for ep in read_history(snap_dir):
+        obs, _ = env.reset(seed=ep.seed)
+        for action in ep.actions:
+            executed = action.astype(np.float64)
+            next_obs, reward, terminated, truncated, _ = env.step(executed)
+            buffer.add(obs[None], next_obs[None], model.policy.scale_action(executed[None]), np.array([reward]),
+                       np.array([terminated or truncated]), [{"TimeLimit.truncated": truncated and not terminated}])
+            obs, filled = next_obs, filled + 1
+    env.close()
+    return filled
 
 
 def _make_env(learner: Learner, seed: int, recorder: dict | None = None):
@@ -458,8 +559,7 @@ def train(learner: Learner, until: int, chunk_s: float | None, state_root: Path,
     resumed = (state_dir / "model.zip").exists() and history.state_path.exists()
     recorder = None
     if learner.record_history:
-        steps0 = json.loads(history.state_path.read_text())["num_timesteps"] if resumed else 0
-        recorder = {"next_episode": history.next_episode, "steps": steps0}
+        recorder = {"next_episode": history.next_episode, "steps": history.num_timesteps}
     env = _make_env(learner, seed, recorder)
     history.recorder = recorder["env"] if recorder else None
     if history.recorder is not None:
@@ -475,6 +575,11 @@ def train(learner: Learner, until: int, chunk_s: float | None, state_root: Path,
         vecnorm = VecNormalize(env, norm_obs=learner.norm_obs, norm_reward=learner.norm_reward,
                                gamma=learner.hyper["gamma"])
         model = build_model(learner, vecnorm, seed)
+        if history.from_committed:
+            refilled = restore_resume(history.resume_dir, model, vecnorm, learner, snap_dir)
+            print(f"{learner.key}: resumed from {history.resume_dir} at {model.num_timesteps} steps "
+                  f"({refilled} transitions replayed into the buffer)", file=sys.stderr)
+            resumed = True
     start = int(model.num_timesteps)
     t0, wall0 = time.monotonic(), history.wall_s
     if history.next_index == 0:  # the untrained policy, step 0

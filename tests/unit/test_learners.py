@@ -211,3 +211,41 @@ def test_a_recording_learner_keeps_every_episode_it_ran_and_they_replay_exactly(
             ret, steps = ret + result.reward, steps + 1
         assert (ret, steps, result.terminated) == (e.episode_return, e.length, e.terminated), e.seed
     task.close()
+
+
+def test_a_recording_learner_resumes_on_a_fresh_machine_from_what_is_committed(tmp_path):
+    """Without out/ (another machine, a fresh clone), a recording SAC learner
+    resumes from learners/<name>/resume/: its networks and optimiser moments
+    as they were saved, and its replay buffer refilled from the history."""
+    import shutil
+
+    import torch
+    from safetensors.torch import load_file as load_torch
+
+    from oil_nodes.sim.learning_history import read_history
+
+    def run(*args):
+        cmd = [sys.executable, str(SCRIPT), "hopper_history", "--snapshot-every", "150", "--hyper",
+               "learning_starts=150", "--state", str(tmp_path / "state"), "--snapshots", str(tmp_path / "snap"), *args]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-3000:]
+        return json.loads(done.stdout.strip().splitlines()[-1]), done.stderr
+
+    run("--until-steps", "300")
+    resume = tmp_path / "snap" / "hopper_history" / "resume"
+    saved = load_torch(str(resume / "state.safetensors"))
+    assert any(k.startswith("optim.critic.") for k in saved) and "log_ent_coef" in saved
+    shutil.rmtree(tmp_path / "state")
+    recorded = sum(e.length for e in read_history(tmp_path / "snap" / "hopper_history"))
+    # Stop before any new step, so the restored model is what was saved.
+    out, err = run("--until-steps", "300")
+    assert (out["resumed"], out["from_steps"], out["env_steps"]) == (True, 300, 300)
+    assert f"({recorded} transitions replayed into the buffer)" in err
+    from stable_baselines3 import SAC
+
+    model = SAC.load(str(tmp_path / "state" / "hopper_history" / "model.zip"), device="cpu")
+    for key, value in model.policy.state_dict().items():
+        torch.testing.assert_close(value, saved[f"policy.{key}"], rtol=0, atol=0)
+    moments = model.critic.optimizer.state_dict()["state"]
+    torch.testing.assert_close(moments[0]["exp_avg"], saved["optim.critic.0.exp_avg"], rtol=0, atol=0)
+    assert model.num_timesteps == 300 and model._n_updates > 0
