@@ -4,7 +4,8 @@ COIL, DWBC and BCND, each trained with several seeds and scored in closed loop.
 
 The corpora come from ``make corpora`` (``out/corpora/<task>_<corpus>.oilds``).
 Which algorithms run on which corpus (``PLAN``): the COIL setting (``final``,
-and the D4RL-manner ``random``, ``medium``, ``medium_expert``) gets BC-all,
+the recorded learning history, and ``final_snapshots``, the one regenerated
+from snapshots; and the D4RL-manner ``random``, ``medium``, ``medium_expert``) gets BC-all,
 BC top-10%, COIL and BCND; the DWBC setting (``expert_random_K``,
 ``expert_medium_K``) gets BC-all, BC-expert, DWBC and BCND.
 
@@ -56,7 +57,7 @@ from oil_nodes.train import train
 REPO = Path(__file__).resolve().parents[1]
 TASKS = ("hopper", "walker2d", "halfcheetah", "ant")
 ALGOS = ("bc", "bc_expert", "bc_topk", "coil", "dwbc", "bcnd")
-COIL_SETTING = ("final", "random", "medium", "medium_expert")
+COIL_SETTING = ("final", "final_snapshots", "random", "medium", "medium_expert")
 DWBC_SETTING = tuple(f"expert_{o}_{k}" for o in ("random", "medium") for k in (1, 4, 7))
 PLAN = {**{c: ("bc", "bc_topk", "coil", "bcnd") for c in COIL_SETTING},
         **{c: ("bc", "bc_expert", "dwbc", "bcnd") for c in DWBC_SETTING}}
@@ -72,7 +73,7 @@ COIL_SPECS = {
     ("halfcheetah", "rd"): (1, 0.15, 100, 3e-5, 0), ("halfcheetah", "md"): (1, 0.15, 200, 1e-4, 40000),
     ("halfcheetah", "mr"): (1, 0.15, 400, 1e-4, 0), ("halfcheetah", "me"): (4, 0.20, 800, 1e-4, 20000),
 }
-COIL_KIND = {"final": "mr", "random": "rd", "medium": "md", "medium_expert": "me"}
+COIL_KIND = {"final": "mr", "final_snapshots": "mr", "random": "rd", "medium": "md", "medium_expert": "me"}
 
 # The papers' numbers, raw returns, mean (std) over 5 seeds: the COIL poster's Tables 1
 # and 2 (NIPS-Poster-COIL.png in apexrl/COIL, read by eye). Table 2 is on D4RL v0, whose
@@ -91,13 +92,16 @@ D4RL_V0 = {  # (task, corpus): behaviour, best 1 %, BC (std), COIL (std)
     ("halfcheetah", "medium"): (3944.9, 4327.7, (3276.4, 1500.7), (4319.6, 243.7)),
     ("halfcheetah", "medium_expert"): (8054.4, 12765.4, (633.2, 2152.9), (10535.6, 3334.9)),
 }
+_TABLE_1 = {  # COIL's final buffers; ours are final (recorded) and final_snapshots (regenerated)
+    "hopper": {"source": "COIL poster, Table 1", "expert": 3163.3, "behaviour": 974.5,
+               "bc": [1480.4, 800.2], "coil": [2872.5, 133.9]},
+    "walker2d": {"source": "COIL poster, Table 1", "expert": 4866.03, "behaviour": 2684.9,
+                 "bc": [2099.6, 2101.3], "coil": [4391.3, 697.8]},
+    "halfcheetah": {"source": "COIL poster, Table 1", "expert": 9739.1, "behaviour": 7122.4,
+                    "bc": [6125.6, 3910.9], "coil": [9328.5, 1940.6]},
+}
 PAPER = {
-    "hopper/final": {"source": "COIL poster, Table 1", "expert": 3163.3, "behaviour": 974.5,
-                     "bc": [1480.4, 800.2], "coil": [2872.5, 133.9]},
-    "walker2d/final": {"source": "COIL poster, Table 1", "expert": 4866.03, "behaviour": 2684.9,
-                       "bc": [2099.6, 2101.3], "coil": [4391.3, 697.8]},
-    "halfcheetah/final": {"source": "COIL poster, Table 1", "expert": 9739.1, "behaviour": 7122.4,
-                          "bc": [6125.6, 3910.9], "coil": [9328.5, 1940.6]},
+    **{f"{task}/{corpus}": row for task, row in _TABLE_1.items() for corpus in ("final", "final_snapshots")},
     **{f"{task}/{corpus}": {"source": "COIL poster, Table 2 (D4RL v0)", "expert": TASK_DEFS[task].expert_return,
                             "behaviour": behaviour, "best_1pct": best, "bc": list(bc), "coil": list(coil)}
        for (task, corpus), (behaviour, best, bc, coil) in D4RL_V0.items()},

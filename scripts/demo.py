@@ -35,8 +35,8 @@ from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import format_report, ingest
 from oil_nodes.nodes.clients import SimClient
-from oil_nodes.ranking import (FULL_BUDGET, QUICK_BUDGET, OfflineScorer, compare, criteria_table, table,
-                                train_candidates)
+from oil_nodes.ranking import (DEFAULT_CRITERION, FULL_BUDGET, HEADINGS, QUICK_BUDGET, OfflineScorer, compare,
+                               criteria_table, table, train_candidates)
 from oil_nodes.sim import make_task
 from oil_nodes.sim.tasks import config_path
 
@@ -120,10 +120,13 @@ def plots(out: Path, curves: dict, candidates, data: dict) -> list[str]:
     plt.close(fig)
     names.append("closed_loop.png")
 
-    fig, axes = plt.subplots(1, 3, figsize=(10, 3.2))
+    # The criterion `rank` ranks by first, then the others it is compared with.
+    shown = [(DEFAULT_CRITERION, f"{HEADINGS[DEFAULT_CRITERION]} (rank's criterion)"),
+             ("dwbc_discriminator", "DWBC discriminator (mean d)"), ("expert_nll", "expert log-likelihood"),
+             ("action_mse", "-action MSE")]
+    fig, axes = plt.subplots(1, len(shown), figsize=(13, 3.2))
     closed = [c.closed_loop for c in candidates]
-    for ax, (key, label) in zip(axes, (("dwbc_discriminator", "DWBC discriminator (mean d)"),
-                                       ("expert_nll", "expert log-likelihood"), ("action_mse", "-action MSE"))):
+    for ax, (key, label) in zip(axes, shown):
         ax.scatter([c.offline[key] for c in candidates], closed, s=14)
         ax.set_xlabel(label, fontsize=8)
         ax.set_ylabel("closed-loop score", fontsize=8)

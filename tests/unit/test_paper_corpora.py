@@ -13,7 +13,8 @@ from oil_nodes.spec import TaskSpec
 def test_the_compositions_are_the_papers():
     comp = compositions(transitions=5000)
     assert set(comp) == set(CORPORA)
-    assert comp["final"] == (Take("history", episodes=-1),)
+    assert comp["final"] == (Take("recorded", episodes=-1),)
+    assert comp["final_snapshots"] == (Take("history", episodes=-1),)
     for other in ("random", "medium"):
         for k in DE_SIZES:  # DWBC Setting 1: 10 expert, the first k labelled, plus 1000 others
             assert comp[f"expert_{other}_{k}"] == (Take("expert", 10, labelled=k), Take(other, 1000))
@@ -66,3 +67,51 @@ def test_actors_act_by_the_episode_seed():
         assert all(np.all(np.abs(x) <= 1.0) for x in first)
     with pytest.raises(ValueError, match="no snapshots directory"):
         make_actor("hopper", "snapshot:hopper_sac/snapshot_0001.safetensors", spec)
+
+
+def test_the_final_corpus_is_the_recorded_history_replayed_to_the_learners_own_returns(tmp_path):
+    """A recorded history (made here as a recording learner makes it: gymnasium's env reset
+    with the episode's seed, float16 actions) written as the ``final`` bag: every episode in
+    order with its seed, and its return the recorded one exactly; a history whose replay
+    drifts is refused by episode."""
+    import gymnasium as gym
+
+    from oil_nodes.nodes.corpora import replayed_exactly, write_task_corpora
+    from oil_nodes.sim.learning_history import SEED0, RecordedEpisode, chunk_path, write_chunk
+
+    snapshots = tmp_path / "learners"
+    snapshots.mkdir()
+    (snapshots / "hopper_sac").symlink_to(REPO / "learners" / "hopper_sac")
+    env, rng, episodes = gym.make("Hopper-v5"), np.random.default_rng(0), []
+    for i in range(4):
+        env.reset(seed=SEED0 + i)
+        actions, ret, done = [], 0.0, False
+        while not done:
+            a = rng.uniform(-1, 1, size=3).astype(np.float16)
+            _, r, term, trunc, _ = env.step(a.astype(np.float64))
+            actions.append(a)
+            ret, done = ret + float(r), term or trunc
+        episodes.append(RecordedEpisode(SEED0 + i, 0, 0, len(actions), ret, bool(term), 0.0, np.stack(actions)))
+    write_chunk(chunk_path(snapshots / "hopper_history", 0), episodes[:3], 3)
+    write_chunk(chunk_path(snapshots / "hopper_history", 1), episodes[3:], 3)
+    import json
+
+    scores = json.loads((REPO / "benchmarks/results/learners.json").read_text())["hopper_sac"]
+    pools = Pools("hopper", snapshots, scores)
+    assert pools.size("recorded") == 4
+    manifest = write_task_corpora("hopper", ["final"], tmp_path / "corpora", snapshots, pools, log=lambda _: None)["final"]
+    assert [(e["seed"], e["steps"], e["return"]) for e in manifest["episodes"]] == \
+        [(e.seed, e.length, e.episode_return) for e in episodes]
+    assert replayed_exactly(pools, manifest)
+    manifest["episodes"][2]["return"] += 0.5
+    with pytest.raises(ValueError, match=r"hopper_history's history drifted from it \(episodes \[2\] of 4"):
+        replayed_exactly(pools, manifest)
+
+
+def test_without_a_recorded_history_final_says_how_to_record_one(tmp_path):
+    import json
+
+    (tmp_path / "hopper_sac").symlink_to(REPO / "learners" / "hopper_sac")
+    scores = json.loads((REPO / "benchmarks/results/learners.json").read_text())["hopper_sac"]
+    with pytest.raises(FileNotFoundError, match=r"benchmarks/learners.py hopper_history` records it"):
+        Pools("hopper", tmp_path, scores).size("recorded")

@@ -211,6 +211,11 @@ def write_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshot
     return {n: bags[n].close(f"{task_name}_{n}") for n in names}
 
 
+def _level_kind(level: str) -> str:
+    """A level as summarised: a recorded history's episodes (one level each) as one."""
+    return level.rpartition("/")[0] + "/*" if level.startswith("recorded:") else level
+
+
 def summarize(manifest: dict, dataset) -> dict:
     """The corpora.json row of one corpus."""
     returns = np.array([e["return"] for e in manifest["episodes"]], dtype=np.float64)
@@ -219,12 +224,27 @@ def summarize(manifest: dict, dataset) -> dict:
         "transitions": int(dataset.meta["transitions"]),
         "episodes": len(manifest["episodes"]),
         "labelled_expert_episodes": sum(e["label"] == "expert" for e in manifest["episodes"]),
-        "levels": sorted({e["level"] for e in manifest["episodes"]}),
+        "levels": sorted({_level_kind(e["level"]) for e in manifest["episodes"]}),
         "behaviour_return": {"mean": round(float(returns.mean()), 2), "best_1pct_mean": round(float(top.mean()), 2),
                              "min": round(float(returns.min()), 2), "max": round(float(returns.max()), 2)},
         "behaviour_normalized_mean": round(float(np.mean([e["normalized"] for e in manifest["episodes"]])), 2),
         "dataset_sha256": dataset.sha256,
     }
+
+
+def replayed_exactly(pools: Pools, manifest: dict) -> bool:
+    """Every episode of the ``final`` bag has the return the recording learner saw (a replay that
+    drifted, say on another MuJoCo version, is refused rather than passed off as the history)."""
+    from oil_nodes.sim.learning_history import read_history
+
+    recorded = [e.episode_return for e in read_history(pools.snapshots / pools.history_learner)]
+    written = [e["return"] for e in manifest["episodes"]]
+    drifted = [i for i, (a, b) in enumerate(zip(recorded, written)) if not np.isclose(a, b, rtol=1e-9, atol=1e-6)]
+    if drifted or len(recorded) != len(written):
+        raise ValueError(f"{manifest['name']}: the replay of {pools.history_learner}'s history drifted from it "
+                         f"(episodes {drifted[:5]}{'...' if len(drifted) > 5 else ''} of {len(recorded)}, "
+                         f"{len(written)} written): the MuJoCo or task version differs from the learner's?")
+    return True
 
 
 def make_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots: Path, scores: dict,
@@ -256,9 +276,13 @@ def make_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots
         rows[n] = summarize(manifest, Dataset.load(dataset_path))
         say(f"  {task_name}_{n}: {rows[n]['transitions']} transitions, {rows[n]['episodes']} episodes, "
             f"mean return {rows[n]['behaviour_return']['mean']}")
-    if "final" in manifests:  # how close the regenerated history is to the learner's own
-        regenerated = [e["return"] for e in manifests["final"]["episodes"]]
-        rows["final"]["history_comparison"] = compare_histories(real_history(pools.log)[:len(regenerated)], regenerated)
+    if "final_snapshots" in manifests:  # how close the regenerated history is to the learner's own
+        regenerated = [e["return"] for e in manifests["final_snapshots"]["episodes"]]
+        rows["final_snapshots"]["history_comparison"] = compare_histories(real_history(pools.log)[:len(regenerated)],
+                                                                         regenerated)
+    if "final" in manifests:  # the recorded history, replayed: each return is the learner's own, exactly
+        rows["final"]["learner"] = pools.history_learner
+        rows["final"]["replayed_exactly"] = replayed_exactly(pools, manifests["final"])
     return {"task": task_name, "learner": LEARNER[task_name], "snapshots_used": pools.chosen,
             "write_s": round(written_s, 1), "total_s": round(time.monotonic() - t0, 1), "corpora": rows}
 

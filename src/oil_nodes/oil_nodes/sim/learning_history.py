@@ -122,10 +122,14 @@ def read_history(folder: Path) -> Iterator[RecordedEpisode]:
         yield from read_chunk(path)
 
 
-def replay(task, episode: RecordedEpisode) -> Iterator[np.ndarray]:
-    """Reset ``task`` (a SimTask) as the learner's environment was and yield, step by step,
-    the recorded action in the spec's action order (for ``task.step``)."""
+def spec_actions(task, episode: RecordedEpisode) -> np.ndarray:
+    """The episode's actions in ``task``'s (a SimTask's) spec order, float64, for ``task.step``."""
     to_spec = np.array([task.actuated_joints.index(j) for j in task.spec.action.joints], dtype=int)
+    return episode.actions.astype(np.float64)[:, to_spec]
+
+
+def replay(task, episode: RecordedEpisode) -> Iterator[np.ndarray]:
+    """Reset ``task`` as the learner's environment was and yield, step by step, the action to step it with."""
+    actions = spec_actions(task, episode)
     task.reset(episode.seed)
-    for action in episode.actions:
-        yield action.astype(np.float64)[to_spec]
+    yield from actions

@@ -1,13 +1,17 @@
 """Paper-scale corpora of the locomotion tasks, regenerated from the committed
 learner snapshots (``learners/<learner>/``, see ``oil_nodes.snapshots``).
 
-Every corpus is drawn from four seeded pools of episodes per task:
+Every corpus is drawn from five seeded pools of episodes per task:
 
-* ``history``: the learning history. The learner's own replay cannot be
-  regenerated, so each committed snapshot is rolled out in training order,
-  with its stochastic actions, once per episode the learner finished between
-  that snapshot and the next (``log.json`` lists those under the next one).
-  ``compare_histories`` says how close this is to the real history.
+* ``recorded``: the learning history as the learner ran it: every episode of
+  the task's recording learner (``learners/<task>_history/history/``, see
+  ``oil_nodes.sim.learning_history``), replayed from its seed and actions, in
+  training order;
+* ``history``: the learning history regenerated from a learner that kept only
+  snapshots and returns: each committed snapshot is rolled out in training
+  order, with its stochastic actions, once per episode the learner finished
+  between that snapshot and the next (``log.json`` lists those under the
+  next one). ``compare_histories`` says how close this is to the real history.
 * ``expert``: the expert snapshot (the best on the selection seeds, in
   ``benchmarks/results/learners.json``), stochastic actions;
 * ``medium``: the snapshot after the untrained one and before the expert
@@ -15,14 +19,18 @@ Every corpus is drawn from four seeded pools of episodes per task:
   stochastic actions;
 * ``random``: uniform random actions in the actuator box.
 
-Episode i of a pool always has seed ``SEED_BASE[pool] + i`` (apart from the
-evaluation seeds, 0..999 and 1000..1019), and its action noise depends on
-that seed only, so a pool is the same sequence of episodes every time, and
+Episode i of a pool always has seed ``SEED_BASE[pool] + i`` (the recorded
+pool: the seed the learner reset it with, ``learning_history.SEED0 + i``;
+all apart from the evaluation seeds, 0..999 and 1000..1019), and its action
+noise depends on that seed only, so a pool is the same sequence of episodes every time, and
 corpora that share a pool share its first episodes.
 
 A corpus takes the first episodes of one or more pools (``Take``):
 
-* ``final`` (COIL's setting): the whole history, unlabelled;
+* ``final`` (COIL's setting: "all the training experience of an SAC agent
+  from scratch"): the whole recorded history, unlabelled;
+* ``final_snapshots``: the whole regenerated history, unlabelled (what
+  ``final`` was before the learners recorded theirs; COIL is run on both);
 * ``expert_random_K`` for K in 1, 4, 7 (DWBC's Setting 1): the first 10 expert
   episodes, of which the first K are labelled expert (D_e) and the other 10 - K
   unlabelled, and 1000 random episodes, unlabelled (D_o);
@@ -35,7 +43,8 @@ A corpus takes the first episodes of one or more pools (``Take``):
 Levels (what acts in an episode), shared with the ``demonstrator`` node so a
 corpus recorded over DDS acts the same: ``snapshot:<learner>/<file>`` (a
 snapshot's sampled actions), a bundled task's demonstrator level, or for the
-other tasks ``random`` (uniform in the actuator box).
+other tasks ``random`` (uniform in the actuator box); and
+``recorded:<learner>/<i>``, episode i of a recorded history, action for action.
 
 This module does not import rclpy.
 """
@@ -55,7 +64,8 @@ from oil_nodes.sim.evaluate import EpisodeResult, random_policy, run_episode
 from oil_nodes.sim.tasks import BUNDLED
 
 LEARNER = {"hopper": "hopper_sac", "walker2d": "walker2d_sac", "halfcheetah": "halfcheetah_sac", "ant": "ant"}
-POOLS = ("history", "expert", "medium", "random")
+HISTORY_LEARNER = {task: f"{task}_history" for task in LEARNER}  # benchmarks/learners.py's recording learners
+POOLS = ("recorded", "history", "expert", "medium", "random")
 SEED_BASE = {"history": 30_000, "expert": 40_000, "medium": 50_000, "random": 60_000}
 EXPERT_EPISODES = 10  # DWBC's Setting 1: the first 10 expert trajectories ...
 DE_SIZES = (1, 4, 7)  # ... of which these many form D_e (X = 90, 60, 30 % into D_o)
@@ -82,7 +92,8 @@ class Take:
 
 def compositions(transitions: int = TRANSITIONS) -> dict[str, tuple[Take, ...]]:
     """Corpus name -> what it takes from which pool."""
-    out: dict[str, tuple[Take, ...]] = {"final": (Take("history", episodes=-1),)}
+    out: dict[str, tuple[Take, ...]] = {"final": (Take("recorded", episodes=-1),),
+                                        "final_snapshots": (Take("history", episodes=-1),)}
     for other in ("random", "medium"):
         for k in DE_SIZES:
             out[f"expert_{other}_{k}"] = (Take("expert", EXPERT_EPISODES, labelled=k), Take(other, OTHER_EPISODES))
@@ -143,24 +154,47 @@ def real_history(log: dict[str, Any]) -> list[float]:
     return [float(r) for s in log["snapshots"][1:] for r in s["returns_since_previous"]]
 
 
+def recorded_plan(snapshots: Path, learner: str) -> list[PlannedEpisode]:
+    """The recorded history of ``learner`` (``learners/<learner>/history/``) as planned episodes."""
+    from oil_nodes.sim.learning_history import chunk_files, read_history
+
+    folder = Path(snapshots) / learner
+    if not chunk_files(folder):
+        raise FileNotFoundError(
+            f"no recorded learning history in {folder}/history/: `python benchmarks/learners.py {learner}` "
+            f"records it (the `final` corpus); `final_snapshots` is regenerated from the snapshots instead")
+    return [PlannedEpisode(e.seed, f"recorded:{learner}/{i}", "unlabelled") for i, e in enumerate(read_history(folder))]
+
+
 class Pools:
-    """The four pools of one task, as planned episodes (finite: the history;
-    endless: the others)."""
+    """The five pools of one task, as planned episodes (finite: the two histories;
+    endless: the others). The recorded history is read when a corpus first takes from it."""
 
     def __init__(self, task_name: str, snapshots: Path, scores: dict[str, Any]):
         self.learner = LEARNER[task_name]
+        self.snapshots = Path(snapshots)
         self.log = read_log(snapshots, self.learner)
         self.chosen = choose_snapshots(scores)
         self.history = history_plan(self.log, self.learner)
+        self.history_learner = HISTORY_LEARNER[task_name]
+        self._recorded: list[PlannedEpisode] | None = None
         self.levels = {pool: snapshot_level(self.learner, self.log, i) for pool, i in self.chosen.items()}
         self.levels["random"] = "random"
 
+    @property
+    def recorded(self) -> list[PlannedEpisode]:
+        if self._recorded is None:
+            self._recorded = recorded_plan(self.snapshots, self.history_learner)
+        return self._recorded
+
     def size(self, pool: str) -> int | None:
-        return len(self.history) if pool == "history" else None
+        return {"history": lambda: len(self.history), "recorded": lambda: len(self.recorded)}.get(pool, lambda: None)()
 
     def episode(self, pool: str, i: int) -> PlannedEpisode:
         if pool == "history":
             return self.history[i]
+        if pool == "recorded":
+            return self.recorded[i]
         return PlannedEpisode(SEED_BASE[pool] + i, self.levels[pool], "unlabelled")
 
 
@@ -188,18 +222,46 @@ def make_actor(task_name: str, level: str, spec: Any, seed: int = 0, snapshots: 
     raise ValueError(f"task {task_name}: level {level!r} is not 'random' or 'snapshot:<learner>/<file>'")
 
 
+class ReplayActor:
+    """A recorded episode's actions, one per ``act``, whatever it observes (the
+    episode's own seed resets the task to where they were recorded). The command
+    that answers the last state, after the episode ended, repeats the last action."""
+
+    def __init__(self, actions: np.ndarray):
+        self.actions, self.i = actions, 0
+
+    def reset(self, seed: int) -> None:
+        self.i = 0
+
+    def act(self, obs: Any) -> np.ndarray:
+        action = self.actions[min(self.i, len(self.actions) - 1)]
+        self.i += 1
+        return action
+
+
 class LevelActors:
     """``make_actor`` by level, the last one kept: consecutive episodes of a plan mostly share
-    a level, so each run of them loads its snapshot once."""
+    a level, so each run of them loads its snapshot once. A recorded history is read once."""
 
     def __init__(self, task: Any, snapshots: Path | None):
         self.task, self.snapshots = task, snapshots
         self.level, self.actor = None, None
+        self.recorded: dict[str, list] = {}  # learner -> its recorded episodes
 
     def __call__(self, level: str) -> Any:
         if level != self.level:
-            self.level, self.actor = level, make_actor(self.task.name, level, self.task.spec, snapshots=self.snapshots)
+            self.level, self.actor = level, self._make(level)
         return self.actor
+
+    def _make(self, level: str) -> Any:
+        if not level.startswith("recorded:"):
+            return make_actor(self.task.name, level, self.task.spec, snapshots=self.snapshots)
+        from oil_nodes.sim.learning_history import read_history, spec_actions
+
+        learner, _, index = level.partition(":")[2].rpartition("/")
+        if learner not in self.recorded:
+            self.recorded[learner] = list(read_history(Path(self.snapshots) / learner))
+        return ReplayActor(spec_actions(self.task, self.recorded[learner][int(index)]))
 
 
 def rollouts(task: Any, plan: Sequence[PlannedEpisode], snapshots: Path) -> Iterator[tuple[PlannedEpisode, Any]]:
