@@ -52,8 +52,8 @@ from oil_nodes.nodes.record import oil_msg_files, spec_topics
 from oil_nodes.nodes.simmsgs import event_message, state_messages
 from oil_nodes.sim.bridge import BridgeSession, EpisodeEnd, EpisodeStart
 from oil_nodes.sim.corpora import PlannedEpisode
-from oil_nodes.sim.paper_corpora import (CORPORA, LEARNER, POOLS, TRANSITIONS, LevelActors, Pools, compare_histories,
-                                         compositions, real_history)
+from oil_nodes.sim.paper_corpora import (CORPORA, HISTORY_LEARNER, LEARNER, POOLS, TRANSITIONS, LevelActors, Pools,
+                                         compare_histories, compositions, real_history)
 from oil_nodes.sim.tasks import make_task
 
 
@@ -309,11 +309,20 @@ def main(argv=None) -> int:
     except (OSError, ValueError, KeyError) as exc:
         print(f"error: learner scores {args.scores}: {exc!r} (run benchmarks/learners.py --evaluate)", file=sys.stderr)
         return 1
+    per_task = {t: names for t in tasks}
+    if not args.corpus:  # all of them: `final` only where the task's learner has recorded its history
+        from oil_nodes.sim.learning_history import chunk_files
+
+        for t in tasks:
+            if not chunk_files(args.snapshots / HISTORY_LEARNER[t]):
+                per_task[t] = [n for n in names if n != "final"]
+                print(f"{t}: no `final` (no recorded history in {args.snapshots / HISTORY_LEARNER[t]}/history/; "
+                      f"benchmarks/learners.py {HISTORY_LEARNER[t]} records it)", flush=True)
     t0 = time.monotonic()
     print(f"corpora {', '.join(names)} of {', '.join(tasks)} into {args.out}/ ({args.jobs} job(s))", flush=True)
     try:
         with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-            futures = {t: pool.submit(make_task_corpora, t, names, args.out, args.snapshots, scores[t],
+            futures = {t: pool.submit(make_task_corpora, t, per_task[t], args.out, args.snapshots, scores[t],
                                       args.transitions, args.force) for t in tasks}
             results = {t: f.result() for t, f in futures.items()}
     except (FileExistsError, FileNotFoundError, ValueError) as exc:
@@ -322,7 +331,7 @@ def main(argv=None) -> int:
     doc = json.loads(args.results.read_text()) if args.results.exists() else {"benchmark": "corpora", "tasks": {}}
     for t, r in results.items():
         r["transitions_per_pool"] = args.transitions
-        if set(names) != set(CORPORA):  # a task's times are those of all its corpora; a part's are in last_run
+        if set(per_task[t]) != set(CORPORA):  # a task's times are those of all its corpora; a part's are in last_run
             del r["write_s"], r["total_s"]
         doc["tasks"].setdefault(t, {"corpora": {}})
         doc["tasks"][t]["corpora"].update(r.pop("corpora"))
