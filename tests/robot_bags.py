@@ -140,3 +140,59 @@ def write_tf_bag(path, gap_after=None):
     return path
 
 
+
+
+# A vendor arm whose state type is defined only in its bags (acme_msgs is no package here).
+ACME_ARM_STATE = "std_msgs/Header header\nstring[] joint_names\nfloat64[] q\nfloat64[] dq\nuint8 mode\n"
+ACME_SPEC = """
+version: 1
+task: acme_arm
+rate_hz: 50
+observation:
+  - topic: /arm/state
+    type: acme_msgs/msg/ArmState
+    names: joint_names
+    joints: [shoulder, elbow, wrist]
+    fields: [q, dq]
+action:
+  topic: /arm/command
+  type: std_msgs/msg/Float64MultiArray
+  size: 3
+  low: [-1, -1, -1]
+  high: [1, 1, 1]
+episodes: {from: per_bag}
+"""
+
+
+def write_acme_mcap(path, steps=2000, compression="none", chunk_size=768 << 10):
+    """A short acme arm recording written the way rosbag2's mcap writer writes: chunks of
+    ``chunk_size`` (768 KiB, rosbag2's default; so ``steps`` 2000 sits in one chunk), the
+    schemas with the full ros2msg text (dependencies after lines of '='). Returns the
+    (log time, topic) of every message, in file order."""
+    from mcap.writer import CompressionType, Writer
+
+    store = msgtypes.store_with({"acme_msgs/msg/ArmState": ACME_ARM_STATE})
+    T = store.types
+    written = []
+    with open(path, "wb") as f:
+        writer = Writer(f, chunk_size=chunk_size, compression=CompressionType[compression.upper()])
+        writer.start("ros2", "test")
+        channels = {}
+        for topic, msgtype in (("/arm/state", "acme_msgs/msg/ArmState"), ("/arm/command", "std_msgs/msg/Float64MultiArray")):
+            schema = writer.register_schema(msgtype, "ros2msg", store.generate_msgdef(msgtype)[0].encode())
+            channels[topic] = writer.register_channel(topic, "cdr", schema)
+        for t in range(steps):
+            ns = T0 + t * PERIOD_NS
+            state = T["acme_msgs/msg/ArmState"](
+                header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
+                                                frame_id="base"),
+                joint_names=["wrist", "shoulder", "elbow"], q=np.array([0.001 * t, 1.0, 2.0]),
+                dq=np.array([0.5, -0.5, 0.0]), mode=2)
+            cmd = T["std_msgs/msg/Float64MultiArray"](layout=T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0),
+                                                      data=np.array([0.1, 0.2, 0.3]) * (t % 7) / 7)
+            for topic, msg, msgtype, at in (("/arm/state", state, "acme_msgs/msg/ArmState", ns),
+                                            ("/arm/command", cmd, "std_msgs/msg/Float64MultiArray", ns + 1000)):
+                writer.add_message(channels[topic], at, bytes(store.serialize_cdr(msg, msgtype)), at, len(written))
+                written.append((at, topic))
+        writer.finish()
+    return written

@@ -61,7 +61,9 @@ def test_a_truncated_mcap_is_refused_then_its_intact_chunks_are_read(tmp_path, c
     assert cut.episodes[-1].outcome == "unterminated" and lengths[-1] <= whole.episodes[cut.num_episodes - 1].length
     np.testing.assert_array_equal(cut.observations, whole.observations[:n])
     np.testing.assert_array_equal(cut.actions, whole.actions[:n])
-    assert f"{rec['file_bytes'] - rec['intact_bytes']} of {rec['file_bytes']} bytes of run_0.mcap lost" in format_report(report)
+    assert rec["lost_bytes"] >= rec["file_bytes"] - rec["intact_bytes"] - rec.get("cut_chunk", {}).get("bytes_read", 0)
+    assert f"{rec['messages_read']} message(s) read" in format_report(report)
+    assert f"at least {rec['lost_bytes']} bytes of run_0.mcap lost" in format_report(report)
     assert ingest_cli.main([str(folder), "--task", "reacher", "-o", str(tmp_path / "cli.oilds")]) == 1
     assert "--recover" in capsys.readouterr().err
     assert ingest_cli.main([str(folder), "--task", "reacher", "-o", str(tmp_path / "cli.oilds"), "--recover"]) == 0

@@ -42,11 +42,25 @@ class UnsupportedBag(Exception):
 
 
 class TruncatedBag(ValueError):
-    """An mcap file ends inside a record (its recorder was killed): ``at`` bytes of ``size`` are intact."""
+    """An mcap file ends inside a record (its recorder was killed): ``at`` bytes of ``size``
+    are whole records; ``chunk`` says what the chunk it ends inside held and what of it was read."""
 
-    def __init__(self, path: Path, at: int, size: int):
+    def __init__(self, path: Path, at: int, size: int, chunk: dict | None = None):
         super().__init__(f"{path.name} ends inside a record at byte {at} of {size} (the recording did not finish)")
-        self.path, self.at, self.size = path, at, size
+        self.path, self.at, self.size, self.chunk = path, at, size, chunk
+
+    def summary(self) -> dict:
+        """What was lost, as far as the file tells: at least the bytes of the cut record
+        (of a chunk: its declared records' bytes not read); of a chunk also about how many
+        messages (at the size of those read) and up to what log time (its header says)."""
+        out = {"file": self.path.name, "intact_bytes": self.at, "file_bytes": self.size,
+               "lost_bytes": self.size - self.at}
+        if self.chunk is not None:
+            c = self.chunk
+            out.update(cut_chunk=c, lost_bytes=c["bytes"] - c["bytes_read"], lost_until_ns=c["end_ns"])
+            if c["messages_read"] and c["bytes_read"]:
+                out["lost_messages_estimate"] = round(c["messages_read"] * (c["bytes"] - c["bytes_read"]) / c["bytes_read"])
+        return out
 
 
 def unfinished(bag: Path) -> str:
@@ -118,65 +132,126 @@ def _sqlite_batches(path: Path, topics: set[str], size: int = 50_000) -> Iterato
         con.close()
 
 
-def _decompress(kind: str, data: bytes, size: int) -> bytes:
+_INFLATE_PIECE = 1 << 20  # decompressed bytes taken at a time: a chunk never inflates past its declared size
+MAX_CHUNK_BYTES = 4 << 30  # a chunk declaring more than this is garbage, not a recording
+
+
+class BadMcap(ValueError):
+    """An mcap file whose records cannot be what they say (damaged, not just cut short)."""
+
+
+def _inflate(kind: str, data, size: int, partial: bool) -> bytes:
+    """A chunk's records, decompressed as a stream so that a damaged chunk can never take
+    more memory than the ``size`` it declares; with ``partial`` (the file ends inside
+    the chunk) as far as the bytes there decode, a whole zstd/lz4 block at a time."""
+    if size > MAX_CHUNK_BYTES:
+        raise BadMcap(f"a chunk declares {size} bytes of records")
     if kind == "":
-        return data
+        return bytes(data[:size])
+    out, total = [], 0
     if kind == "zstd":
         import zstandard
 
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-    if kind == "lz4":
+        reader = zstandard.ZstdDecompressor().stream_reader(bytes(data), read_across_frames=True)
+        try:
+            while total <= size and (piece := reader.read(_INFLATE_PIECE)):
+                out.append(piece)
+                total += len(piece)
+        except zstandard.ZstdError:
+            if not partial:
+                raise
+    elif kind == "lz4":
         import lz4.frame
 
-        return lz4.frame.decompress(data)
-    raise UnsupportedBag(f"mcap chunk compression {kind!r}")
+        inflater = lz4.frame.LZ4FrameDecompressor()
+        piece = b""
+        try:
+            piece = inflater.decompress(bytes(data), max_length=_INFLATE_PIECE)
+            while True:
+                out.append(piece)
+                total += len(piece)
+                if total > size or inflater.eof or (inflater.needs_input and not piece):
+                    break
+                piece = inflater.decompress(b"", max_length=_INFLATE_PIECE)
+        except RuntimeError:  # lz4 reports a damaged frame as a RuntimeError
+            if not partial:
+                raise
+    else:
+        raise UnsupportedBag(f"mcap chunk compression {kind!r}")
+    inflated = b"".join(out)
+    if len(inflated) > size:
+        raise BadMcap(f"a {kind} chunk inflates past the {size} bytes it declares")
+    if len(inflated) < size and not partial:
+        raise BadMcap(f"a {kind} chunk inflates to {len(inflated)} of the {size} bytes it declares")
+    return inflated
 
 
 def _string(buf: bytes, pos: int) -> tuple[str, int]:
     n = _U32.unpack_from(buf, pos)[0]
-    return buf[pos + 4:pos + 4 + n].decode(), pos + 4 + n
+    return bytes(buf[pos + 4:pos + 4 + n]).decode(), pos + 4 + n
 
 
 def _scan_record(scan: dict, op: int, buf, body: int) -> None:
-    """Schemas (id -> (name, text)), channels (id -> (topic, schema id)) and message counts per channel."""
+    """Schemas (id -> (name, encoding, text)), channels (id -> (topic, schema id)), message
+    counts per channel and the log-time span, wherever the records are (in chunks or not)."""
     if op == OP_SCHEMA:
         sid = _U16.unpack_from(buf, body)[0]
         name, p = _string(buf, body + 2)
-        _, p = _string(buf, p)  # encoding
+        encoding, p = _string(buf, p)
         n = _U32.unpack_from(buf, p)[0]
-        scan["schemas"][sid] = (name, bytes(buf[p + 4:p + 4 + n]).decode())
+        scan["schemas"][sid] = (name, encoding, bytes(buf[p + 4:p + 4 + n]).decode())
     elif op == OP_CHANNEL:
         cid, sid = _U16.unpack_from(buf, body)[0], _U16.unpack_from(buf, body + 2)[0]
         scan["channels"][cid] = (_string(buf, body + 4)[0], sid)
     elif op == OP_MESSAGE:
-        cid = _U16.unpack_from(buf, body)[0]
+        cid, _, log_time, _ = _MESSAGE.unpack_from(buf, body)
         scan["counts"][cid] = scan["counts"].get(cid, 0) + 1
+        scan["span"] = (min(scan["span"][0], log_time), max(scan["span"][1], log_time))
+
+
+def register_definition(typestore, msgtype: str, text: str) -> None:
+    """Register a rosbag2 'ros2msg' definition (the type and its dependencies) where the store lacks it."""
+    from rosbags.typesys import get_types_from_msg
+
+    for name, body in definitions(text, msgtype).items():
+        if name not in typestore.fielddefs:
+            typestore.register(get_types_from_msg(body, name))
+
+
+def mcap_scan(path: Path) -> dict:
+    """Schemas, channels, counts and time span of every whole record of an mcap file, in
+    chunks or not, up to where it was cut; ``scan['cut']`` is the TruncatedBag, if it was."""
+    scan: dict = {"schemas": {}, "channels": {}, "counts": {}, "span": (2**64, -1), "cut": None}
+    with open(path, "rb") as f:
+        if path.stat().st_size < len(MCAP_MAGIC) or f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise BadMcap(f"{path.name} is not an mcap file (no magic)")
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            try:
+                for _ in _mcap_records(data, set(), path, scan):
+                    pass
+            except TruncatedBag as cut:
+                scan["cut"] = cut
+    return scan
 
 
 class McapScan:
     """What ingest needs of an mcap file whose end is missing (rosbags' reader needs
-    the footer): its connections and a type store with its schemas, from the
-    records before the first one the file ends inside."""
+    the footer): its connections, a type store with its schemas (custom types
+    included, wherever their schema records are) and what was read and lost."""
 
     def __init__(self, path: Path, typestore):
-        from rosbags.typesys import get_types_from_msg
-
-        scan: dict = {"schemas": {}, "channels": {}, "counts": {}}
-        with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
-            try:
-                for _ in _mcap_records(data, set(), path, scan):
-                    pass
-            except TruncatedBag:
-                pass
+        scan = mcap_scan(path)
         self.typestore = typestore
         found: dict[str, Connection] = {}
         for cid, (topic, sid) in scan["channels"].items():
-            name, text = scan["schemas"].get(sid, ("", ""))
-            if name and name not in typestore.fielddefs and text:
-                typestore.register(get_types_from_msg(text, name))
+            name, encoding, text = scan["schemas"].get(sid, ("", "", ""))
+            if name and text and encoding == "ros2msg":
+                register_definition(typestore, name, text)
             conn = found.setdefault(topic, Connection(topic, name, 0))
             conn.msgcount += scan["counts"].get(cid, 0)
         self.connections = list(found.values())
+        self.span = scan["span"] if scan["span"][1] >= 0 else None
+        self.cut = scan["cut"]
 
     def close(self) -> None:
         pass
@@ -193,20 +268,31 @@ def _mcap_batches(path: Path, topics: set[str], recovered: dict | None = None) -
             except TruncatedBag as exc:
                 if recovered is None:
                     raise
-                recovered.update(file=path.name, intact_bytes=exc.at, file_bytes=exc.size)
+                recovered.update(exc.summary())
 
 
 def _mcap_records(data, topics: set[str], path: Path, scan: dict | None = None) -> Iterator[Batch]:
-    """Batches of the wanted topics' messages, record after record; a record that
-    the file ends inside raises TruncatedBag after the intact ones. ``scan``
-    (a dict) collects the schemas, channels and message counts seen."""
+    """Batches of the wanted topics' messages, record after record. A file cut short
+    (a killed recorder) gives every whole record before the cut, those of the chunk
+    it was cut in too (parsed, or decompressed, as far as its bytes go), then raises
+    TruncatedBag. ``scan`` (a dict) collects the schemas, channels, counts and span."""
     channels: dict[int, str] = {}  # wanted channel id -> topic
 
-    def walk(buf: bytes, pos: int, end: int, out: dict[int, tuple[list, list]]) -> int:
+    def walk(buf, pos: int, end: int, out: dict[int, tuple[list, list]], in_chunk: bool, partial: bool) -> int:
+        """Records of buf[pos:end]; returns where the last whole one ends. A record
+        running past ``end`` is where a cut chunk stops (``partial``), else damage."""
         while pos < end:
+            if pos + 9 > end:
+                if partial:
+                    return pos
+                raise BadMcap(f"{path.name}: a record header at byte {pos} of a chunk runs past its end")
             op, length = _RECORD.unpack_from(buf, pos)
             body = pos + 9
-            pos = body + length
+            if body + length > end:
+                if partial:
+                    return pos
+                raise BadMcap(f"{path.name}: a record of {length} bytes at byte {pos} runs past its "
+                              f"{'chunk' if in_chunk else 'file'}")
             if scan is not None:
                 _scan_record(scan, op, buf, body)
             if op == OP_MESSAGE:
@@ -214,21 +300,38 @@ def _mcap_records(data, topics: set[str], path: Path, scan: dict | None = None) 
                 if cid in channels:
                     times, raws = out.setdefault(cid, ([], []))
                     times.append(log_time)
-                    raws.append(buf[body + 22:pos])
+                    raws.append(buf[body + 22:body + length])
             elif op == OP_CHANNEL:
                 cid = _U16.unpack_from(buf, body)[0]
                 topic, _ = _string(buf, body + 4)
                 if topic in topics:
                     channels[cid] = topic
             elif op == OP_CHUNK:
-                size = _U64.unpack_from(buf, body + 16)[0]
-                kind, p = _string(buf, body + 28)
-                n = _U64.unpack_from(buf, p)[0]
-                inner = _decompress(kind, buf[p + 8:p + 8 + n], size)
-                walk(inner, 0, len(inner), out)
-            elif op == OP_DATA_END:
+                if in_chunk:
+                    raise BadMcap(f"{path.name}: a chunk inside a chunk")
+                walk_chunk(buf, body, body + length, out, partial=False)
+            elif op == OP_DATA_END and not in_chunk:
                 return end
+            pos = body + length
         return pos
+
+    def walk_chunk(buf, body: int, end: int, out, partial: bool) -> dict:
+        """A chunk's records (as far as they go when ``partial``); what it held and what was read."""
+        start_ns, end_ns, size = struct.unpack_from("<QQQ", buf, body)
+        kind, p = _string(buf, body + 28)
+        n = _U64.unpack_from(buf, p)[0]
+        inner = _inflate(kind, buf[p + 8:min(p + 8 + n, end)], size, partial)
+        before = {cid: len(v[0]) for cid, v in out.items()}
+        read = walk(inner, 0, len(inner), out, True, partial)
+        return {"compression": kind or "none", "bytes": size, "bytes_read": read, "start_ns": start_ns,
+                "end_ns": end_ns, "messages_read": sum(len(v[0]) - before.get(cid, 0) for cid, v in out.items())}
+
+    def batches(out: dict[int, tuple[list, list]]) -> Iterator[Batch]:
+        for cid, (times, raws) in out.items():
+            order = sorted(range(len(times)), key=times.__getitem__)
+            if order != list(range(len(times))):  # records within a chunk need not be in time order
+                times, raws = [times[i] for i in order], [raws[i] for i in order]
+            yield channels[cid], times, raws
 
     # Message records: top level (unchunked files) or inside chunks. Chunks hold
     # their own channel records before first use, so one walk sees every channel.
@@ -249,14 +352,18 @@ def _mcap_records(data, topics: set[str], path: Path, scan: dict | None = None) 
         if op == OP_DATA_END:
             break
         if nxt > end:
-            raise TruncatedBag(path, pos, end)
-        walk(data, pos, nxt, out)
+            chunk = None
+            if op == OP_CHUNK and pos + 9 + 40 <= end:  # the chunk a recorder was writing when it died
+                # Whatever its declared lengths say, only the bytes up to the file's end are there.
+                try:
+                    chunk = walk_chunk(data, pos + 9, end, out, partial=True)
+                except (struct.error, UnicodeDecodeError):
+                    chunk = None  # its header is cut too
+                yield from batches(out)
+            raise TruncatedBag(path, pos, end, chunk)
+        walk(data, pos, nxt, out, False, False)
         pos = nxt
-        for cid, (times, raws) in out.items():
-            order = sorted(range(len(times)), key=times.__getitem__)
-            if order != list(range(len(times))):  # records within a chunk need not be in time order
-                times, raws = [times[i] for i in order], [raws[i] for i in order]
-            yield channels[cid], times, raws
+        yield from batches(out)
 
 
 # --------------------------------------------------------------------------
@@ -290,8 +397,6 @@ class SqliteBag:
     bag's own definitions (Jazzy's where it has none)."""
 
     def __init__(self, bag: Path, typestore):
-        from rosbags.typesys import get_types_from_msg
-
         storage, self.files = storage_files(bag)
         if storage != "sqlite3":
             raise UnsupportedBag("not sqlite3")
@@ -318,11 +423,8 @@ class SqliteBag:
                 if "message_definitions" in tables:
                     for msgtype, encoding, text in con.execute(
                             "SELECT topic_type, encoding, encoded_message_definition FROM message_definitions"):
-                        if encoding != "ros2msg" or not text:
-                            continue
-                        for name, body in definitions(text, msgtype).items():
-                            if name not in typestore.fielddefs:
-                                typestore.register(get_types_from_msg(body, name))
+                        if encoding == "ros2msg" and text:
+                            register_definition(typestore, msgtype, text)
             finally:
                 con.close()
         self.connections = list(found.values())
@@ -331,9 +433,19 @@ class SqliteBag:
         pass
 
 
+def open_unfinished(bag: Path, typestore):
+    """A reader of the connections and types of a recording that did not finish
+    (rosbags' reader needs the mcap footer a killed recorder never wrote)."""
+    try:
+        return SqliteBag(bag, typestore)
+    except UnsupportedBag:
+        return McapScan(bag if bag.is_file() else storage_files(bag)[1][0], typestore)
+
+
 def custom_definitions(bag: Path, known) -> dict[str, str]:
     """{type: ros2msg text} of the bag's topic types that ``known(type)`` is not:
-    from the mcap schemas or the db3 ``message_definitions`` table (the text
+    from the mcap schemas (of an unfinished file: its schema records, wherever
+    they are) or the db3 ``message_definitions`` table (the text
     carries the type's dependencies after lines of '=')."""
     out: dict[str, str] = {}
     try:
@@ -352,6 +464,15 @@ def custom_definitions(bag: Path, known) -> dict[str, str]:
                             out[msgtype] = text
             finally:
                 con.close()
+        return out
+    mcaps = [bag] if bag.is_file() else sorted(bag.glob("*.mcap"))
+    if unfinished(bag) and mcaps:  # no footer, so rosbags' reader cannot open it: the records tell
+        for path in mcaps:
+            scan = mcap_scan(path)
+            for _, sid in scan["channels"].values():
+                name, encoding, text = scan["schemas"].get(sid, ("", "", ""))
+                if encoding == "ros2msg" and text and not known(name):
+                    out.setdefault(name, text)
         return out
     from rosbags.highlevel import AnyReader
 

@@ -328,13 +328,12 @@ class BagReader:
             raise self.fail(f"{why}; `ingest --recover` reads what it holds and reports what was lost")
         self.recovered = {"why": why} if why else None
         try:
-            try:
-                reader = bagread.SqliteBag(self.path, self.typestore)
-            except bagread.UnsupportedBag:
-                if why:  # rosbags' reader needs the footer that a killed recorder never wrote
-                    reader = bagread.McapScan(self.path if self.path.is_file() else bagread.storage_files(self.path)[1][0],
-                                              self.typestore)
-                else:
+            if why:
+                reader = bagread.open_unfinished(self.path, self.typestore)
+            else:
+                try:
+                    reader = bagread.SqliteBag(self.path, self.typestore)
+                except bagread.UnsupportedBag:
                     reader = AnyReader([self.path], default_typestore=self.typestore)
                     reader.open()
         except Exception as exc:  # rosbags raises several types for corrupt or truncated files
@@ -625,7 +624,8 @@ def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: st
             bag = BagReader(path, spec, msgtypes.store_with(spec.custom_types()), recover).read()
         counts.add(bag.counts)
         if bag.recovered is not None:
-            recovered.append({"bag": str(path), **bag.recovered, "messages_read": sum(bag.message_counts.values())})
+            recovered.append({"bag": str(path), **bag.recovered, "messages_read": sum(bag.message_counts.values()),
+                              "read_ns": [bag.start_ns, bag.end_ns]})
         for src, stream in zip(spec.observation, bag.observations):
             rates.setdefault(src.topic, []).append(stream.rate_hz)
         rates.setdefault(spec.action.topic, []).append(bag.action.rate_hz)
@@ -656,6 +656,23 @@ def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: st
     return report
 
 
+def recovery_summary(rec: dict) -> str:
+    """What an unfinished recording gave and lost, as far as its file tells."""
+    t0, t1 = (t / 1e9 for t in rec["read_ns"])
+    read = f"{rec['messages_read']} message(s) read, the spec's topics from t={t0:.3f} s to t={t1:.3f} s"
+    if "lost_bytes" not in rec:  # a db3: rows are committed or not, the file keeps no trace of the others
+        return f"{read}; rows not committed before the stop are lost (not countable)"
+    lost = f"at least {rec['lost_bytes']} bytes of {rec['file']} lost"
+    if "cut_chunk" in rec:
+        c = rec["cut_chunk"]
+        lost += (f" (the {c['compression']} chunk it was cut in: {c['messages_read']} message(s) read from it, "
+                 f"{c['bytes'] - c['bytes_read']} of its {c['bytes']} bytes of records lost")
+        if "lost_messages_estimate" in rec:
+            lost += f", about {rec['lost_messages_estimate']} message(s)"
+        lost += f", up to t={rec['lost_until_ns'] / 1e9:.3f} s)"
+    return f"{read}; {lost}"
+
+
 def make_report(spec: TaskSpec, episodes: list[EpisodeInfo], counts: Counts, rates: dict, n_bags: int) -> dict:
     returns = np.array([e.episode_return for e in episodes])
     labels: dict[str, int] = {}
@@ -683,7 +700,5 @@ def format_report(report: dict) -> str:
     lines.append(f"topic rates (spec {r['spec_rate_hz']:g} Hz): "
                  + ", ".join(f"{t} {v:.1f} Hz" if v else f"{t} n/a" for t, v in r["rates_hz"].items()))
     for rec in r.get("recovered", []):
-        lost = (f"{rec['file_bytes'] - rec['intact_bytes']} of {rec['file_bytes']} bytes of {rec['file']} lost"
-                if "intact_bytes" in rec else "rows not committed before the stop are lost (not countable)")
-        lines.append(f"recovered {rec['bag']}: {rec['why']}; {rec['messages_read']} message(s) read, {lost}")
+        lines.append(f"recovered {rec['bag']}: {rec['why']}; {recovery_summary(rec)}")
     return "\n".join(lines)

@@ -22,8 +22,13 @@ def bag_problems(spec: TaskSpec, bag: Path) -> list[str]:
     """What of the spec the bag does not have: topics missing or of another type."""
     from rosbags.highlevel import AnyReader
 
-    with AnyReader([bag]) as reader:
-        have = {c.topic: c.msgtype for c in reader.connections}
+    from oil_nodes import bagread, msgtypes
+
+    if bagread.unfinished(bag):  # its records tell its topics (rosbags' reader needs the footer)
+        have = {c.topic: c.msgtype for c in bagread.open_unfinished(bag, msgtypes.store_with({})).connections}
+    else:
+        with AnyReader([bag]) as reader:
+            have = {c.topic: c.msgtype for c in reader.connections}
     wanted = [(s.topic, s.type, f"observation[{i}]") for i, s in enumerate(spec.observation)]
     wanted.append((spec.action.topic, spec.action.type, "action"))
     if spec.reward:
@@ -74,11 +79,17 @@ def main(argv=None) -> int:
     if args.bag:
         from oil_nodes.ingest import IngestError, bag_definitions, resolve_bags
 
+        from oil_nodes.bagread import unfinished
+
         try:
-            definitions = bag_definitions(resolve_bags([args.bag]))
+            bags = resolve_bags([args.bag])
+            definitions = bag_definitions(bags)
         except IngestError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 1
+        for bag in bags:  # checked all the same, from the records it holds
+            if why := unfinished(bag):
+                print(f"note: bag {bag}: {why}; `ingest --recover` reads what it holds", file=sys.stderr)
     for path in args.specs:
         try:
             spec = TaskSpec.load(path, bag_definitions=definitions)
@@ -87,7 +98,7 @@ def main(argv=None) -> int:
             status = 1
             continue
         if args.bag:
-            problems = bag_problems(spec, args.bag)
+            problems = [p for bag in bags for p in bag_problems(spec, bag)]
             for problem in problems:
                 print(f"error: task spec {path} against bag {args.bag}: {problem}", file=sys.stderr)
             if problems:
