@@ -88,3 +88,56 @@ def test_a_db3_folder_without_metadata_is_refused_then_read(tmp_path):
 def test_a_loose_db3_file_is_not_taken_for_an_unfinished_recording(tmp_path):
     shutil.copy(next((REPO / "bags" / "reacher_mixed_db3").glob("*.db3")), tmp_path / "monday.db3")
     ingest([tmp_path / "monday.db3"], SPEC, tmp_path / "x.oilds")  # no error, no flag needed
+
+
+KILLED_SQLITE_WRITER = """
+import os, sqlite3, sys
+con = sqlite3.connect(sys.argv[1], isolation_level=None)
+con.execute(f"PRAGMA journal_mode={sys.argv[2]}")
+con.execute("PRAGMA wal_autocheckpoint=0")  # committed WAL frames stay in the WAL, as a killed writer leaves them
+con.execute("PRAGMA cache_size=5")  # the torn transaction's pages spill into the file, as a long one's do
+span = con.execute("SELECT max(timestamp) - min(timestamp) + 1000000000 FROM messages").fetchone()[0]
+if sys.argv[2] == "WAL":  # a transaction committed, into the WAL only
+    con.execute("INSERT INTO messages(topic_id, timestamp, data) SELECT topic_id, timestamp + ?, data FROM messages "
+                "WHERE id <= 100", (span,))
+con.execute("BEGIN")
+con.execute("INSERT INTO messages(topic_id, timestamp, data) SELECT topic_id, timestamp + ?, data FROM messages",
+            (2 * span,))
+os._exit(0)  # killed inside the transaction: never committed
+"""
+
+
+@pytest.mark.parametrize("mode", ["DELETE", "WAL"])
+def test_a_db3_with_a_torn_last_transaction_gives_its_committed_rows(tmp_path, mode):
+    """A db3 whose writer was killed inside a transaction, with the rollback journal or WAL it
+    left: read through sqlite's own recovery (on a copy), the committed rows and no others."""
+    import subprocess
+    import sys
+
+    from oil_nodes import bagread
+
+    src = next((REPO / "bags" / "reacher_mixed_db3").glob("*.db3"))
+    bag = tmp_path / "monday.db3"
+    shutil.copy(src, bag)
+    subprocess.run([sys.executable, "-c", KILLED_SQLITE_WRITER, str(bag), mode], check=True)
+    assert bagread.hot_journal(bag) == ("wal" if mode == "WAL" else "journal")
+    before = bag.read_bytes()
+    with pytest.raises(IngestError, match=f"monday.db3 has a hot {bagread.hot_journal(bag)} file beside it: "
+                                          r"its writer did not finish; `ingest --recover`"):
+        ingest([bag], SPEC, tmp_path / "x.oilds")
+    report = ingest([bag], SPEC, tmp_path / "x.oilds", recover=True)
+    assert bag.read_bytes() == before  # the bag itself is never written
+    ingest([src], SPEC, tmp_path / "full.oilds")
+    whole, got = Dataset.load(tmp_path / "full.oilds"), Dataset.load(tmp_path / "x.oilds")
+    rec = report["recovered"][0]
+    import apsw
+
+    rows = apsw.Connection(str(src)).execute("SELECT count(*) FROM messages").fetchall()[0][0]
+    if mode == "DELETE":  # rolled back: exactly the rows committed before
+        assert rec["messages_read"] == rows and rec["torn_rows_dropped"] > 0
+        np.testing.assert_array_equal(got.observations, whole.observations)
+        assert "sqlite rolled back its torn transaction" in format_report(report)
+    else:  # the WAL's committed transaction too, not the torn one
+        assert rec["messages_read"] == rows + 100
+        np.testing.assert_array_equal(got.observations[: len(whole)], whole.observations)
+        assert "sqlite replayed the committed frames of its WAL" in format_report(report)

@@ -79,6 +79,8 @@ def unfinished(bag: Path) -> str:
         elif f.suffix == ".db3" and f.stem.rpartition("_")[0] == f.parent.name and \
                 not (f.parent / "metadata.yaml").is_file():
             return f"{f.parent}/ has {f.name} but no metadata.yaml: the recording did not finish"
+        elif f.suffix == ".db3" and (kind := hot_journal(f)):
+            return f"{f.name} has a hot {kind} file beside it: its writer did not finish"
     return ""
 
 
@@ -104,6 +106,8 @@ def read_batches(bag: Path, topics: set[str], recovered: dict | None = None) -> 
     for path in files:
         if storage == "sqlite3":
             yield from _sqlite_batches(path, topics)
+            if recovered is not None and path.resolve() in SQLITE_RECOVERY:
+                recovered.update(file=path.name, **SQLITE_RECOVERY[path.resolve()])
         elif storage == "mcap":
             yield from _mcap_batches(path, topics, recovered)
         else:
@@ -112,8 +116,72 @@ def read_batches(bag: Path, topics: set[str], recovered: dict | None = None) -> 
 
 def _connect(path: Path):
     """Read-only and immutable (no locking): apsw, which rosbags already
-    needs, fetches rows about 1.5x faster than the sqlite3 module here."""
+    needs, fetches rows about 1.5x faster than the sqlite3 module here. A file
+    with a hot journal or WAL beside it is read through sqlite's own recovery."""
+    if hot_journal(path):
+        path = _sqlite_recovered(path)
     return apsw.Connection(f"file:{path}?immutable=1", flags=apsw.SQLITE_OPEN_READONLY | apsw.SQLITE_OPEN_URI)
+
+
+def hot_journal(path: Path) -> str:
+    """The journal a killed sqlite writer left beside ``path`` ('journal' or 'wal'), or ''."""
+    for kind in ("wal", "journal"):
+        extra = path.with_name(f"{path.name}-{kind}")
+        if extra.is_file() and extra.stat().st_size:
+            return kind
+    return ""
+
+
+_RECOVERED: dict[Path, Path] = {}  # db3 with a hot journal -> its recovered copy
+_RECOVERY_DIR: list = []
+SQLITE_RECOVERY: dict[Path, dict] = {}  # what sqlite's recovery of a db3 did, for the ingest report
+
+
+def _sqlite_recovered(path: Path) -> Path:
+    """A copy of ``path`` and its journal, opened once read-write so that sqlite does
+    its own recovery: a rollback journal undoes the torn transaction, a WAL gives its
+    committed frames. Measured (see tests/unit/test_recover_chunks.py): read as it
+    is, the file shows rows of the uncommitted transaction (journal mode) or no
+    table at all (WAL mode). The bag itself is never written."""
+    import shutil
+    import tempfile
+
+    key = path.resolve()
+    if key not in _RECOVERED:
+        kind = hot_journal(path)
+        if not _RECOVERY_DIR:  # removed when the process ends
+            _RECOVERY_DIR.append(tempfile.TemporaryDirectory(prefix="oil_db3_recovery_"))
+        folder = Path(_RECOVERY_DIR[0].name) / str(len(_RECOVERED))
+        folder.mkdir()
+        for suffix in ("", "-journal", "-wal"):
+            if path.with_name(path.name + suffix).is_file():
+                shutil.copyfile(path.with_name(path.name + suffix), folder / (path.name + suffix))
+        con = apsw.Connection(str(folder / path.name))
+        try:
+            con.execute("SELECT count(*) FROM sqlite_master").fetchall()  # the rollback or WAL replay happens here
+            if hot_journal(folder / path.name) == "wal":
+                con.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchall()  # then immutable reads see the frames
+        finally:
+            con.close()
+        _RECOVERED[key] = folder / path.name
+        SQLITE_RECOVERY[key] = {"sqlite_recovery": "rolled back its torn transaction" if kind == "journal"
+                                else "replayed the committed frames of its WAL"}
+        try:  # what the file shows without the journal: rows of the torn transaction too
+            raw = apsw.Connection(f"file:{path}?immutable=1", flags=apsw.SQLITE_OPEN_READONLY | apsw.SQLITE_OPEN_URI)
+            try:
+                shown = raw.execute("SELECT count(*) FROM messages").fetchall()[0][0]
+            finally:
+                raw.close()
+            kept = apsw.Connection(f"file:{folder / path.name}?immutable=1",
+                                   flags=apsw.SQLITE_OPEN_READONLY | apsw.SQLITE_OPEN_URI)
+            try:
+                SQLITE_RECOVERY[key]["torn_rows_dropped"] = max(0, shown - kept.execute(
+                    "SELECT count(*) FROM messages").fetchall()[0][0])
+            finally:
+                kept.close()
+        except apsw.Error:
+            pass
+    return _RECOVERED[key]
 
 
 def _sqlite_batches(path: Path, topics: set[str], size: int = 50_000) -> Iterator[Batch]:

@@ -661,7 +661,10 @@ def recovery_summary(rec: dict) -> str:
     t0, t1 = (t / 1e9 for t in rec["read_ns"])
     read = f"{rec['messages_read']} message(s) read, the spec's topics from t={t0:.3f} s to t={t1:.3f} s"
     if "lost_bytes" not in rec:  # a db3: rows are committed or not, the file keeps no trace of the others
-        return f"{read}; rows not committed before the stop are lost (not countable)"
+        done = (f"sqlite {rec['sqlite_recovery']}"
+                + (f" ({rec['torn_rows_dropped']} row(s) of it were in the file, uncommitted: not read)"
+                   if rec.get("torn_rows_dropped") else "") + "; ") if "sqlite_recovery" in rec else ""
+        return f"{read}; {done}rows not committed before the stop are lost (not countable)"
     lost = f"at least {rec['lost_bytes']} bytes of {rec['file']} lost"
     if "cut_chunk" in rec:
         c = rec["cut_chunk"]
