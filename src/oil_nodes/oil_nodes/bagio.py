@@ -134,6 +134,21 @@ class BagWriter:
         self.writer.write(self.connections[topic], int(stamp_ns), cdr)
         self.counts[topic] += 1
 
+    def flush(self) -> None:
+        """Put every message written so far on disk as whole records: the pending mcap
+        chunk closed as a chunk of its own, the sqlite3 transaction committed. rosbags
+        (pinned in constraints.txt) otherwise keeps up to 1 MiB of an mcap file, and a
+        sqlite3 bag's whole recording, in memory, all lost when the recorder is killed;
+        flushed, a killed recorder's bag holds all but what came after the last flush
+        (``ingest --recover`` reads it)."""
+        storage = self.writer.storage
+        if self.storage == "mcap":
+            if storage.chunk.bio.tell():
+                storage.close_chunk()
+            storage.bio.flush()
+        else:
+            storage.conn.commit()
+
     def close(self) -> Path:
         """Finish the bag and give it its final name."""
         self.writer.close()

@@ -76,7 +76,7 @@ def unfinished(bag: Path) -> str:
                 fh.seek(max(0, size - len(MCAP_MAGIC)))
                 if size < 2 * len(MCAP_MAGIC) or fh.read() != MCAP_MAGIC:
                     return f"{f.name} has no mcap footer: the recording did not finish"
-        elif f.suffix == ".db3" and f.stem.rpartition("_")[0] == f.parent.name and \
+        elif f.suffix == ".db3" and f.parent.name in (f.stem, f.stem.rpartition("_")[0]) and \
                 not (f.parent / "metadata.yaml").is_file():
             return f"{f.parent}/ has {f.name} but no metadata.yaml: the recording did not finish"
         elif f.suffix == ".db3" and (kind := hot_journal(f)):
@@ -291,8 +291,10 @@ def mcap_scan(path: Path) -> dict:
     chunks or not, up to where it was cut; ``scan['cut']`` is the TruncatedBag, if it was."""
     scan: dict = {"schemas": {}, "channels": {}, "counts": {}, "span": (2**64, -1), "cut": None}
     with open(path, "rb") as f:
-        if path.stat().st_size < len(MCAP_MAGIC) or f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-            raise BadMcap(f"{path.name} is not an mcap file (no magic)")
+        head = f.read(len(MCAP_MAGIC))
+        if head != MCAP_MAGIC:
+            raise BadMcap(f"{path.name} holds {len(head)} byte(s) and no record: its writer died before it wrote any"
+                          if MCAP_MAGIC.startswith(head) else f"{path.name} is not an mcap file (no magic)")
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
             try:
                 for _ in _mcap_records(data, set(), path, scan):
@@ -432,6 +434,8 @@ def _mcap_records(data, topics: set[str], path: Path, scan: dict | None = None) 
         walk(data, pos, nxt, out, False, False)
         pos = nxt
         yield from batches(out)
+    else:  # whole records up to the end, and no data end record: a writer killed between two writes
+        raise TruncatedBag(path, end, end)
 
 
 # --------------------------------------------------------------------------

@@ -665,6 +665,8 @@ def recovery_summary(rec: dict) -> str:
                 + (f" ({rec['torn_rows_dropped']} row(s) of it were in the file, uncommitted: not read)"
                    if rec.get("torn_rows_dropped") else "") + "; ") if "sqlite_recovery" in rec else ""
         return f"{read}; {done}rows not committed before the stop are lost (not countable)"
+    if not rec["lost_bytes"]:
+        return f"{read}; {rec['file']} ends between two records: what its writer had not written yet is lost (not countable)"
     lost = f"at least {rec['lost_bytes']} bytes of {rec['file']} lost"
     if "cut_chunk" in rec:
         c = rec["cut_chunk"]

@@ -10,13 +10,16 @@ definition embedded. Log time: the receive time on the node clock; with
 its source timestamp (bagio.SimTimeOrderer), so that a command recorded in
 lock-step carries the time of the state it answers however far the recorder
 falls behind. Ctrl-C or SIGTERM closes the bag; it gets
-its final name only then.
+its final name only then. Every ``flush_period_s`` (0.5 s) what was recorded is
+put on disk whole, so a recorder killed outright (SIGKILL, power loss) leaves in
+``.<output>.partial/`` a bag that ``ingest --recover`` reads up to the last flush.
 """
 
 from __future__ import annotations
 
 import queue
 import threading
+import time
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
@@ -88,6 +91,7 @@ class Recorder(Node):
         self.declare_parameter("task", "")  # record a task's spec topics ...
         self.declare_parameter("spec", "")  # ... or a spec file's
         self.declare_parameter("extra_topics", [""])  # and/or these, as "topic:pkg/msg/Type"
+        self.declare_parameter("flush_period_s", 0.5)  # at most this much is lost to a SIGKILL
         p = lambda name: self.get_parameter(name).value  # noqa: E731
 
         if not p("output"):
@@ -103,6 +107,9 @@ class Recorder(Node):
                 topics[topic] = msgtype
         if not topics:
             raise ValueError("parameter task, spec or extra_topics: which topics to record")
+        self.flush_period = float(p("flush_period_s"))
+        if not self.flush_period > 0:
+            raise ValueError(f"parameter flush_period_s: must be > 0 s, got {self.flush_period}")
         # One thread owns the bag (sqlite3 handles stay in the thread that made
         # them) and does the disk work, so callbacks only queue.
         self.bag = BagWriter(p("output"), p("storage"), recording_typestore(list(topics.values()), spec),
@@ -140,10 +147,20 @@ class Recorder(Node):
     def write_loop(self) -> None:
         try:
             self.bag.open()
-            while (item := self.queue.get()) is not None:
-                ready = item if self.orderer is None else self.orderer.push(*item)
+            flushed = time.monotonic()
+            while True:
+                try:
+                    item = self.queue.get(timeout=self.flush_period)
+                except queue.Empty:  # nothing new: the flush below still puts the last ones on disk
+                    item = []
+                if item is None:
+                    break
+                ready = item if self.orderer is None or not item else self.orderer.push(*item)
                 for topic, log_ns, cdr in ready:
                     self.bag.write(topic, log_ns, cdr)
+                if time.monotonic() - flushed >= self.flush_period:
+                    self.bag.flush()
+                    flushed = time.monotonic()
             if self.orderer is not None:
                 for topic, log_ns, cdr in self.orderer.flush():
                     self.bag.write(topic, log_ns, cdr)
