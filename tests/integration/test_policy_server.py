@@ -251,7 +251,8 @@ def test_load_service_swaps_without_a_missed_cycle_and_refuses_bad_files(tmp_pat
     marker = tmp_path / "code_ran"
     crafted = crafted_pickle(tmp_path / "evil.safetensors", marker)
     first, second = Checkpoint.load(trained["reacher_0"]), Checkpoint.load(trained["reacher_1"])
-    server = procs.start("policy_server", {"checkpoint": trained["reacher_0"], "diagnostics_every": 1},
+    server = procs.start("policy_server", {"checkpoint": trained["reacher_0"], "diagnostics_every": 1,
+                                           "load_directories": [str(tmp_path)]},  # where the bad files are
                          tmp_path / "policy_server.log")
     try:
         with ros_node("robot", ros_domain) as (node, executor):

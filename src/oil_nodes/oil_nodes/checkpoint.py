@@ -37,6 +37,26 @@ class CheckpointError(ValueError):
     """Not a checkpoint, of another version, or inconsistent; names the file."""
 
 
+def allowed_checkpoint(path: str | Path, directories: list[str | Path], max_bytes: int) -> Path:
+    """``path`` if it may be loaded when anyone may ask (policy_server's ~/load takes a path
+    from any node on the domain): a file inside one of ``directories`` once symlinks are
+    followed, of at most ``max_bytes``; else CheckpointError naming the path."""
+    given = Path(path)
+    real = given.resolve()
+    roots = [Path(d).resolve() for d in directories]
+    if not any(real.is_relative_to(root) for root in roots):
+        inside = any(given.absolute().is_relative_to(root) for root in roots)
+        why = f"a symlink to {real}, outside" if inside else "outside"
+        raise CheckpointError(f"checkpoint {path}: {why} the directories checkpoints load from "
+                              f"({', '.join(map(str, roots))})")
+    if not real.is_file():
+        raise CheckpointError(f"checkpoint {path}: no such file")
+    size = real.stat().st_size
+    if size > max_bytes:
+        raise CheckpointError(f"checkpoint {path}: {size} bytes, over the {max_bytes} bytes a checkpoint may have")
+    return real
+
+
 def _prefixed(prefix: str, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {f"{prefix}.{k}": v.detach().cpu().contiguous() for k, v in tensors.items()}
 

@@ -594,7 +594,7 @@ def _gc_paused():
 
 def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: str | Path,
            progress: Callable[[str], None] | None = None, expert: Iterable[str | Path] = (),
-           recover: bool = False) -> dict:
+           recover: bool = False, allow_outside_types: bool = False) -> dict:
     """Bags -> dataset at ``output`` (written atomically). Returns the report.
 
     A recording that did not finish (an mcap file without its footer, a rosbag2
@@ -611,7 +611,7 @@ def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: st
     if not bags:
         raise IngestError("no bags given")
     if not isinstance(spec, TaskSpec):  # custom types the spec does not define come from the bags
-        spec = TaskSpec.load(spec, bag_definitions=bag_definitions(bags))
+        spec = TaskSpec.load(spec, bag_definitions=bag_definitions(bags), allow_outside_types=allow_outside_types)
     say = progress or (lambda _: None)
     columns: dict[str, list[np.ndarray]] = {k: [] for k in
                                             ("observations", "actions", "rewards", "terminals", "timeouts", "stale", "timestamps")}

@@ -362,29 +362,34 @@ class TaskSpec:
     # ---- loading ------------------------------------------------------
 
     @classmethod
-    def load(cls, path: str | Path, bag_definitions: Mapping[str, str] | None = None) -> "TaskSpec":
+    def load(cls, path: str | Path, bag_definitions: Mapping[str, str] | None = None,
+             allow_outside_types: bool = False) -> "TaskSpec":
         """Read a spec file. ``bag_definitions`` ({type: .msg text}, as a bag carries
-        them) define the custom types the spec names and does not define itself."""
+        them) define the custom types the spec names and does not define itself. The
+        .msg files under ``types`` must be inside the spec's folder (a spec is input
+        from others: it reads no file elsewhere) unless ``allow_outside_types``."""
         path = Path(path)
         try:
             text = path.read_text()
         except OSError as exc:
             raise SpecError(f"task spec {path}: cannot read: {exc.strerror}") from None
-        return cls.from_yaml(text, source=str(path), base_dir=path.parent, bag_definitions=bag_definitions)
+        return cls.from_yaml(text, source=str(path), base_dir=path.parent, bag_definitions=bag_definitions,
+                             allow_outside_types=allow_outside_types)
 
     @classmethod
     def from_yaml(cls, text: str, source: str = "<string>", base_dir: Path | None = None,
-                  bag_definitions: Mapping[str, str] | None = None) -> "TaskSpec":
+                  bag_definitions: Mapping[str, str] | None = None, allow_outside_types: bool = False) -> "TaskSpec":
         try:
             data = load_yaml(text)
         except yaml.YAMLError as exc:
             raise SpecError(f"task spec {source}: not valid YAML: {exc}") from None
-        return cls.from_dict(data, source=source, base_dir=base_dir, bag_definitions=bag_definitions)
+        return cls.from_dict(data, source=source, base_dir=base_dir, bag_definitions=bag_definitions,
+                             allow_outside_types=allow_outside_types)
 
     @classmethod
     def from_dict(cls, data: Any, source: str = "<dict>", base_dir: Path | None = None,
-                  bag_definitions: Mapping[str, str] | None = None) -> "TaskSpec":
-        return _SpecParser(source, base_dir, bag_definitions).parse(data)
+                  bag_definitions: Mapping[str, str] | None = None, allow_outside_types: bool = False) -> "TaskSpec":
+        return _SpecParser(source, base_dir, bag_definitions, allow_outside_types).parse(data)
 
     def custom_types(self) -> dict[str, str]:
         """The non-Jazzy types the spec uses: {name: .msg text} (stored with it)."""
@@ -496,8 +501,9 @@ class _SpecParser:
         "reward", "episodes", "labels", "on_stale", "on_nonfinite", "observation_order", "types",
     }
 
-    def __init__(self, source: str, base_dir: Path | None = None, bag_definitions: Mapping[str, str] | None = None):
-        self.source, self.base_dir = source, base_dir
+    def __init__(self, source: str, base_dir: Path | None = None, bag_definitions: Mapping[str, str] | None = None,
+                 allow_outside_types: bool = False):
+        self.source, self.base_dir, self.allow_outside_types = source, base_dir, allow_outside_types
         self.bag_definitions = dict(bag_definitions or {})
         self.store = msgtypes.typestore()
 
@@ -575,6 +581,10 @@ class _SpecParser:
             else:
                 path = Path(self.string(item, key))
                 path = path if path.is_absolute() or self.base_dir is None else self.base_dir / path
+                if self.base_dir is not None and not self.allow_outside_types and \
+                        not path.resolve().is_relative_to(self.base_dir.resolve()):
+                    raise self.fail(key, f"{path} is outside the spec's folder {self.base_dir} (a symlink that "
+                                         f"leads out counts); --allow-outside-types reads it")
                 try:
                     own[name] = path.read_text()
                 except OSError as exc:

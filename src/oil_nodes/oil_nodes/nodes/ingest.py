@@ -36,11 +36,12 @@ from oil_nodes.spec import EPISODE_EVENT, MessageError, SpecError, TaskSpec
 class LiveIngest(Recorder):
     """Records the spec's topics into a bag; the dataset is made from it at the end."""
 
-    def __init__(self, spec_path: str, bag: Path, episodes: int):
-        super().__init__("ingest", {"spec": spec_path, "output": str(bag), "storage": "mcap"})
+    def __init__(self, spec_path: str, bag: Path, episodes: int, allow_outside_types: bool = False):
+        super().__init__("ingest", {"spec": spec_path, "output": str(bag), "storage": "mcap",
+                                    "allow_outside_types": allow_outside_types})
         self.episodes_wanted, self.episodes_ended = episodes, 0
         self.finished = False
-        self.event_topic = TaskSpec.load(spec_path).episodes.topic
+        self.event_topic = TaskSpec.load(spec_path, allow_outside_types=allow_outside_types).episodes.topic
 
     def on_message(self, topic, stamped, cdr, info) -> None:
         super().on_message(topic, stamped, cdr, info)
@@ -51,14 +52,16 @@ class LiveIngest(Recorder):
                 self.finished = self.episodes_ended >= self.episodes_wanted
 
 
-def live(spec_path: Path, output: Path, episodes: int, keep_bag: Path | None, ros_args) -> int:
+def live(spec_path: Path, output: Path, episodes: int, keep_bag: Path | None, ros_args,
+         allow_outside_types: bool = False) -> int:
     work = Path(tempfile.mkdtemp(prefix="oil_live_ingest_"))
     bag = keep_bag or work / "live"
-    status = run_node(lambda: LiveIngest(str(spec_path), bag, episodes), ros_args)
+    status = run_node(lambda: LiveIngest(str(spec_path), bag, episodes, allow_outside_types), ros_args)
     if status != 0:
         return status
     try:
-        report = ingest([bag], spec_path, output, progress=lambda line: print(line, flush=True))
+        report = ingest([bag], spec_path, output, progress=lambda line: print(line, flush=True),
+                        allow_outside_types=allow_outside_types)
     except (IngestError, DatasetError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -84,6 +87,8 @@ def main(argv=None) -> int:
                         help="bags whose episodes are all expert demonstrations (labelled expert)")
     parser.add_argument("--recover", action="store_true",
                         help="read recordings that did not finish (a killed recorder): every intact record")
+    parser.add_argument("--allow-outside-types", action="store_true",
+                        help="read .msg files under the spec's 'types' from outside its folder too")
     argv = list(sys.argv[1:] if argv is None else argv)
     cut = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
     args, ros_args = parser.parse_args(argv[:cut]), ["ingest"] + argv[cut:]
@@ -92,10 +97,10 @@ def main(argv=None) -> int:
     try:
         spec = args.spec or config_path(args.task)
         if args.live:
-            TaskSpec.load(spec)  # a bad spec fails before any ROS set-up
-            return live(spec, args.output, args.episodes, args.keep_bag, ros_args)
+            TaskSpec.load(spec, allow_outside_types=args.allow_outside_types)  # a bad spec fails before any ROS set-up
+            return live(spec, args.output, args.episodes, args.keep_bag, ros_args, args.allow_outside_types)
         report = ingest(args.bags, spec, args.output, progress=lambda line: print(line, flush=True),
-                        expert=args.expert, recover=args.recover)
+                        expert=args.expert, recover=args.recover, allow_outside_types=args.allow_outside_types)
     except (IngestError, SpecError, MessageError, DatasetError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -18,8 +18,10 @@ non-finite or stale observation gives the safe command (``hold`` the last
 command, ``zero``, or ``none``) and a throttled warning; in observation mode a
 watchdog also sends it when observations stop coming. ~/load
 (oil_msgs/LoadPolicy) swaps in another checkpoint between two cycles; a
-failed load keeps the old policy. With ``shadow`` the actions go to
-~/shadow_command instead, and the recorded commands on the spec's command
+failed load keeps the old policy. Anyone on the domain may call it, so it
+loads only files in the starting checkpoint's directory or ``load_directories``
+(symlinks followed: one that leads out is refused), of at most ``load_max_mb``.
+With ``shadow`` the actions go to ~/shadow_command instead, and the recorded commands on the spec's command
 topic (a bag replayed) are compared with them, per dimension.
 """
 
@@ -28,6 +30,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 from rclpy.executors import SingleThreadedExecutor
@@ -37,7 +40,7 @@ import rclpy
 
 from oil_msgs.msg import PolicyDiagnostics
 from oil_msgs.srv import LoadPolicy
-from oil_nodes.checkpoint import Checkpoint, CheckpointError
+from oil_nodes.checkpoint import Checkpoint, CheckpointError, allowed_checkpoint
 from oil_nodes.nodes.rosmsg import STATUS_QOS, message_class, time_msg
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import TRIGGERS, ObservationAssembler
@@ -70,6 +73,10 @@ class PolicyServer(LifecycleNode):
         self.declare_parameter("diagnostics_every", 1)  # publish diagnostics every n-th cycle (and on every problem)
         self.declare_parameter("shadow", False)
         self.declare_parameter("warn_every_s", 2.0)
+        # ~/load takes paths from any node on the domain: only files in the starting checkpoint's
+        # directory or these, symlinks followed, and no larger than load_max_mb.
+        self.declare_parameter("load_directories", [""])
+        self.declare_parameter("load_max_mb", 1024.0)
 
         self.guard: CommandGuard | None = None
         self.active = False
@@ -332,7 +339,9 @@ class PolicyServer(LifecycleNode):
             return response
         try:
             t0 = time.perf_counter()
-            checkpoint = self.load_checkpoint(request.checkpoint_path)
+            directories = [Path(self.param("checkpoint")).parent, *(d for d in self.param("load_directories") if d)]
+            path = allowed_checkpoint(request.checkpoint_path, directories, int(self.param("load_max_mb") * 2**20))
+            checkpoint = self.load_checkpoint(str(path))
             guard.swap(checkpoint)
         except (CheckpointError, PolicyMismatch) as exc:
             response.success, response.message, response.policy_id = False, str(exc), guard.policy_id

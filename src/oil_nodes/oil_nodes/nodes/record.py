@@ -92,12 +92,13 @@ class Recorder(Node):
         self.declare_parameter("spec", "")  # ... or a spec file's
         self.declare_parameter("extra_topics", [""])  # and/or these, as "topic:pkg/msg/Type"
         self.declare_parameter("flush_period_s", 0.5)  # at most this much is lost to a SIGKILL
+        self.declare_parameter("allow_outside_types", False)  # the spec's .msg files from outside its folder
         p = lambda name: self.get_parameter(name).value  # noqa: E731
 
         if not p("output"):
             raise ValueError("parameter output: the bag directory to write is required")
         spec_file = p("spec") or (config_path(p("task")) if p("task") else "")
-        spec = TaskSpec.load(spec_file) if spec_file else None
+        spec = TaskSpec.load(spec_file, allow_outside_types=p("allow_outside_types")) if spec_file else None
         topics = spec_topics(spec) if spec else {}
         for item in p("extra_topics"):
             if item:

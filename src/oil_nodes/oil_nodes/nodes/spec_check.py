@@ -73,6 +73,8 @@ def main(argv=None) -> int:
     parser.add_argument("specs", nargs="+", help="task spec YAML files")
     parser.add_argument("--json", action="store_true", help="print one JSON line per spec")
     parser.add_argument("--bag", type=Path, help="check the spec against this bag (its types and topics)")
+    parser.add_argument("--allow-outside-types", action="store_true",
+                        help="read .msg files under 'types' from outside the spec's folder too")
     args = parser.parse_args(argv)
     status = 0
     definitions = {}
@@ -92,7 +94,7 @@ def main(argv=None) -> int:
                 print(f"note: bag {bag}: {why}; `ingest --recover` reads what it holds", file=sys.stderr)
     for path in args.specs:
         try:
-            spec = TaskSpec.load(path, bag_definitions=definitions)
+            spec = TaskSpec.load(path, bag_definitions=definitions, allow_outside_types=args.allow_outside_types)
         except SpecError as exc:
             print(f"error: {exc}", file=sys.stderr)
             status = 1
