@@ -30,7 +30,7 @@ from oil_nodes.spec import load_yaml
 Batch = tuple[str, Sequence[int], Sequence[bytes]]  # topic, log times, raw messages
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_DATA_END = 0x03, 0x04, 0x05, 0x06, 0x0F
+OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_STATISTICS, OP_DATA_END = 0x02, 0x03, 0x04, 0x05, 0x06, 0x0B, 0x0F
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _RECORD = struct.Struct("<BQ")
 _MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
@@ -286,42 +286,80 @@ def register_definition(typestore, msgtype: str, text: str) -> None:
             typestore.register(get_types_from_msg(body, name))
 
 
-def mcap_scan(path: Path) -> dict:
-    """Schemas, channels, counts and time span of every whole record of an mcap file, in
-    chunks or not, up to where it was cut; ``scan['cut']`` is the TruncatedBag, if it was."""
+def _summary_scan(data, path: Path) -> dict | None:
+    """Schemas, channels and message counts from a whole mcap file's summary section (what
+    rosbags' reader reads, but every length checked against the file: a damaged length
+    makes rosbags allocate what it says); None where the file has no usable summary."""
+    size, footer = len(data), len(data) - len(MCAP_MAGIC) - 29  # footer record: 9 + 8 + 8 + 4 bytes
+    if footer < len(MCAP_MAGIC) or data[footer] != OP_FOOTER or bytes(data[size - len(MCAP_MAGIC):]) != MCAP_MAGIC:
+        return None
+    pos = _U64.unpack_from(data, footer + 9)[0]
+    if not len(MCAP_MAGIC) <= pos <= footer:
+        return None
     scan: dict = {"schemas": {}, "channels": {}, "counts": {}, "span": (2**64, -1), "cut": None}
+    statistics = False
+    while pos < footer:
+        if pos + 9 > footer:
+            return None
+        op, length = _RECORD.unpack_from(data, pos)
+        body = pos + 9
+        if body + length > footer:
+            return None
+        if op == OP_STATISTICS:
+            start, end = struct.unpack_from("<QQ", data, body + 26)
+            n = _U32.unpack_from(data, body + 42)[0]
+            for k in range(min(n, length - 46) // 10):
+                cid, count = struct.unpack_from("<HQ", data, body + 46 + 10 * k)
+                scan["counts"][cid] = count
+            scan["span"] = (start, end)
+            statistics = True
+        elif op in (OP_SCHEMA, OP_CHANNEL):
+            _scan_record(scan, op, data, body)
+        pos = body + length
+    return scan if statistics else None
+
+
+def mcap_scan(path: Path) -> dict:
+    """Schemas, channels, counts and time span of an mcap file: from its summary where
+    it is whole, else from every whole record, in chunks or not, up to where it was
+    cut; ``scan['cut']`` is the TruncatedBag, if it was."""
     with open(path, "rb") as f:
         head = f.read(len(MCAP_MAGIC))
         if head != MCAP_MAGIC:
             raise BadMcap(f"{path.name} holds {len(head)} byte(s) and no record: its writer died before it wrote any"
                           if MCAP_MAGIC.startswith(head) else f"{path.name} is not an mcap file (no magic)")
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
-            try:
-                for _ in _mcap_records(data, set(), path, scan):
-                    pass
-            except TruncatedBag as cut:
-                scan["cut"] = cut
+            scan = _summary_scan(data, path)
+            if scan is None:
+                scan = {"schemas": {}, "channels": {}, "counts": {}, "span": (2**64, -1), "cut": None}
+                try:
+                    for _ in _mcap_records(data, set(), path, scan):
+                        pass
+                except TruncatedBag as cut:
+                    scan["cut"] = cut
     return scan
 
 
 class McapScan:
-    """What ingest needs of an mcap file whose end is missing (rosbags' reader needs
-    the footer): its connections, a type store with its schemas (custom types
-    included, wherever their schema records are) and what was read and lost."""
+    """What ingest needs of a bag's mcap files, read by this module rather than rosbags'
+    reader (which needs the footer a killed recorder never wrote, and allocates whatever
+    a damaged length says): its connections, a type store with its schemas (custom
+    types included, wherever their schema records are) and where a file was cut."""
 
-    def __init__(self, path: Path, typestore):
-        scan = mcap_scan(path)
+    def __init__(self, paths: Path | list[Path], typestore):
         self.typestore = typestore
         found: dict[str, Connection] = {}
-        for cid, (topic, sid) in scan["channels"].items():
-            name, encoding, text = scan["schemas"].get(sid, ("", "", ""))
-            if name and text and encoding == "ros2msg":
-                register_definition(typestore, name, text)
-            conn = found.setdefault(topic, Connection(topic, name, 0))
-            conn.msgcount += scan["counts"].get(cid, 0)
+        self.cut = None
+        for path in [paths] if isinstance(paths, Path) else paths:
+            scan = mcap_scan(path)
+            for cid, (topic, sid) in scan["channels"].items():
+                name, encoding, text = scan["schemas"].get(sid, ("", "", ""))
+                if name and text and encoding == "ros2msg":
+                    register_definition(typestore, name, text)
+                conn = found.setdefault(topic, Connection(topic, name, 0))
+                conn.msgcount += scan["counts"].get(cid, 0)
+            self.cut = self.cut or scan["cut"]
         self.connections = list(found.values())
-        self.span = scan["span"] if scan["span"][1] >= 0 else None
-        self.cut = scan["cut"]
 
     def close(self) -> None:
         pass
@@ -337,6 +375,9 @@ def _mcap_batches(path: Path, topics: set[str], recovered: dict | None = None) -
                 yield from _mcap_records(data, topics, path)
             except TruncatedBag as exc:
                 if recovered is None:
+                    if bytes(data[max(0, len(data) - len(MCAP_MAGIC)):]) == MCAP_MAGIC:  # whole, then damaged
+                        raise BadMcap(f"{path.name}: the record at byte {exc.at} runs past the end of the file "
+                                      f"(damaged: the file has its footer)") from None
                     raise
                 recovered.update(exc.summary())
 
@@ -505,13 +546,18 @@ class SqliteBag:
         pass
 
 
-def open_unfinished(bag: Path, typestore):
-    """A reader of the connections and types of a recording that did not finish
-    (rosbags' reader needs the mcap footer a killed recorder never wrote)."""
+def open_bag(bag: Path, typestore):
+    """A reader of a bag's connections and types (whole or not): sqlite3, or mcap read by
+    this module; UnsupportedBag where only rosbags' reader can (file-compressed bags)."""
     try:
         return SqliteBag(bag, typestore)
     except UnsupportedBag:
-        return McapScan(bag if bag.is_file() else storage_files(bag)[1][0], typestore)
+        storage, files = (("mcap", [bag]) if bag.is_file() and bag.suffix == ".mcap" else
+                          ("mcap", sorted(bag.glob("*.mcap"))) if bag.is_dir() and not (bag / "metadata.yaml").is_file()
+                          else storage_files(bag))
+        if storage != "mcap" or not files:
+            raise
+        return McapScan(files, typestore)
 
 
 def custom_definitions(bag: Path, known) -> dict[str, str]:
@@ -537,8 +583,9 @@ def custom_definitions(bag: Path, known) -> dict[str, str]:
             finally:
                 con.close()
         return out
-    mcaps = [bag] if bag.is_file() else sorted(bag.glob("*.mcap"))
-    if unfinished(bag) and mcaps:  # no footer, so rosbags' reader cannot open it: the records tell
+    mcaps = ([bag] if bag.suffix == ".mcap" else []) if bag.is_file() else files if storage == "mcap" else \
+        sorted(bag.glob("*.mcap")) if not (bag / "metadata.yaml").is_file() else []
+    if mcaps:  # the schema records, wherever they are (also in a file without its footer)
         for path in mcaps:
             scan = mcap_scan(path)
             for _, sid in scan["channels"].values():

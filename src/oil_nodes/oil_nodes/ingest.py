@@ -328,14 +328,11 @@ class BagReader:
             raise self.fail(f"{why}; `ingest --recover` reads what it holds and reports what was lost")
         self.recovered = {"why": why} if why else None
         try:
-            if why:
-                reader = bagread.open_unfinished(self.path, self.typestore)
-            else:
-                try:
-                    reader = bagread.SqliteBag(self.path, self.typestore)
-                except bagread.UnsupportedBag:
-                    reader = AnyReader([self.path], default_typestore=self.typestore)
-                    reader.open()
+            try:
+                reader = bagread.open_bag(self.path, self.typestore)
+            except bagread.UnsupportedBag:  # rosbag2 file compression: rosbags' reader
+                reader = AnyReader([self.path], default_typestore=self.typestore)
+                reader.open()
         except Exception as exc:  # rosbags raises several types for corrupt or truncated files
             raise self.fail(f"cannot read ({type(exc).__name__}: {exc})") from None
         try:

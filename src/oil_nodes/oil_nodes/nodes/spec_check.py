@@ -24,9 +24,9 @@ def bag_problems(spec: TaskSpec, bag: Path) -> list[str]:
 
     from oil_nodes import bagread, msgtypes
 
-    if bagread.unfinished(bag):  # its records tell its topics (rosbags' reader needs the footer)
-        have = {c.topic: c.msgtype for c in bagread.open_unfinished(bag, msgtypes.store_with({})).connections}
-    else:
+    try:  # as ingest reads it (an unfinished recording too: its records tell its topics)
+        have = {c.topic: c.msgtype for c in bagread.open_bag(bag, msgtypes.store_with({})).connections}
+    except bagread.UnsupportedBag:
         with AnyReader([bag]) as reader:
             have = {c.topic: c.msgtype for c in reader.connections}
     wanted = [(s.topic, s.type, f"observation[{i}]") for i, s in enumerate(spec.observation)]
