@@ -75,3 +75,17 @@ def test_spec_types_stay_in_the_spec_folder_unless_allowed(tmp_path, capsys):
     os.symlink(tmp_path / "ArmState.msg", tmp_path / "robot" / "msg" / "Linked.msg")  # a symlink that leads out
     with pytest.raises(SpecError, match=r"msg/Linked.msg is outside the spec's folder"):
         TaskSpec.load(spec_with_types(tmp_path / "robot", "msg/Linked.msg"))
+
+
+def test_the_ingest_command_takes_the_flag_too(tmp_path, capsys):
+    from oil_nodes.nodes import ingest as ingest_cli
+    from robot_bags import write_acme_mcap
+
+    (tmp_path / "ArmState.msg").write_text(ACME_ARM_STATE)
+    spec = spec_with_types(tmp_path / "robot", "../ArmState.msg")
+    write_acme_mcap(tmp_path / "arm.mcap", 20)
+    args = [str(tmp_path / "arm.mcap"), "--spec", str(spec), "-o", str(tmp_path / "arm.oilds")]
+    assert ingest_cli.main(args) == 1
+    assert "ArmState.msg is outside the spec's folder" in capsys.readouterr().err
+    assert not (tmp_path / "arm.oilds").exists()
+    assert ingest_cli.main(args + ["--allow-outside-types"]) == 0

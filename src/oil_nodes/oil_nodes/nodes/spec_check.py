@@ -5,7 +5,10 @@
 Exits 1 with a message naming the file and key when a spec is invalid. With
 ``--bag``, the spec is checked against that bag: custom message types it
 names are taken from the bag's definitions (as ingest takes them), and every
-topic it reads must be in the bag with the spec's type. Needs no ROS graph:
+topic it reads must be in the bag with the spec's type; a recording that did
+not finish is checked from the records it holds, with a note that
+``ingest --recover`` reads it. The .msg files under the spec's ``types`` must
+be inside its folder unless ``--allow-outside-types``. Needs no ROS graph:
 it is a plain command-line tool.
 """
 
