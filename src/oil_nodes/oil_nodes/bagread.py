@@ -128,7 +128,9 @@ def hot_journal(path: Path) -> str:
     for kind in ("wal", "journal"):
         extra = path.with_name(f"{path.name}-{kind}")
         if extra.is_file() and extra.stat().st_size:
-            return kind
+            with open(extra, "rb") as f:
+                if kind == "wal" or any(f.read(8)):  # a journal kept (PERSIST) after a commit is zeroed
+                    return kind
     return ""
 
 
@@ -316,7 +318,7 @@ def _summary_scan(data, path: Path) -> dict | None:
         elif op in (OP_SCHEMA, OP_CHANNEL):
             _scan_record(scan, op, data, body)
         pos = body + length
-    return scan if statistics else None
+    return scan if statistics and scan["channels"] else None  # else the records tell
 
 
 def mcap_scan(path: Path) -> dict:
