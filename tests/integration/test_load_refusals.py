@@ -32,7 +32,8 @@ def test_load_refuses_paths_outside_links_out_and_large_files(tmp_path, ros_doma
             load = node.create_client(LoadPolicy, "/policy_server/load")
             assert spin_until(executor, load.service_is_ready, 60.0), (tmp_path / "policy_server.log").read_text()
             serving = Checkpoint.load(first).policy_id
-            for path, words in ((other, "outside the directories"),
+            for path, words in ((other, "outside the directories checkpoints load from ("
+                                        f"{served}, {extra}); parameter load_directories adds more"),
                                 (served / "link.safetensors", f"a symlink to {other}, outside the directories"),
                                 (served / "big.safetensors", f"{size + 4096} bytes, over the")):
                 res = call(executor, load, LoadPolicy.Request(checkpoint_path=str(path)), "load")

@@ -37,10 +37,11 @@ class CheckpointError(ValueError):
     """Not a checkpoint, of another version, or inconsistent; names the file."""
 
 
-def allowed_checkpoint(path: str | Path, directories: list[str | Path], max_bytes: int) -> Path:
+def allowed_checkpoint(path: str | Path, directories: list[str | Path], max_bytes: int, hint: str = "") -> Path:
     """``path`` if it may be loaded when anyone may ask (policy_server's ~/load takes a path
     from any node on the domain): a file inside one of ``directories`` once symlinks are
-    followed, of at most ``max_bytes``; else CheckpointError naming the path."""
+    followed, of at most ``max_bytes``; else CheckpointError naming the path (and ``hint``:
+    how to allow more)."""
     given = Path(path)
     real = given.resolve()
     roots = [Path(d).resolve() for d in directories]
@@ -48,7 +49,7 @@ def allowed_checkpoint(path: str | Path, directories: list[str | Path], max_byte
         inside = any(given.absolute().is_relative_to(root) for root in roots)
         why = f"a symlink to {real}, outside" if inside else "outside"
         raise CheckpointError(f"checkpoint {path}: {why} the directories checkpoints load from "
-                              f"({', '.join(map(str, roots))})")
+                              f"({', '.join(map(str, roots))}){hint}")
     if not real.is_file():
         raise CheckpointError(f"checkpoint {path}: no such file")
     size = real.stat().st_size

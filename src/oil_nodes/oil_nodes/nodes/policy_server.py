@@ -340,7 +340,8 @@ class PolicyServer(LifecycleNode):
         try:
             t0 = time.perf_counter()
             directories = [Path(self.param("checkpoint")).parent, *(d for d in self.param("load_directories") if d)]
-            path = allowed_checkpoint(request.checkpoint_path, directories, int(self.param("load_max_mb") * 2**20))
+            path = allowed_checkpoint(request.checkpoint_path, directories, int(self.param("load_max_mb") * 2**20),
+                                      "; parameter load_directories adds more")
             checkpoint = self.load_checkpoint(str(path))
             guard.swap(checkpoint)
         except (CheckpointError, PolicyMismatch) as exc:
