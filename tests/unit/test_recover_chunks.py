@@ -83,7 +83,7 @@ def test_a_cut_uncompressed_chunk_is_read_to_its_last_whole_message(tmp_path, sp
     assert abs(rec["lost_messages_estimate"] - (len(written) - before)) < 0.05 * len(written)
     assert rec["lost_bytes"] == chunk["bytes"] - chunk["bytes_read"] > 0.3 * chunk["bytes"]  # its records past the cut
     text = format_report(report)
-    assert f"{before} message(s) read" in text and "about" in text and "the none chunk it was cut in" in text
+    assert f"{before} message(s) read" in text and "about" in text and "the uncompressed chunk it was cut in" in text
 
     ingest([whole], spec_file, tmp_path / "whole.oilds")
     got, full = Dataset.load(tmp_path / "cut.oilds"), Dataset.load(tmp_path / "whole.oilds")

@@ -142,7 +142,7 @@ SQLITE_RECOVERY: dict[Path, dict] = {}  # what sqlite's recovery of a db3 did, f
 def _sqlite_recovered(path: Path) -> Path:
     """A copy of ``path`` and its journal, opened once read-write so that sqlite does
     its own recovery: a rollback journal undoes the torn transaction, a WAL gives its
-    committed frames. Measured (see tests/unit/test_recover_chunks.py): read as it
+    committed frames. Measured (tests/unit/test_recover.py): read as it
     is, the file shows rows of the uncommitted transaction (journal mode) or no
     table at all (WAL mode). The bag itself is never written."""
     import shutil

@@ -667,7 +667,8 @@ def recovery_summary(rec: dict) -> str:
     lost = f"at least {rec['lost_bytes']} bytes of {rec['file']} lost"
     if "cut_chunk" in rec:
         c = rec["cut_chunk"]
-        lost += (f" (the {c['compression']} chunk it was cut in: {c['messages_read']} message(s) read from it, "
+        kind = "uncompressed" if c["compression"] == "none" else c["compression"]
+        lost += (f" (the {kind} chunk it was cut in: {c['messages_read']} message(s) read from it, "
                  f"{c['bytes'] - c['bytes_read']} of its {c['bytes']} bytes of records lost")
         if "lost_messages_estimate" in rec:
             lost += f", about {rec['lost_messages_estimate']} message(s)"
