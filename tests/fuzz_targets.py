@@ -77,10 +77,11 @@ def base_specs() -> list:
 
 def _mutate(data, draw, depth=0):
     """``data`` with one thing changed somewhere inside: a value replaced, a key dropped or added."""
-    if isinstance(data, dict) and data and depth < 6 and draw(st.integers(0, 3)):
+    # Mostly deep down (the root replaced is refused at once, and rarely tells anything).
+    if isinstance(data, dict) and data and depth < 6 and (depth == 0 or draw(st.integers(0, 6))):
         key = draw(st.sampled_from(sorted(data, key=str)))
         return {**data, key: _mutate(data[key], draw, depth + 1)}
-    if isinstance(data, list) and data and depth < 6 and draw(st.integers(0, 3)):
+    if isinstance(data, list) and data and depth < 6 and draw(st.integers(0, 6)):
         i = draw(st.integers(0, len(data) - 1))
         return data[:i] + [_mutate(data[i], draw, depth + 1)] + data[i + 1:]
     what = draw(st.sampled_from(["replace", "drop", "add"]))
@@ -97,7 +98,7 @@ def spec_case(data) -> None:
 
     draw = data.draw
     spec = draw(st.sampled_from(base_specs()))
-    for _ in range(draw(st.integers(1, 3))):
+    for _ in range(draw(st.integers(0, 3))):  # 0: the spec as it is, through the same paths
         spec = _mutate(spec, draw)
     try:
         if draw(st.booleans()):
