@@ -56,7 +56,8 @@ SPEC_KEYS = ["version", "task", "description", "rate_hz", "observation", "action
              "labels", "on_stale", "on_nonfinite", "observation_order", "types", "topic", "type", "joints",
              "names", "fields", "size", "max_age_s", "omit", "clip", "tf", "parent", "child", "low", "high",
              "field", "from", "gap_s", "default", "msg", "scale"]
-SCALARS = (st.none() | st.booleans() | st.integers(-10**12, 10**12) | st.floats(allow_nan=True)
+SCALARS = (st.none() | st.booleans() | st.integers(-10**12, 10**12)
+           | st.floats(allow_nan=True, allow_subnormal=False)  # some extension module here sets flush-to-zero
            | st.text(max_size=12) | st.sampled_from(SPEC_KEYS + ["/joint_states", "sensor_msgs/msg/JointState",
                                                                   "std_msgs/msg/Float64MultiArray", "position",
                                                                   "per_bag", "episode_events", "gap", "drop"]))
