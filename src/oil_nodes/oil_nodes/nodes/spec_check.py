@@ -5,7 +5,10 @@
 Exits 1 with a message naming the file and key when a spec is invalid. With
 ``--bag``, the spec is checked against that bag: custom message types it
 names are taken from the bag's definitions (as ingest takes them), and every
-topic it reads must be in the bag with the spec's type. Needs no ROS graph:
+topic it reads must be in the bag with the spec's type; a recording that did
+not finish is checked from the records it holds, with a note that
+``ingest --recover`` reads it. The .msg files under the spec's ``types`` must
+be inside its folder unless ``--allow-outside-types``. Needs no ROS graph:
 it is a plain command-line tool.
 """
 
@@ -22,8 +25,13 @@ def bag_problems(spec: TaskSpec, bag: Path) -> list[str]:
     """What of the spec the bag does not have: topics missing or of another type."""
     from rosbags.highlevel import AnyReader
 
-    with AnyReader([bag]) as reader:
-        have = {c.topic: c.msgtype for c in reader.connections}
+    from oil_nodes import bagread, msgtypes
+
+    try:  # as ingest reads it (an unfinished recording too: its records tell its topics)
+        have = {c.topic: c.msgtype for c in bagread.open_bag(bag, msgtypes.store_with({})).connections}
+    except bagread.UnsupportedBag:
+        with AnyReader([bag]) as reader:
+            have = {c.topic: c.msgtype for c in reader.connections}
     wanted = [(s.topic, s.type, f"observation[{i}]") for i, s in enumerate(spec.observation)]
     wanted.append((spec.action.topic, spec.action.type, "action"))
     if spec.reward:
@@ -68,26 +76,34 @@ def main(argv=None) -> int:
     parser.add_argument("specs", nargs="+", help="task spec YAML files")
     parser.add_argument("--json", action="store_true", help="print one JSON line per spec")
     parser.add_argument("--bag", type=Path, help="check the spec against this bag (its types and topics)")
+    parser.add_argument("--allow-outside-types", action="store_true",
+                        help="read .msg files under 'types' from outside the spec's folder too")
     args = parser.parse_args(argv)
     status = 0
     definitions = {}
     if args.bag:
         from oil_nodes.ingest import IngestError, bag_definitions, resolve_bags
 
+        from oil_nodes.bagread import unfinished
+
         try:
-            definitions = bag_definitions(resolve_bags([args.bag]))
+            bags = resolve_bags([args.bag])
+            definitions = bag_definitions(bags)
         except IngestError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 1
+        for bag in bags:  # checked all the same, from the records it holds
+            if why := unfinished(bag):
+                print(f"note: bag {bag}: {why}; `ingest --recover` reads what it holds", file=sys.stderr)
     for path in args.specs:
         try:
-            spec = TaskSpec.load(path, bag_definitions=definitions)
+            spec = TaskSpec.load(path, bag_definitions=definitions, allow_outside_types=args.allow_outside_types)
         except SpecError as exc:
             print(f"error: {exc}", file=sys.stderr)
             status = 1
             continue
         if args.bag:
-            problems = bag_problems(spec, args.bag)
+            problems = [p for bag in bags for p in bag_problems(spec, bag)]
             for problem in problems:
                 print(f"error: task spec {path} against bag {args.bag}: {problem}", file=sys.stderr)
             if problems:
