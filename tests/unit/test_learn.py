@@ -539,10 +539,19 @@ def test_a_state_saved_before_batched_seeds_still_resumes_bit_for_bit():
     resumed = bc.BC(ds, cfg, seed=3)
     resumed.load_state_dict(load_file(str(path)), meta)
     assert resumed.state["step"] == 13
+    # The same state in today's format resumes to the same weights, bit for bit ...
+    again = bc.BC(ds, cfg, seed=3)
+    again.load_state_dict(*resumed.state_dict())
     resumed.run()
+    again.run()
+    assert_same_weights(again.policy, resumed.policy)
+    # ... and as the run from scratch does. The state was computed on the machine that wrote it,
+    # whose float kernels may round the last bit otherwise (seen: 3e-8 at step 13 on another CPU),
+    # so that comparison allows a few ulps; a state read wrongly (moments, step, generator) is far off.
     full = bc.BC(ds, cfg, seed=3)
     full.run()
-    assert_same_weights(full.policy, resumed.policy)
+    for name, value in weights(full.policy).items():
+        torch.testing.assert_close(weights(resumed.policy)[name], value, rtol=0, atol=1e-6, msg=name)
 
 
 def test_seeds_at_different_steps_do_not_share_a_run():
