@@ -21,6 +21,7 @@ import numpy as np
 import yaml
 
 from oil_nodes import msgtypes
+from oil_nodes.camera import CAMERA_TYPES, CHANNELS, NAME_PATTERN, CameraSpec
 
 SPEC_VERSION = 1
 
@@ -357,6 +358,8 @@ class TaskSpec:
     # observation_order: where each element of the concatenated entries goes
     # (vector[i] = concatenated[order[i]]); () keeps the entries' order.
     order: tuple[int, ...] = ()
+    # Cameras: observation keys of their own beside the vector (not in obs_dim).
+    cameras: tuple[CameraSpec, ...] = ()
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     # ---- loading ------------------------------------------------------
@@ -426,6 +429,16 @@ class TaskSpec:
             out.update({t: TF_MESSAGE for t in TF_TOPICS})
         return out
 
+    def camera_topics(self) -> dict[str, str]:
+        """The cameras' topics, {topic: type}."""
+        return {c.topic: c.type for c in self.cameras}
+
+    def camera(self, name: str) -> CameraSpec:
+        for c in self.cameras:
+            if c.name == name:
+                return c
+        raise KeyError(f"task {self.task}: no camera {name!r} (cameras: {[c.name for c in self.cameras]})")
+
     @property
     def tf_entries(self) -> list["ObservationSource"]:
         return [s for s in self.observation if s.is_tf]
@@ -478,6 +491,14 @@ class TaskSpec:
                 f"action: {self.action.type} {self.action.names()} != "
                 f"{other.action.type} {other.action.names()}"
             )
+        mine, theirs = ({c.name: c for c in s.cameras} for s in (self, other))
+        if mine.keys() != theirs.keys():
+            out.append(f"cameras: {sorted(mine)} != {sorted(theirs)}")
+        for name in sorted(mine.keys() & theirs.keys()):
+            a, b = mine[name], theirs[name]
+            for k in ("topic", "type", "height", "width", "channels", "crop"):
+                if getattr(a, k) != getattr(b, k):
+                    out.append(f"camera {name}: {k} {getattr(a, k)} != {getattr(b, k)}")
         if self.action.low != other.action.low or self.action.high != other.action.high:
             out.append(
                 f"action limits: {self.action.low}..{self.action.high} != "
@@ -688,9 +709,13 @@ class _SpecParser:
         obs_items = d["observation"]
         if not isinstance(obs_items, list) or not obs_items:
             raise self.fail("observation", "expected a non-empty list of topics")
-        observation = []
+        observation, cameras = [], []
         for i, item in enumerate(obs_items):
             key = f"observation[{i}]"
+            if isinstance(item, dict) and "image" in item:
+                self.mapping(item, key, {"image"}, ["image"])
+                cameras.append(self.camera(item["image"], f"{key}.image", rate))
+                continue
             is_tf = isinstance(item, dict) and "tf" in item
             item = self.mapping(item, key, {"tf", "fields", "max_age_s", "clip"} if is_tf else
                                 {"topic", "type", "joints", "names", "fields", "size", "max_age_s", "omit", "clip"},
@@ -711,10 +736,20 @@ class _SpecParser:
             if src.dim == 0:
                 raise self.fail(f"{key}.omit", "leaves nothing of the topic in the observation")
             observation.append(src)
+        if not observation:
+            raise self.fail("observation", "has no vector entry (a topic or tf); cameras sit beside the vector")
         topics = [s.topic for s in observation]
         for i, t in enumerate(topics):
             if topics.index(t) != i:
                 raise self.fail(f"observation[{i}].topic", f"{t} is listed twice; list all its fields in one entry")
+        names = [c.name for c in cameras]
+        camera_keys = [f"observation[{i}].image" for i, item in enumerate(obs_items)
+                       if isinstance(item, dict) and "image" in item]
+        for k, cam in enumerate(cameras):
+            if names.index(cam.name) != k:
+                raise self.fail(f"{camera_keys[k]}.name", f"camera {cam.name!r} is named twice")
+            if cam.topic in topics or [c.topic for c in cameras].index(cam.topic) != k:
+                raise self.fail(f"{camera_keys[k]}.topic", f"{cam.topic} is also another observation entry's topic")
 
         order = self.order(d.get("observation_order"), "observation_order", observation)
 
@@ -727,7 +762,7 @@ class _SpecParser:
             if not lo < hi:
                 raise self.fail(f"action.high[{i}]", f"must be > action.low[{i}] ({hi} <= {lo})")
         action = ActionSpec(**{**action.__dict__, "low": low, "high": high})
-        if action.topic in topics:
+        if action.topic in topics or action.topic in [c.topic for c in cameras]:
             raise self.fail("action.topic", f"{action.topic} is also an observation topic")
 
         reward = None
@@ -772,8 +807,41 @@ class _SpecParser:
             on_nonfinite=self.choice(d.get("on_nonfinite", "reject"), "on_nonfinite", ON_NONFINITE),
             description=str(d.get("description", "")),
             order=order,
+            cameras=tuple(cameras),
             raw=raw,
         )
+
+    CAMERA_KEYS = {"name", "topic", "type", "height", "width", "channels", "crop", "max_age_s", "rate_hz"}
+
+    def integer(self, value: Any, key: str, minimum: int) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            raise self.fail(key, f"expected an integer >= {minimum}, got {value!r}")
+        return value
+
+    def camera(self, value: Any, key: str, task_rate: float) -> CameraSpec:
+        """An ``image:`` observation entry (README, "Cameras")."""
+        c = self.mapping(value, key, self.CAMERA_KEYS, ["name", "topic", "type", "height", "width", "channels"])
+        name = self.string(c["name"], f"{key}.name")
+        if not NAME_PATTERN.fullmatch(name) or name == "state":
+            raise self.fail(f"{key}.name", f"{name!r}: letters a-z, digits and _ only, and not 'state'")
+        mtype = self.choice(msgtypes.normalize(self.string(c["type"], f"{key}.type")), f"{key}.type", CAMERA_TYPES)
+        height = self.integer(c["height"], f"{key}.height", 1)
+        width = self.integer(c["width"], f"{key}.width", 1)
+        channels = self.choice(c["channels"], f"{key}.channels", CHANNELS)
+        crop = None
+        if c.get("crop") is not None:
+            if not isinstance(c["crop"], list) or len(c["crop"]) != 4:
+                raise self.fail(f"{key}.crop", f"expected [top, left, height, width], got {c['crop']!r}")
+            crop = tuple(self.integer(v, f"{key}.crop[{i}]", 0 if i < 2 else 1) for i, v in enumerate(c["crop"]))
+        rate_hz = self.number(c["rate_hz"], f"{key}.rate_hz", positive=True) if c.get("rate_hz") is not None else None
+        if "max_age_s" not in c:  # three of the camera's periods, or of the task's when it gives no rate
+            max_age = DEFAULT_STALE_PERIODS / (rate_hz or task_rate)
+        elif c["max_age_s"] is None:
+            max_age = None
+        else:
+            max_age = self.number(c["max_age_s"], f"{key}.max_age_s", positive=True)
+        return CameraSpec(name=name, topic=self.topic(c["topic"], f"{key}.topic"), type=mtype, height=height,
+                          width=width, channels=channels, crop=crop, max_age_s=max_age, rate_hz=rate_hz)
 
     def order(self, value: Any, key: str, observation: Sequence[ObservationSource]) -> tuple[int, ...]:
         """observation_order: a list of name prefixes (``/joint_states/position``,

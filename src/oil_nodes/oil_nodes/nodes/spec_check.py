@@ -25,6 +25,7 @@ def bag_problems(spec: TaskSpec, bag: Path) -> list[str]:
     with AnyReader([bag]) as reader:
         have = {c.topic: c.msgtype for c in reader.connections}
     wanted = [(s.topic, s.type, f"observation[{i}]") for i, s in enumerate(spec.observation)]
+    wanted += [(c.topic, c.type, f"camera {c.name}") for c in spec.cameras]
     wanted.append((spec.action.topic, spec.action.type, "action"))
     if spec.reward:
         wanted.append((spec.reward.topic, spec.reward.type, "reward"))
@@ -49,6 +50,9 @@ def describe(spec: TaskSpec) -> str:
         for i, name in enumerate(src.names()):
             lines.append(f"      {offset + i:3d} {name}")
         offset += src.dim
+    if spec.cameras:
+        lines.append("  cameras:")
+        lines += [f"    {cam.describe()}" for cam in spec.cameras]
     a = spec.action
     lines.append(f"  action: {a.topic} ({a.type})")
     for i, (name, lo, hi) in enumerate(zip(a.names(), a.low, a.high)):
@@ -98,6 +102,8 @@ def main(argv=None) -> int:
                 "spec": path, "task": spec.task, "rate_hz": spec.rate_hz,
                 "observation": spec.observation_names(), "action": spec.action.names(),
                 "low": list(spec.action.low), "high": list(spec.action.high),
+                "cameras": [{"name": c.name, "shape": list(c.shape), "dtype": c.dtype.name, "topic": c.topic,
+                             "type": c.type} for c in spec.cameras],
             }))
         else:
             print(describe(spec))
