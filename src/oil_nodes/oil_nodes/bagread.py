@@ -109,8 +109,11 @@ def _sqlite_batches(path: Path, topics: set[str], size: int = 50_000) -> Iterato
         for topic_id, name in ids:
             # Row order is insertion order, which is log order; ingest sorts by time itself.
             last = -1  # paged by row id, so memory holds one page, not the topic
+            # Pages of about 64 MB for topics of large messages (camera images), judged by the first.
+            first = con.execute("SELECT length(data) FROM messages WHERE topic_id = ? LIMIT 1", (topic_id,)).fetchall()
+            page = max(1, min(size, (64 << 20) // max(first[0][0] if first else 1, 1)))
             while rows := con.execute("SELECT id, timestamp, data FROM messages WHERE topic_id = ? AND id > ? "
-                                      "ORDER BY id LIMIT ?", (topic_id, last, size)).fetchall():
+                                      "ORDER BY id LIMIT ?", (topic_id, last, page)).fetchall():
                 ids, times, raws = zip(*rows)
                 last = ids[-1]
                 yield name, times, raws

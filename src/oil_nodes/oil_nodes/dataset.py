@@ -1,6 +1,6 @@
 """The dataset: episodes of (observation, action, reward, done), on disk.
 
-Format ``oil-dataset`` version 1, a directory (by convention ``*.oilds``):
+Format ``oil-dataset`` version 2, a directory (by convention ``*.oilds``):
 
   meta.json          format, version, id, the task spec, the episode table
                      (start, length, label, return, source, seed, outcome,
@@ -16,6 +16,17 @@ Format ``oil-dataset`` version 1, a directory (by convention ``*.oilds``):
   stale.npy          bool [N]: an observation topic was older than its
                      max_age_s at this sample (kept only with on_stale: keep)
   timestamps.npy     int64 [N]: sample time, nanoseconds
+  frames/<camera>.npy  one per camera of the spec (version 2): uint8
+                     [N, height, width, C] (C = 3 RGB or 1 mono), uint16
+                     millimetres for depth; row i is the frame transition i
+                     saw. meta.json's ``cameras`` lists them (name, file,
+                     shape, dtype, sha256 of the data).
+
+Version 1 is version 2 without cameras (``frames/`` and ``cameras``); it
+still loads. Frame files are written in blocks with plain writes while the
+bags are read (oil_nodes.frames), never held whole in memory, and their
+header is written last, so a dataset of any size is ingested in bounded
+memory; loading maps them, and training reads the rows it samples.
 
 Arrays are plain .npy files, so ``Dataset.load`` maps them into memory
 without copying or reading them whole, and any tool that reads NumPy reads
@@ -32,14 +43,15 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
 from oil_nodes.spec import TaskSpec
 
 FORMAT = "oil-dataset"
-VERSION = 1
+VERSION = 2
+READS_VERSIONS = (1, 2)
 ARRAYS = {
     "observations": np.float64,
     "actions": np.float64,
@@ -96,9 +108,15 @@ def statistics(observations: np.ndarray, actions: np.ndarray) -> dict[str, Any]:
 
 
 def write_dataset(path: str | Path, spec: TaskSpec, arrays: dict[str, np.ndarray], episodes: Sequence[EpisodeInfo],
-                  provenance: list[dict] | None = None, report: dict | None = None) -> Path:
-    """Write a dataset directory atomically; returns its path."""
+                  provenance: list[dict] | None = None, report: dict | None = None,
+                  frames: Mapping[str, "np.ndarray | NpyAppender"] | None = None) -> Path:
+    """Write a dataset directory atomically; returns its path. ``frames`` gives
+    each camera's frames: an array, or a finished frame file (oil_nodes.frames,
+    moved into the dataset, so it must be on the same file system)."""
+    from oil_nodes.frames import NpyAppender
+
     path = Path(path)
+    frames = dict(frames or {})
     n = len(arrays["observations"])
     for name, dtype in ARRAYS.items():
         if name not in arrays:
@@ -107,6 +125,9 @@ def write_dataset(path: str | Path, spec: TaskSpec, arrays: dict[str, np.ndarray
             raise DatasetError(f"dataset {path}: {name} has {len(arrays[name])} rows, observations {n}")
     if sum(e.length for e in episodes) != n:
         raise DatasetError(f"dataset {path}: episodes cover {sum(e.length for e in episodes)} of {n} transitions")
+    if set(frames) != {c.name for c in spec.cameras}:
+        raise DatasetError(f"dataset {path}: frames for {sorted(frames)}, the spec's cameras are "
+                           f"{sorted(c.name for c in spec.cameras)}")
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -117,6 +138,31 @@ def write_dataset(path: str | Path, spec: TaskSpec, arrays: dict[str, np.ndarray
             np.save(tmp / f"{name}.npy", a)
             digest.update(name.encode())
             digest.update(memoryview(a).cast("B"))  # hashed in place, not copied
+        cameras = []
+        if spec.cameras:
+            (tmp / "frames").mkdir()
+        for cam in spec.cameras:
+            given = frames[cam.name]
+            target = tmp / "frames" / f"{cam.name}.npy"
+            if isinstance(given, NpyAppender):
+                given.close()
+                if (given.rows, given.row_shape, given.dtype) != (n, cam.shape, cam.dtype):
+                    raise DatasetError(f"dataset {path}: camera {cam.name}: {given.rows} frames of "
+                                       f"{given.row_shape} {given.dtype}, expected {n} of {cam.shape} {cam.dtype}")
+                os.replace(given.path, target)
+                written = given
+            else:
+                a = np.asarray(given)
+                if a.shape != (n, *cam.shape) or a.dtype != cam.dtype:
+                    raise DatasetError(f"dataset {path}: camera {cam.name}: frames {a.shape} {a.dtype}, "
+                                       f"expected {(n, *cam.shape)} {cam.dtype}")
+                written = NpyAppender(target, cam.shape, cam.dtype)
+                written.write(a)
+                written.close()
+            digest.update(f"frames/{cam.name}".encode())
+            digest.update(written.sha256.encode())
+            cameras.append({"name": cam.name, "file": f"frames/{cam.name}.npy", "shape": list(cam.shape),
+                            "dtype": cam.dtype.name, "sha256": written.sha256})
         meta = {
             "format": FORMAT,
             "version": VERSION,
@@ -129,6 +175,7 @@ def write_dataset(path: str | Path, spec: TaskSpec, arrays: dict[str, np.ndarray
             "action_names": spec.action.names(),
             "transitions": n,
             "episodes": [dict(e.__dict__) for e in episodes],
+            "cameras": cameras,
             "stats": statistics(arrays["observations"], arrays["actions"]),
             "provenance": provenance or [],
             "report": report or {},
@@ -151,13 +198,22 @@ def write_dataset(path: str | Path, spec: TaskSpec, arrays: dict[str, np.ndarray
 class Dataset:
     """A dataset on disk; arrays are memory-mapped (read-only) by default."""
 
-    def __init__(self, path: Path, meta: dict, arrays: dict[str, np.ndarray]):
+    def __init__(self, path: Path, meta: dict, arrays: dict[str, np.ndarray],
+                 frames: Mapping[str, Any] | None = None):
         self.path = path
         self.meta = meta
         self.spec = TaskSpec.from_dict(meta["spec"], source=f"dataset {path}")
         self.episodes = [EpisodeInfo(**e) for e in meta["episodes"]]
         for name in ARRAYS:
             setattr(self, name, arrays[name])
+        self._frames = dict(frames or {})
+
+    def frames(self, name: str):
+        """Camera ``name``'s frames, (N, H, W, C) of its dtype, row i for transition
+        i: memory-mapped, indexed by int arrays without reading the rest."""
+        if name not in self._frames:
+            raise DatasetError(f"dataset {self.path}: no camera {name!r} (cameras: {sorted(self._frames) or 'none'})")
+        return self._frames[name]
 
     observations: np.ndarray
     actions: np.ndarray
@@ -179,8 +235,9 @@ class Dataset:
             raise DatasetError(f"dataset {path}: meta.json is not valid JSON: {exc}") from None
         if meta.get("format") != FORMAT:
             raise DatasetError(f"dataset {path}: format {meta.get('format')!r}, expected {FORMAT!r}")
-        if meta.get("version") != VERSION:
-            raise DatasetError(f"dataset {path}: version {meta.get('version')!r}; this oil reads version {VERSION}")
+        if meta.get("version") not in READS_VERSIONS:
+            raise DatasetError(f"dataset {path}: version {meta.get('version')!r}; this oil reads versions "
+                               f"{', '.join(map(str, READS_VERSIONS))}")
         arrays = {}
         for name, dtype in ARRAYS.items():
             try:
@@ -191,7 +248,22 @@ class Dataset:
                 raise DatasetError(f"dataset {path}: {name}.npy is {a.dtype} x {len(a)}, "
                                    f"expected {np.dtype(dtype)} x {meta['transitions']}")
             arrays[name] = a
-        return cls(path, meta, arrays)
+        frames = {}
+        for entry in meta.get("cameras", []):
+            try:
+                a = np.load(path / entry["file"], mmap_mode="r" if mmap else None, allow_pickle=False)
+            except (OSError, ValueError) as exc:
+                raise DatasetError(f"dataset {path}: camera {entry['name']}: cannot read {entry['file']}: {exc}") from None
+            want = (meta["transitions"], *entry["shape"])
+            if a.shape != want or a.dtype.name != entry["dtype"]:
+                raise DatasetError(f"dataset {path}: {entry['file']} is {a.dtype} {a.shape}, "
+                                   f"expected {entry['dtype']} {want}")
+            frames[entry["name"]] = a
+        dataset = cls(path, meta, arrays, frames)
+        missing = [c.name for c in dataset.spec.cameras if c.name not in frames]
+        if missing:
+            raise DatasetError(f"dataset {path}: no frames for camera(s) {missing} of its spec")
+        return dataset
 
     @property
     def id(self) -> str:
@@ -259,7 +331,28 @@ class Dataset:
         meta = {**self.meta, "transitions": int(rows.size), "holdout_episodes": held,
                 "episodes": [{**e.__dict__, "start": int(start)} for e, start in zip(kept, starts)],
                 "stats": statistics(arrays["observations"], arrays["actions"])}
-        return Dataset(self.path, meta, arrays)
+        frames = {name: RowView(f, rows) for name, f in self._frames.items()}
+        return Dataset(self.path, meta, arrays, frames)
 
     def __repr__(self) -> str:
         return f"Dataset({str(self.path)!r}, task={self.spec.task!r}, episodes={len(self.episodes)}, transitions={len(self)})"
+
+
+class RowView:
+    """Some rows of a (memory-mapped) array, indexed like it: frames of a dataset
+    holding episodes out, without copying the frames kept."""
+
+    def __init__(self, base: Any, rows: np.ndarray):
+        self.base, self.rows = base, np.asarray(rows, dtype=np.int64)
+        self.shape = (len(self.rows), *base.shape[1:])
+        self.dtype = base.dtype
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, index: Any) -> np.ndarray:
+        return np.asarray(self.base[self.rows[index]])
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        out = np.asarray(self.base[self.rows])
+        return out if dtype is None else out.astype(dtype)

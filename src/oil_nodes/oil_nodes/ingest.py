@@ -23,6 +23,13 @@ Alignment (README, "Ingest: how bags become transitions"):
   * Messages are ordered by their time before sampling; out-of-order arrivals
     and exact duplicates (same time, same values) are counted, duplicates
     dropped.
+  * Cameras (the spec's ``image:`` entries) align the same way: as-of by
+    header stamp, stale after their own max_age_s. Frames are decoded in
+    parallel while the bag is read and go to disk, not memory
+    (oil_nodes.frames). The report gives each camera's rate, frames dropped
+    (gaps in its stream), late (logged more than max_age_s after their
+    stamp), stale samples and decode time; a camera whose images change size
+    is refused, naming it.
 """
 
 from __future__ import annotations
@@ -31,6 +38,8 @@ import contextlib
 import gc
 import glob
 import hashlib
+import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
@@ -38,7 +47,7 @@ from typing import Callable, Iterable
 import numpy as np
 from rosbags.highlevel import AnyReader
 
-from oil_nodes import bagread, msgtypes
+from oil_nodes import bagread, frames, msgtypes
 from oil_nodes.cdr import BatchDecoder, CdrDecodeError, RaggedFieldError
 from oil_nodes.dataset import EpisodeInfo, write_dataset
 from oil_nodes.spec import EPISODE_EVENT, POSE_FIELDS, TF_MESSAGE, TF_TOPICS, MessageError, TaskSpec, TopicFields
@@ -173,6 +182,7 @@ class BagData:
     message_counts: dict[str, int] = field(default_factory=dict)
     reader_used: str = ""
     recovered: dict | None = None
+    cameras: list = field(default_factory=list)  # frames.CameraStream per spec camera
 
     def __post_init__(self) -> None:
         # Rewards of a window by difference of cumulative sums, computed once.
@@ -315,8 +325,10 @@ def _rate(times: np.ndarray) -> float:
 class BagReader:
     """Reads one bag's spec topics; every error names the bag."""
 
-    def __init__(self, path: Path, spec: TaskSpec, typestore, recover: bool = False):
+    def __init__(self, path: Path, spec: TaskSpec, typestore, recover: bool = False,
+                 decoding: tuple | None = None):
         self.path, self.spec, self.typestore, self.recover = path, spec, typestore, recover
+        self.decoding = decoding  # cameras: (thread pool, its workers, scratch folder)
         self.recovered: dict | None = None  # an unfinished recording read with recover: why, and what was intact
 
     def fail(self, why: str) -> IngestError:
@@ -432,6 +444,7 @@ class BagReader:
             wanted.append((spec.reward.topic, spec.reward.type, "reward"))
         if spec.episodes.source == "episode_events":
             wanted.append((spec.episodes.topic, EPISODE_EVENT, "episodes"))
+        wanted += [(c.topic, c.type, f"camera {c.name}") for c in spec.cameras]
         conns = {topic: self._connections(reader, topic, msgtype, key) for topic, msgtype, key in wanted}
         if spec.tf_entries:  # frames' poses: /tf, /tf_static or both
             present = {c.topic for c in reader.connections}
@@ -452,13 +465,21 @@ class BagReader:
             raise self.fail(str(exc)) from None
         event_raws: list[bytes] = []
         tf_raws: dict[str, list[bytes]] = {t: [] for t in TF_TOPICS}
+        cameras = {}
+        if spec.cameras:
+            pool, workers, scratch = self.decoding
+            cameras = {c.topic: frames.CameraBuffer(c, reader.typestore, pool, workers, scratch / f"{c.name}.bag.npy",
+                                                    self.fail) for c in spec.cameras}
         for topic, times, raws in self._batches(reader, conns):
             if topic in buffers:
                 buffers[topic].add(times, raws)
+            elif topic in cameras:
+                cameras[topic].add(list(times), list(raws))
             elif topic in tf_raws:
                 tf_raws[topic] += raws
             else:
                 event_raws += raws
+        camera_streams = [cameras[c.topic].result() for c in spec.cameras]
         tree = self._tf_tree(reader.typestore, tf_raws) if spec.tf_entries else None
         obs = [self._tf_stream(tree, src, f"observation[{i}]") if src.is_tf else
                self._stream(buffers[src.topic], f"observation[{i}]", counts) for i, src in enumerate(spec.observation)]
@@ -477,7 +498,8 @@ class BagReader:
         for c in reader.connections:
             message_counts[c.topic] = message_counts.get(c.topic, 0) + c.msgcount
         return BagData(self.path, obs, action, reward, events, int(min(t[0] for t in times)),
-                       int(max(t[-1] for t in times)), counts, message_counts, self.reader_used, self.recovered)
+                       int(max(t[-1] for t in times)), counts, message_counts, self.reader_used, self.recovered,
+                       camera_streams)
 
 
 # --------------------------------------------------------------------------
@@ -528,7 +550,7 @@ def sample_episode(bag: BagData, span: EpisodeSpan, spec: TaskSpec, counts: Coun
     """The transitions of one episode, aligned as the module docstring says."""
     period = int(round(1e9 / spec.rate_hz))
     # Every observation topic seen (at or after the episode's start, or before it: latched).
-    t0 = max(span.start_ns, max(int(s.times[0]) for s in bag.observations))
+    t0 = max(span.start_ns, max(int(s.times[0]) for s in [*bag.observations, *bag.cameras]))
     if t0 >= span.end_ns:
         counts.empty_episodes += 1
         return None
@@ -541,6 +563,14 @@ def sample_episode(bag: BagData, span: EpisodeSpan, spec: TaskSpec, counts: Coun
             fresh = stream.times if stream.fresh_times is None else stream.fresh_times
             stale |= (grid - fresh[np.maximum(idx, 0)]) > src.max_age_s * 1e9
     observations = spec.assemble(parts)
+    camera_rows = {}
+    for cam, stream in zip(spec.cameras, bag.cameras):
+        idx = np.maximum(np.searchsorted(stream.times, grid, side="right") - 1, 0)
+        camera_rows[cam.name] = idx
+        if cam.max_age_s is not None:
+            old = (grid - stream.times[idx]) > cam.max_age_s * 1e9
+            stream.stats["stale_samples"] = stream.stats.get("stale_samples", 0) + int(old.sum())
+            stale |= old
     nxt = grid + period
     a = np.searchsorted(bag.action.times, grid, side="left")  # first command at or after t_k
     a_end = np.searchsorted(bag.action.times, nxt, side="left")
@@ -571,7 +601,8 @@ def sample_episode(bag: BagData, span: EpisodeSpan, spec: TaskSpec, counts: Coun
     else:
         timeouts[-1] = True
     return {"observations": observations[keep], "actions": actions[keep], "rewards": rewards[keep],
-            "terminals": terminals, "timeouts": timeouts, "stale": stale[keep], "timestamps": grid[keep]}
+            "terminals": terminals, "timeouts": timeouts, "stale": stale[keep], "timestamps": grid[keep],
+            "camera_rows": {name: rows[keep] for name, rows in camera_rows.items()}}
 
 
 # --------------------------------------------------------------------------
@@ -614,6 +645,29 @@ def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: st
     if not isinstance(spec, TaskSpec):  # custom types the spec does not define come from the bags
         spec = TaskSpec.load(spec, bag_definitions=bag_definitions(bags))
     say = progress or (lambda _: None)
+    output = Path(output)
+    # Cameras: decoded on a thread pool, frames kept in a scratch folder beside the output until written.
+    scratch = output.with_name(f".{output.name}.frames-{os.getpid()}")
+    pool = None
+    try:
+        decoding = None
+        if spec.cameras:
+            shutil.rmtree(scratch, ignore_errors=True)
+            scratch.mkdir(parents=True)
+            pool, workers = frames.decode_pool()
+            decoding = (pool, workers, scratch)
+        return _ingest(bags, expert_bags, spec, output, say, recover, decoding)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _ingest(bags: list[Path], expert_bags: list[Path], spec: TaskSpec, output: Path, say: Callable[[str], None],
+            recover: bool, decoding: tuple | None) -> dict:
+    gatherer = frames.FrameGatherer(spec.cameras, decoding[2]) if decoding else None
+    camera_stats: dict[str, list[dict]] = {c.name: [] for c in spec.cameras}
+    sources: dict[str, tuple[tuple[int, int], Path]] = {}
     columns: dict[str, list[np.ndarray]] = {k: [] for k in
                                             ("observations", "actions", "rewards", "terminals", "timeouts", "stale", "timestamps")}
     episodes, provenance, counts, recovered = [], [], Counts(), []
@@ -622,7 +676,14 @@ def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: st
     for b, path in enumerate(bags):
         # Bags without embedded definitions (older sqlite3) fall back to Jazzy's, pinned.
         with _gc_paused():
-            bag = BagReader(path, spec, msgtypes.store_with(spec.custom_types()), recover).read()
+            bag = BagReader(path, spec, msgtypes.store_with(spec.custom_types()), recover, decoding).read()
+        for stream in bag.cameras:
+            first = sources.setdefault(stream.cam.name, (stream.source, path))
+            if first[0] != stream.source:
+                raise IngestError(f"bag {path}: camera {stream.cam.name}: topic {stream.cam.topic} images are "
+                                  f"{stream.source[0]}x{stream.source[1]}, bag {first[1]}'s "
+                                  f"{first[0][0]}x{first[0][1]}; one camera must keep its size across the bags")
+        readers = {s.cam.name: frames.RowReader(s.path) for s in bag.cameras}
         counts.add(bag.counts)
         if bag.recovered is not None:
             recovered.append({"bag": str(path), **bag.recovered, "messages_read": sum(bag.message_counts.values())})
@@ -639,11 +700,17 @@ def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: st
                 continue
             for k in columns:
                 columns[k].append(ep[k])
+            for stream in bag.cameras:
+                gatherer.add(stream, readers[stream.cam.name], ep["camera_rows"][stream.cam.name])
             n = len(ep["rewards"])
             label = "expert" if path in expert_bags else span.label
             episodes.append(EpisodeInfo(len(episodes), start, n, label, float(ep["rewards"].sum()), span.outcome,
                                         span.source, span.seed, str(path)))
             start += n
+        for stream in bag.cameras:
+            readers[stream.cam.name].close()
+            stream.path.unlink()
+            camera_stats[stream.cam.name].append(stream.stats)
         say(f"bag {b + 1}/{len(bags)} {path}: {len(episodes) - n_before} episode(s)")
     if not episodes:
         raise IngestError(f"no episode with transitions in {len(bags)} bag(s): check the episode markers and topics "
@@ -652,8 +719,26 @@ def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: st
     report = make_report(spec, episodes, counts, rates, len(bags))
     if recovered:
         report["recovered"] = recovered
-    write_dataset(output, spec, arrays, episodes, provenance, report)
+    if spec.cameras:
+        report["cameras"] = {c.name: camera_report(c, camera_stats[c.name]) for c in spec.cameras}
+    write_dataset(output, spec, arrays, episodes, provenance, report, gatherer.close() if gatherer else None)
     return report
+
+
+def camera_report(cam, per_bag: list[dict]) -> dict:
+    """One camera's figures over the bags: sums of counts, the median of rates."""
+    def total(key: str) -> int:
+        return int(sum(s.get(key, 0) for s in per_bag))
+
+    frames_n = total("frames")
+    decode_s = float(sum(s["decode_s"] for s in per_bag))
+    rates = [s["rate_hz"] for s in per_bag if s["rate_hz"] is not None]
+    return {"topic": cam.topic, "shape": list(cam.shape), "source": per_bag[0]["source"],
+            "rate_hz": float(np.median(rates)) if rates else None, "expected_rate_hz": cam.rate_hz,
+            "frames": frames_n, "dropped": total("dropped"), "late": total("late"),
+            "stale_samples": total("stale_samples"), "out_of_order": total("out_of_order"),
+            "duplicates": total("duplicates"), "decode_s": round(decode_s, 3),
+            "decode_ms_per_frame": round(1e3 * decode_s / max(frames_n, 1), 3)}
 
 
 def make_report(spec: TaskSpec, episodes: list[EpisodeInfo], counts: Counts, rates: dict, n_bags: int) -> dict:
@@ -682,6 +767,11 @@ def format_report(report: dict) -> str:
     lines.append("dropped/repaired: " + (", ".join(f"{k} {v}" for k, v in nonzero.items()) or "nothing"))
     lines.append(f"topic rates (spec {r['spec_rate_hz']:g} Hz): "
                  + ", ".join(f"{t} {v:.1f} Hz" if v else f"{t} n/a" for t, v in r["rates_hz"].items()))
+    for name, c in r.get("cameras", {}).items():
+        rate = f"{c['rate_hz']:.1f} Hz" if c["rate_hz"] else "rate n/a"
+        lines.append(f"camera {name} ({c['topic']}, {c['source']} -> {'x'.join(map(str, c['shape']))}): {rate}, "
+                     f"{c['frames']} frames, dropped {c['dropped']}, late {c['late']}, stale samples "
+                     f"{c['stale_samples']}, decode {c['decode_ms_per_frame']:.2f} ms/frame")
     for rec in r.get("recovered", []):
         lost = (f"{rec['file_bytes'] - rec['intact_bytes']} of {rec['file_bytes']} bytes of {rec['file']} lost"
                 if "intact_bytes" in rec else "rows not committed before the stop are lost (not countable)")
