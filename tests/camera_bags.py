@@ -96,3 +96,50 @@ def write_camera_bag(path, storage="mcap", steps=STEPS, skip=(), late_ns=None, s
         bag.write(topic, log, cdr)
     bag.close()
     return path
+
+
+IMAGE_TASK_SPEC = """
+version: 1
+task: blob_reacher
+rate_hz: 10
+observation:
+  - topic: /joint_states
+    type: sensor_msgs/msg/JointState
+    joints: [a, b]
+  - image: {name: front, topic: /camera/front, type: sensor_msgs/msg/Image, height: 12, width: 12, channels: rgb}
+action:
+  topic: /cmd
+  type: std_msgs/msg/Float64MultiArray
+  size: 2
+  low: [-1, -1]
+  high: [1, 1]
+episodes: {from: per_bag}
+"""
+
+
+def image_dataset(path, episodes=6, length=30, labelled=2, seed=0):
+    """A dataset (written and loaded like ingest's) where only the image tells the action: a bright
+    blob at a random place; the expert's action is its column and row in [-0.8, 0.8], the others'
+    random; the vector is noise. (Two action dimensions: with one, stacked.StackedLinear takes another
+    kernel for a single seed than for several, and seeds differ in the last bits.)"""
+    from oil_nodes.dataset import Dataset, EpisodeInfo, write_dataset
+    from oil_nodes.spec import TaskSpec
+
+    spec = TaskSpec.from_yaml(IMAGE_TASK_SPEC)
+    rng = np.random.default_rng(seed)
+    n = episodes * length
+    cols, rows = rng.integers(1, 11, n), rng.integers(1, 11, n)
+    frames = np.full((n, 12, 12, 3), 20, np.uint8)
+    for i, (c, r) in enumerate(zip(cols, rows)):
+        frames[i, r - 1:r + 2, c - 1:c + 2] = (250, 200, 50)
+    expert = np.repeat(np.arange(episodes) < episodes // 2, length)
+    place = 0.8 * (np.stack([cols, rows], 1) - 5.5) / 4.5
+    actions = np.where(expert[:, None], place, rng.uniform(-1, 1, (n, 2)))
+    arrays = dict(observations=rng.normal(size=(n, 2)), actions=actions, rewards=np.where(expert, 1.0, 0.0),
+                  terminals=np.zeros(n, bool), timeouts=np.tile(np.r_[np.zeros(length - 1, bool), True], episodes),
+                  stale=np.zeros(n, bool), timestamps=np.arange(n, dtype=np.int64) * 100_000_000)
+    eps = [EpisodeInfo(i, i * length, length, "expert" if i < labelled else "unlabelled",
+                       float(arrays["rewards"][i * length:(i + 1) * length].sum()), "truncated")
+           for i in range(episodes)]
+    write_dataset(path, spec, arrays, eps, frames={"front": frames})
+    return Dataset.load(path)

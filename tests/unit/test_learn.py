@@ -377,18 +377,36 @@ def test_bcnd_reweights_towards_the_mode():
 # --------------------------------------------------------------------------
 # Resume: stopped, saved, loaded into a new instance, finished == uninterrupted.
 
+IMAGE_OPTIONS = {"encoder_channels": (4, 4), "encoder_keypoints": 3, "shift_pad": 2}  # tiny, for speed
 RESUME_CASES = [
     (bc.BC, {"steps": 40, "hidden": (16, 16), "batch_size": 32}, [17]),
     (coil.COIL, {"num_trajectories": 2, "loops_per_trajectory": 4, "pretrain_steps": 5, "hidden": (16,),
                  "batch_size": 32, "alpha": 0.3, "fixed_std": 1.0}, [3, 11, 21, 30]),  # pretrain, mid-stage, between stages
     (dwbc.DWBC, {"steps": 30, "d_update_every": 7, "hidden": (16,), "batch_size": 32}, [13]),
     (bcnd.BCND, {"members": 2, "iterations": 2, "steps_per_iteration": 8, "hidden": (8,), "batch_size": 16}, [5, 11]),
+    # Image observations (a camera beside the vector): the encoder, the random shift's draws, the frame reads
+    (bc.BC, {"steps": 12, "hidden": (8,), "batch_size": 8, **IMAGE_OPTIONS}, [5]),
+    (coil.COIL, {"num_trajectories": 1, "loops_per_trajectory": 3, "pretrain_steps": 2, "hidden": (8,),
+                 "batch_size": 8, "fixed_std": 1.0, **IMAGE_OPTIONS}, [1, 4]),
+    (dwbc.DWBC, {"steps": 10, "d_update_every": 3, "hidden": (8,), "batch_size": 8, **IMAGE_OPTIONS}, [4]),
+    (bcnd.BCND, {"members": 2, "iterations": 2, "steps_per_iteration": 4, "hidden": (8,), "batch_size": 8,
+                 **IMAGE_OPTIONS}, [3, 6]),
 ]
+RESUME_IDS = [c[0].name + ("_images" if "shift_pad" in c[1] else "") for c in RESUME_CASES]
 
 
-@pytest.mark.parametrize("cls,cfg,stops", RESUME_CASES, ids=[c[0].name for c in RESUME_CASES])
-def test_resume_is_bit_for_bit(cls, cfg, stops):
-    ds = synthetic(labelled=2, returns=[3, 1, 4, 1, 5, 9, 2, 6, 5])
+def case_dataset(cfg, tmp_path):
+    """The synthetic vector dataset, or with image options the camera one (tests/camera_bags.py)."""
+    if "shift_pad" in cfg:
+        from camera_bags import image_dataset
+
+        return image_dataset(tmp_path / "images.oilds")
+    return synthetic(labelled=2, returns=[3, 1, 4, 1, 5, 9, 2, 6, 5])
+
+
+@pytest.mark.parametrize("cls,cfg,stops", RESUME_CASES, ids=RESUME_IDS)
+def test_resume_is_bit_for_bit(cls, cfg, stops, tmp_path):
+    ds = case_dataset(cfg, tmp_path)
     full = cls(ds, cfg, seed=3)
     expected = full.run()
     algo = cls(ds, cfg, seed=3)

@@ -10,6 +10,14 @@ the dataset (id, sha256, path), training metrics, and for a resumable
 checkpoint the algorithm's loop state. safetensors stores raw tensors and a
 JSON header only, so loading runs no code from the file (unlike pickle, which
 ``torch.load`` uses). Written under a temporary name and renamed into place.
+
+A policy of a task with cameras has its image encoder's configuration in its
+architecture (``policy_config["encoder"]``: the cameras' names and shapes,
+the conv widths, the keypoints); it acts on the vector and each camera's
+frame, as ``oil_nodes.camera.preprocess`` makes them::
+
+    checkpoint.act(vector, {"front": frame})          # frame: cam.shape, cam.dtype
+    checkpoint.act_batch(vectors, {"front": frames})  # frames: [B, *cam.shape]
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ from safetensors.torch import load_file, save_file
 
 from oil_nodes.learn.policy import build_policy
 from oil_nodes.learn.preprocessing import ActionScaler, Normalizer
+from oil_nodes.learn.vision import flat_observation
 from oil_nodes.spec import TaskSpec
 
 FORMAT = "oil-checkpoint"
@@ -173,22 +182,38 @@ class Checkpoint:
 
     # ---- acting -------------------------------------------------------------------
 
-    def _normalized(self, obs: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(self.normalizer.normalize(np.asarray(obs, dtype=np.float64)),
-                               dtype=torch.float32, device=self.device)
+    @property
+    def cameras(self) -> list[str]:
+        """The cameras the policy sees (their frames go beside the vector), in spec order."""
+        return [c.name for c in self.spec.cameras]
 
-    def act_batch(self, obs: np.ndarray) -> np.ndarray:
-        """[B, obs_dim] -> [B, action_dim] deterministic actions within the limits."""
+    def _normalized(self, obs: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> torch.Tensor:
+        x = torch.as_tensor(self.normalizer.normalize(np.asarray(obs, dtype=np.float64)),
+                            dtype=torch.float32, device=self.device)
+        encoder = getattr(self.policy, "encoder", None)
+        if encoder is None:
+            if frames:
+                raise ValueError(f"checkpoint {self.path}: the policy sees no camera, frames given for {sorted(frames)}")
+            return x
+        try:
+            return flat_observation(x, frames or {}, encoder.config)
+        except ValueError as exc:
+            raise ValueError(f"checkpoint {self.path}: {exc}") from None
+
+    def act_batch(self, obs: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
+        """[B, obs_dim] (and each camera's [B, H, W, C] frames) -> [B, action_dim]
+        deterministic actions within the limits."""
         with torch.no_grad():
-            unit = self.policy.act(self._normalized(obs)).double().cpu().numpy()
+            unit = self.policy.act(self._normalized(obs, frames)).double().cpu().numpy()
         return np.clip(self.scaler.from_unit(unit), self.low, self.high)
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        return self.act_batch(np.asarray(obs, dtype=np.float64).reshape(1, -1))[0]
+    def act(self, obs: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
+        """One observation vector (and {camera: frame}) -> the action."""
+        return self.act_batch(np.asarray(obs, dtype=np.float64).reshape(1, -1), frames)[0]
 
-    def log_prob(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    def log_prob(self, obs: np.ndarray, actions: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
         """log pi(a|s) of spec-unit actions, [B]."""
         with torch.no_grad():
             unit = torch.as_tensor(self.scaler.to_unit(np.asarray(actions, dtype=np.float64)),
                                    dtype=torch.float32, device=self.device)
-            return self.policy.log_prob(self._normalized(obs), unit).double().cpu().numpy()
+            return self.policy.log_prob(self._normalized(obs, frames), unit).double().cpu().numpy()

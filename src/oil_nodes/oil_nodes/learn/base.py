@@ -30,6 +30,7 @@ from oil_nodes.learn.config import ConfigBase
 from oil_nodes.learn.data import TransitionData
 from oil_nodes.learn.preprocessing import ActionScaler, Normalizer
 from oil_nodes.learn.stacked import Adam, Stack
+from oil_nodes.learn.vision import encoder_config
 
 
 def seeded_init(seed: int, build: Callable[[], nn.Module]) -> nn.Module:
@@ -132,7 +133,10 @@ class AlgorithmBase:
         self.dataset_id = getattr(dataset, "id", "")
         self.normalizer = self._make_normalizer(dataset)
         self.scaler = ActionScaler.from_spec(dataset.spec)
-        self.data = TransitionData(dataset, self.normalizer, self.scaler, self.device)
+        cameras = tuple(getattr(dataset.spec, "cameras", ()))
+        self.encoder = encoder_config(cameras, self.normalizer.dim, config)  # None without cameras
+        self.data = TransitionData(dataset, self.normalizer, self.scaler, self.device,
+                                   getattr(config, "shift_pad", 0) if cameras else 0)
         if self.data.num_episodes == 0 or len(self.data) == 0:
             raise ValueError(f"{self.name}: the dataset has no transitions")
         self.generators = [torch.Generator(device=self.device) for _ in self.seeds]
@@ -272,6 +276,8 @@ class AlgorithmBase:
             raise ValueError(f"{self.name}: the state was trained on dataset {meta.get('dataset_id')!r}, "
                              f"this run has dataset {self.dataset_id!r}")
         mine, theirs = self.config.to_dict(), dict(meta.get("config", {}))
+        # An option newer than the state (the image encoder's) was its default then.
+        theirs = {**{k: v for k, v in self.Config().to_dict().items() if k not in theirs}, **theirs}
         diff = sorted(key for key in set(mine) | set(theirs) if key != "log_every" and mine.get(key) != theirs.get(key))
         if diff:
             raise ValueError(f"{self.name}: the state was made with another configuration "

@@ -27,16 +27,17 @@ import torch
 from torch import Tensor, nn
 
 from oil_nodes.learn.base import AlgorithmBase, nll
-from oil_nodes.learn.config import ConfigBase, check, check_choice
+from oil_nodes.learn.config import check, check_choice
 from oil_nodes.learn.data import top_fraction
 from oil_nodes.learn.policy import TanhGaussianPolicy
 from oil_nodes.learn.stacked import Adam, Stack
+from oil_nodes.learn.vision import VisionConfig
 
 VARIANTS = ("all", "expert", "topk")
 
 
 @dataclass
-class Config(ConfigBase):
+class Config(VisionConfig):
     variant: str = "all"  # "all" | "expert" | "topk"
     top_percent: float = 10.0  # variant "topk": the best top_percent% of episodes by return
     steps: int = 10_000  # gradient steps (COIL code's BC: ~100k on D4RL; our corpora hold 1.5k-5k transitions)
@@ -89,7 +90,8 @@ class BC(AlgorithmBase):
             ids = top_fraction(d.returns, d.episode_ids(), c.top_percent)
         self.episodes = [int(i) for i in ids]
         self.index = d.index(ids)
-        self.policies = self._stack(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std), salt=1)
+        self.policies = self._stack(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std,
+                                                                  encoder=self.encoder), salt=1)
         self.optimizer = self._adam(self.policies, c.lr, c.betas, c.weight_decay)
 
     def _stacks(self) -> dict[str, Stack]:

@@ -65,13 +65,14 @@ import torch
 from torch import Tensor
 
 from oil_nodes.learn.base import AlgorithmBase, seeded_init
-from oil_nodes.learn.config import ConfigBase, check, check_choice
+from oil_nodes.learn.config import check, check_choice
 from oil_nodes.learn.policy import EnsembleTanhGaussianPolicy
 from oil_nodes.learn.stacked import Adam, Stack
+from oil_nodes.learn.vision import VisionConfig
 
 
 @dataclass
-class Config(ConfigBase):
+class Config(VisionConfig):
     members: int = 5  # K
     iterations: int = 2  # M: the first is plain BC of each member on its D^k, then one reweighted round
     steps_per_iteration: int = 2_000  # L: gradient steps of every member per iteration
@@ -151,7 +152,8 @@ class BCND(AlgorithmBase):
 
     def _build(self) -> EnsembleTanhGaussianPolicy:
         c, d = self.config, self.data
-        return EnsembleTanhGaussianPolicy(d.obs_dim, d.act_dim, c.members, c.hidden, c.fixed_std, act_mode=c.act_mode)
+        return EnsembleTanhGaussianPolicy(d.obs_dim, d.act_dim, c.members, c.hidden, c.fixed_std, act_mode=c.act_mode,
+                                          encoder=self.encoder)
 
     def _stacks(self) -> dict[str, Stack]:
         return {"policy": self.policies}
@@ -184,7 +186,9 @@ class BCND(AlgorithmBase):
         pos = torch.minimum((r * sizes).long(), sizes - 1)
         pick = self.subset_table.gather(1, pos)
         weight = self.member_weights.gather(1, pick.view(K, M * c.batch_size)).view(K * M, c.batch_size)
-        return self.data.obs[pick], self.data.act[pick], weight
+        # Each seed's M x N rows get the random shift from that seed's generator.
+        obs = self.data.observations(pick.view(K, M * c.batch_size), self.generators).view(K * M, c.batch_size, -1)
+        return obs, self.data.act[pick], weight
 
     @torch.no_grad()
     def _update_weights(self) -> list[dict[str, float]]:
@@ -195,8 +199,9 @@ class BCND(AlgorithmBase):
         idx = self.all_index
         jac = c.weight_space == "action"
         logp = []
-        for i in range(0, idx.numel(), 65536):
-            obs, act = self.data.obs[idx[i:i + 65536]], self.data.act[idx[i:i + 65536]]
+        chunk = self.data.chunk_size(65536, K * M)
+        for i in range(0, idx.numel(), chunk):
+            obs, act = self.data.obs[idx[i:i + chunk]], self.data.act[idx[i:i + chunk]]
             member = policy.member_log_prob(obs.unsqueeze(0).expand(K * M, -1, -1),
                                             act.unsqueeze(0).expand(K * M, -1, -1), jac)  # [K x M, n]
             logp.append(torch.logsumexp(member.view(K, M, -1), 1) - math.log(M))  # each seed's mixture

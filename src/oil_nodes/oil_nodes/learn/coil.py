@@ -78,11 +78,12 @@ from torch import Tensor
 
 from oil_nodes.learn.base import AlgorithmBase
 from oil_nodes.learn.bc import bc_update
-from oil_nodes.learn.config import ConfigBase, check, check_choice
+from oil_nodes.learn.config import check, check_choice
 from oil_nodes.learn.data import TransitionData
 from oil_nodes.learn.policy import TanhGaussianPolicy, tanh_gaussian_log_prob
 from oil_nodes.learn.preprocessing import Normalizer
 from oil_nodes.learn.stacked import Adam, Stack
+from oil_nodes.learn.vision import VisionConfig
 
 CODE_QUANTILE = 0.9545  # the code's t_list[2]: the "2-sigma" level
 
@@ -114,7 +115,7 @@ stages, a high filter), try filter_update "epoch"."""
 
 
 @dataclass
-class Config(ConfigBase):
+class Config(VisionConfig):
     num_trajectories: int = 1  # N: trajectories picked per stage (code specs: 1-10 on MuJoCo)
     loops_per_trajectory: int = 200  # L: L x N gradient steps per stage (code specs: 50-800)
     alpha: float = 0.1  # return filter rate, V <- (1 - alpha) V + alpha min R (code specs: 0.1-0.2)
@@ -201,6 +202,7 @@ def neighbouring_scores(policy: torch.nn.Module, data: TransitionData, episode_i
     index, seg, lengths = data.segments(episode_ids)
     was_training = policy.training
     policy.eval()
+    chunk = data.chunk_size(chunk, getattr(policy, "members", 1))
     logp = torch.cat([_step_log_likelihood(policy, data.obs[index[i:i + chunk]], data.act[index[i:i + chunk]], jacobian)
                       for i in range(0, index.numel(), chunk)])
     policy.train(was_training)
@@ -218,7 +220,7 @@ class COIL(AlgorithmBase):
         super().__init__(dataset, config, device, seed, seeds)
         c, d = self.config, self.data
         self.policies = self._stack(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std,
-                                                               init=c.policy_init), salt=1)
+                                                               init=c.policy_init, encoder=self.encoder), salt=1)
         self.optimizer = self._adam(self.policies, c.lr, c.betas, c.weight_decay)
         self.all_index = d.index(d.episode_ids())
         pool = [int(i) for i in d.episode_ids()]

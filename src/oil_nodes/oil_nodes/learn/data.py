@@ -1,6 +1,13 @@
 """The dataset on the device: ``TransitionData`` (every transition as float32
 tensors, the episode table beside them) and minibatches drawn from it with
-each seed's own ``torch.Generator``."""
+each seed's own ``torch.Generator``.
+
+With cameras, the frames stay in the dataset's memory-mapped files: ``obs``
+is then a ``FlatObservations``, which indexed by transitions gives the flat
+observations (``vision``: the normalised vector, then each camera's pixels)
+of those rows only, reading their frames from the files; the minibatches of
+``sample``/``sample_members`` get DrQ's random shift from the same generator
+that drew them (a resumed or batched run draws exactly the same)."""
 
 from __future__ import annotations
 
@@ -12,13 +19,55 @@ import torch
 from torch import Tensor
 
 from oil_nodes.learn.preprocessing import ActionScaler, Normalizer
+from oil_nodes.learn.vision import random_shift
+
+MEMORY_BUDGET = 1 << 28  # bytes of flat observations evaluated at once (COIL scores, BCND weights, DWBC's d)
+
+
+class FlatObservations:
+    """Flat observations by transition index, frames read from the dataset's files for those rows only."""
+
+    def __init__(self, vector: Tensor, frames: Sequence[Any], shapes: Sequence[tuple[int, ...]]):
+        self.vector, self.frames, self.shapes = vector, list(frames), [tuple(s) for s in shapes]
+        self.device = vector.device
+        width = vector.shape[1] + sum(int(np.prod(s)) for s in self.shapes)
+        self.shape = (vector.shape[0], width)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def camera_frames(self, pick: Tensor) -> list[Tensor]:
+        """Each camera's frames of transitions ``pick`` (any shape): float32 [*pick.shape, H, W, C]."""
+        rows = pick.reshape(-1).cpu().numpy()
+        unique, inverse = np.unique(rows, return_inverse=True)  # each row read once, in file order
+        out = []
+        for store, shape in zip(self.frames, self.shapes):
+            block = np.asarray(store[unique])[inverse].astype(np.float32)
+            out.append(torch.from_numpy(block).to(self.device).view(*pick.shape, *shape))
+        return out
+
+    def take(self, pick: Tensor, generators: Sequence[torch.Generator] | None = None, pad: int = 0) -> Tensor:
+        """Flat observations [*pick.shape, width]; with ``generators`` (one per row of
+        ``pick``'s first dimension), each row's images randomly shifted by its generator."""
+        parts = [self.vector[pick]]
+        for images in self.camera_frames(pick):
+            if generators is not None and pad > 0:
+                flat = images.reshape(len(generators), -1, *images.shape[-3:])
+                images = torch.stack([random_shift(flat[k], pad, g) for k, g in enumerate(generators)])
+            parts.append(images.reshape(*pick.shape, -1))
+        return torch.cat(parts, -1)
+
+    def __getitem__(self, pick: Tensor) -> Tensor:
+        return self.take(torch.as_tensor(pick, device=self.device))
+
 
 class TransitionData:
     """Every transition of a dataset on ``device``: ``obs`` [N, obs_dim]
     normalised, ``act`` [N, act_dim] in [-1, 1] (float32), plus the episode
     table as NumPy (start, length, return, label)."""
 
-    def __init__(self, dataset: Any, normalizer: Normalizer, scaler: ActionScaler, device: torch.device):
+    def __init__(self, dataset: Any, normalizer: Normalizer, scaler: ActionScaler, device: torch.device,
+                 shift_pad: int = 0):
         obs = np.asarray(dataset.observations, dtype=np.float64)
         act = np.asarray(dataset.actions, dtype=np.float64)
         if obs.ndim != 2 or act.ndim != 2 or len(obs) != len(act):
@@ -30,6 +79,16 @@ class TransitionData:
             raise ValueError("dataset: observations or actions are not finite")
         self.device = device
         self.obs = torch.as_tensor(normalizer.normalize(obs), dtype=torch.float32, device=device)
+        self.vector_dim = int(obs.shape[1])
+        self.cameras = tuple(getattr(dataset.spec, "cameras", ()))
+        self.shift_pad = int(shift_pad)
+        if self.cameras:
+            stores = [dataset.frames(c.name) for c in self.cameras]
+            for cam, store in zip(self.cameras, stores):
+                if tuple(store.shape) != (len(obs), *cam.shape):
+                    raise ValueError(f"dataset: camera {cam.name} has frames {tuple(store.shape)}, "
+                                     f"expected {(len(obs), *cam.shape)}")
+            self.obs = FlatObservations(self.obs, stores, [c.shape for c in self.cameras])
         self.act = torch.as_tensor(scaler.to_unit(act), dtype=torch.float32, device=device)
         eps = list(dataset.episodes)
         self.starts = np.array([e.start for e in eps], dtype=np.int64)
@@ -72,10 +131,22 @@ class TransitionData:
         """Transition indices [M] of the episodes ``episode_ids``."""
         return self.segments(episode_ids)[0]
 
+    def chunk_size(self, default: int, copies: int = 1) -> int:
+        """Transitions evaluated at once: ``default``, fewer when flat observations
+        (``copies`` of each) would pass MEMORY_BUDGET."""
+        return max(1, min(default, MEMORY_BUDGET // (4 * self.obs_dim * copies)))
+
+    def observations(self, pick: Tensor, generators: Sequence[torch.Generator] | None = None) -> Tensor:
+        """Observations of transitions ``pick``; a training batch's (``generators``:
+        one per row of ``pick``) get the random shift with images."""
+        if not self.cameras:
+            return self.obs[pick]
+        return self.obs.take(pick, generators, self.shift_pad)
+
     def sample(self, index: Tensor, batch_size: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
         """A minibatch drawn uniformly with replacement from the transitions ``index``."""
         pick = index[torch.randint(index.numel(), (batch_size,), generator=generator, device=self.device)]
-        return self.obs[pick], self.act[pick]
+        return self.observations(pick.unsqueeze(0), [generator])[0], self.act[pick]
 
     def sample_members(self, indices: Sequence[Tensor], batch_size: int,
                        generators: Sequence[torch.Generator]) -> tuple[Tensor, Tensor]:
@@ -85,7 +156,7 @@ class TransitionData:
         picks = [index[torch.randint(index.numel(), (batch_size,), generator=g, device=self.device)]
                  for index, g in zip(indices, generators)]
         pick = torch.stack(picks)
-        return self.obs[pick], self.act[pick]
+        return self.observations(pick, generators), self.act[pick]
 
 
 def top_fraction(returns: np.ndarray, ids: np.ndarray, percent: float) -> np.ndarray:

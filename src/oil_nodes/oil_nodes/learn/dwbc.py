@@ -60,9 +60,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from oil_nodes.learn.base import AlgorithmBase
-from oil_nodes.learn.config import ConfigBase, check, check_choice
+from oil_nodes.learn.config import check, check_choice
 from oil_nodes.learn.policy import TanhGaussianPolicy
 from oil_nodes.learn.stacked import Adam, Stack
+from oil_nodes.learn.vision import ConvEncoder, VisionConfig
 
 LOG_PI_MIN, LOG_PI_MAX = -20.0, 10.0  # code: LOG_PI_NORM_MIN / MAX
 
@@ -102,7 +103,7 @@ like the 3 labelled episodes that fall."""
 
 
 @dataclass
-class Config(ConfigBase):
+class Config(VisionConfig):
     alpha: float = 7.5  # code: 7.5 in run_dwbc.sh for every setting
     eta: float = 0.5  # the class prior of the PU objective
     steps: int = 10_000  # policy gradient steps (code: 5e5 on D4RL; our corpora hold 1.5k-5k transitions)
@@ -151,23 +152,29 @@ class Discriminator(nn.Module):
     """
 
     def __init__(self, obs_dim: int, act_dim: int, clip: Sequence[float] | None = (0.1, 0.9),
-                 logpi_per_dim: bool = True, logpi_normalize: bool = True):
+                 logpi_per_dim: bool = True, logpi_normalize: bool = True, encoder: dict[str, Any] | None = None):
         super().__init__()
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
+        # With cameras: its own encoder of the policy's shape, so it sees the same kind of observation features.
+        self.encoder = ConvEncoder(encoder) if encoder else None
+        features = self.encoder.out_dim if self.encoder else self.obs_dim
         self.logpi_per_dim, self.logpi_normalize = bool(logpi_per_dim), bool(logpi_normalize)
         self.clip = (1e-6, 1.0 - 1e-6) if clip is None else (float(clip[0]), float(clip[1]))
-        self.fc1_1 = nn.Linear(self.obs_dim + self.act_dim, 128)
+        self.fc1_1 = nn.Linear(features + self.act_dim, 128)
         self.fc1_2 = nn.Linear(self.act_dim if self.logpi_per_dim else 1, 128)
         self.fc2 = nn.Linear(256, 256)
         self.fc3 = nn.Linear(256, 1)
 
     def config(self) -> dict[str, Any]:
-        return {"obs_dim": self.obs_dim, "act_dim": self.act_dim, "clip": list(self.clip),
-                "logpi_per_dim": self.logpi_per_dim, "logpi_normalize": self.logpi_normalize}
+        out = {"obs_dim": self.obs_dim, "act_dim": self.act_dim, "clip": list(self.clip),
+               "logpi_per_dim": self.logpi_per_dim, "logpi_normalize": self.logpi_normalize}
+        return {**out, "encoder": self.encoder.config} if self.encoder else out
 
     def logit(self, obs_n: Tensor, act_unit: Tensor, log_pi_per_dim: Tensor) -> Tensor:
         """[B]: log(d / (1 - d)) before the sigmoid and the clip."""
         f = logpi_features(log_pi_per_dim, self.logpi_per_dim, self.logpi_normalize)
+        if self.encoder is not None:
+            obs_n = self.encoder(obs_n)
         h = torch.cat([F.relu(self.fc1_1(torch.cat([obs_n, act_unit], -1)), inplace=True),
                        F.relu(self.fc1_2(f), inplace=True)], -1)
         return self.fc3(F.relu(self.fc2(h), inplace=True)).squeeze(-1)
@@ -230,9 +237,10 @@ class DWBC(AlgorithmBase):
             raise ValueError("dwbc: every episode is labelled expert (D_o is empty); use bc")
         self.index_e = d.index(self.expert_episodes)
         self.index_o = d.index(self.unlabelled_episodes)
-        self.policies = self._stack(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std), salt=1)
+        self.policies = self._stack(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std,
+                                                                  encoder=self.encoder), salt=1)
         self.discriminators = self._stack(lambda: Discriminator(d.obs_dim, d.act_dim, c.d_clip, c.logpi_per_dim,
-                                                                c.logpi_normalize), salt=2)
+                                                                c.logpi_normalize, self.encoder), salt=2)
         self.policy_optimizer = self._adam(self.policies, c.lr, c.betas, c.weight_decay)
         self.discriminator_optimizer = self._adam(self.discriminators, c.d_lr, c.betas)
 
@@ -313,17 +321,21 @@ class DWBC(AlgorithmBase):
         policy with its own ``normalizer`` sees the observations normalised its way)."""
         policy = self.member_module("policy", k) if policy is None else policy
         discriminator = self.member_module("discriminator", k)
-        obs, act = self.data.obs[index], self.data.act[index]
-        obs_pi = obs
-        if normalizer is not None:  # back to raw observations, then the candidate's normalisation
-            scale = torch.as_tensor(self.normalizer.std + self.normalizer.eps, dtype=obs.dtype, device=obs.device)
-            raw = obs * scale + torch.as_tensor(self.normalizer.mean, dtype=obs.dtype, device=obs.device)
-            obs_pi = normalizer.normalize(raw)
         was = policy.training
         policy.eval()
-        log_pi = policy.log_prob_per_dim(obs_pi, act)
+        out = []
+        chunk = self.data.chunk_size(1 << 30)
+        vd = self.data.vector_dim
+        for i in range(0, index.numel(), chunk):
+            obs, act = self.data.obs[index[i:i + chunk]], self.data.act[index[i:i + chunk]]
+            obs_pi = obs
+            if normalizer is not None:  # back to raw observations, then the candidate's normalisation (the vector's)
+                scale = torch.as_tensor(self.normalizer.std + self.normalizer.eps, dtype=obs.dtype, device=obs.device)
+                raw = obs[..., :vd] * scale + torch.as_tensor(self.normalizer.mean, dtype=obs.dtype, device=obs.device)
+                obs_pi = torch.cat([normalizer.normalize(raw), obs[..., vd:]], -1)
+            out.append(discriminator(obs, act, policy.log_prob_per_dim(obs_pi, act)))
         policy.train(was)
-        return discriminator(obs, act, log_pi)
+        return torch.cat(out) if out else torch.zeros(0, device=self.device)
 
     def policy_score(self, policy: nn.Module | None = None, normalizer: Any = None) -> float:
         """The paper's offline policy selection: the mean of d over D_e with the

@@ -21,6 +21,11 @@ matmul per layer for all members) and is the mixture ``1/K sum_k pi_k``:
 BCND's policy. Every module here takes inputs with a leading member
 dimension as well (``[K, B, .]``) once ``stacked.Stack`` has batched it over
 seeds: nothing below depends on the rank of its inputs.
+
+With cameras, ``encoder`` (a ``vision.ConvEncoder`` config) puts a
+convolutional encoder per camera before the MLP: ``obs_dim`` is then the flat
+observation's (vector + pixels, see ``vision``), and the MLP takes the
+vector and the cameras' features. An ensemble's members each have their own.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from torch import Tensor, nn
 
 from oil_nodes.learn.gaussian import GaussianPolicy
 from oil_nodes.learn.preprocessing import ActionScaler, Normalizer
+from oil_nodes.learn.vision import ConvEncoder, flat_observation
 
 ACTION_EPS = 1e-7  # DWBC code: actions clipped to +-(1 - EPS) before atanh
 LOG_STD_BOUNDS = (-5.0, 2.0)  # DWBC code (rlkit/COIL: -20, 2)
@@ -84,6 +90,8 @@ def _rlkit_init(layers: Sequence[nn.Linear], heads: Sequence[nn.Linear]) -> None
 def _gaussian_head(net: nn.Module, h: Tensor) -> tuple[Tensor, Tensor]:
     """The hidden layers, then (mean, log_std) of the pre-tanh Gaussian; shared
     by the single policy and the ensemble (whose layers are batched)."""
+    if net.encoder is not None:
+        h = net.encoder(h)
     for layer in net.layers:
         h = F.relu(layer(h), inplace=True)  # in place: a linear layer's backward does not need its output
     mu = net.mu(h)
@@ -106,7 +114,7 @@ class TanhGaussianPolicy(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int] = (256, 256), fixed_std: float | None = None,
                  *, log_std_bounds: Sequence[float] = LOG_STD_BOUNDS, mean_clip: float | None = MEAN_CLIP,
-                 action_eps: float = ACTION_EPS, init: str = "torch"):
+                 action_eps: float = ACTION_EPS, init: str = "torch", encoder: dict[str, Any] | None = None):
         super().__init__()
         if fixed_std is not None and not fixed_std > 0:
             raise ValueError(f"fixed_std must be > 0 or None, got {fixed_std}")
@@ -119,7 +127,8 @@ class TanhGaussianPolicy(nn.Module):
         self.mean_clip = None if mean_clip is None else float(mean_clip)
         self.action_eps = float(action_eps)
         self.init = init
-        layers, d = [], self.obs_dim
+        self.encoder = ConvEncoder(encoder) if encoder else None
+        layers, d = [], self.encoder.out_dim if self.encoder else self.obs_dim
         for h in self.hidden:
             layers.append(nn.Linear(d, h))
             d = h
@@ -131,9 +140,10 @@ class TanhGaussianPolicy(nn.Module):
 
     def config(self) -> dict[str, Any]:
         """Constructor arguments (JSON-able); ``build_policy(config)`` rebuilds it."""
-        return {"kind": self.kind, "obs_dim": self.obs_dim, "act_dim": self.act_dim, "hidden": list(self.hidden),
-                "fixed_std": self.fixed_std, "log_std_bounds": list(self.log_std_bounds),
-                "mean_clip": self.mean_clip, "action_eps": self.action_eps, "init": self.init}
+        out = {"kind": self.kind, "obs_dim": self.obs_dim, "act_dim": self.act_dim, "hidden": list(self.hidden),
+               "fixed_std": self.fixed_std, "log_std_bounds": list(self.log_std_bounds),
+               "mean_clip": self.mean_clip, "action_eps": self.action_eps, "init": self.init}
+        return {**out, "encoder": self.encoder.config} if self.encoder else out
 
     def forward(self, obs_n: Tensor) -> tuple[Tensor, Tensor]:
         """(mean, log_std) of the pre-tanh Gaussian, each [B, act_dim]."""
@@ -182,7 +192,8 @@ class EnsembleTanhGaussianPolicy(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, members: int = 5, hidden: Sequence[int] = (256, 256),
                  fixed_std: float | None = None, *, log_std_bounds: Sequence[float] = LOG_STD_BOUNDS,
-                 mean_clip: float | None = MEAN_CLIP, action_eps: float = ACTION_EPS, act_mode: str = "mode"):
+                 mean_clip: float | None = MEAN_CLIP, action_eps: float = ACTION_EPS, act_mode: str = "mode",
+                 encoder: dict[str, Any] | None = None):
         super().__init__()
         if members < 1:
             raise ValueError(f"members must be >= 1, got {members}")
@@ -197,7 +208,8 @@ class EnsembleTanhGaussianPolicy(nn.Module):
         self.mean_clip = None if mean_clip is None else float(mean_clip)
         self.action_eps = float(action_eps)
         self.act_mode = act_mode
-        layers, d = [], self.obs_dim
+        self.encoder = ConvEncoder(encoder, members=self.members) if encoder else None
+        layers, d = [], self.encoder.out_dim if self.encoder else self.obs_dim
         for h in self.hidden:
             layers.append(_BatchedLinear(self.members, d, h))
             d = h
@@ -206,9 +218,10 @@ class EnsembleTanhGaussianPolicy(nn.Module):
         self.log_std = _BatchedLinear(self.members, d, self.act_dim) if self.fixed_std is None else None
 
     def config(self) -> dict[str, Any]:
-        return {"kind": self.kind, "obs_dim": self.obs_dim, "act_dim": self.act_dim, "members": self.members,
-                "hidden": list(self.hidden), "fixed_std": self.fixed_std, "log_std_bounds": list(self.log_std_bounds),
-                "mean_clip": self.mean_clip, "action_eps": self.action_eps, "act_mode": self.act_mode}
+        out = {"kind": self.kind, "obs_dim": self.obs_dim, "act_dim": self.act_dim, "members": self.members,
+               "hidden": list(self.hidden), "fixed_std": self.fixed_std, "log_std_bounds": list(self.log_std_bounds),
+               "mean_clip": self.mean_clip, "action_eps": self.action_eps, "act_mode": self.act_mode}
+        return {**out, "encoder": self.encoder.config} if self.encoder else out
 
     def forward(self, obs_n: Tensor) -> tuple[Tensor, Tensor]:
         """obs [B, obs_dim] (shared by the members) or [K, B, obs_dim] -> (mu, log_std), each [K, B, act_dim]."""
@@ -260,14 +273,18 @@ def build_policy(config: dict[str, Any]) -> nn.Module:
 
 
 def make_act_fn(policy: nn.Module, normalizer: Normalizer, scaler: ActionScaler,
-                device: str | torch.device = "cpu") -> Callable[[np.ndarray], np.ndarray]:
-    """obs (the spec's observation vector, NumPy) -> the deterministic action in
-    the spec's units and limits (what ``oil_nodes.sim.evaluate`` takes)."""
+                device: str | torch.device = "cpu") -> Callable[..., np.ndarray]:
+    """obs (the spec's observation vector, NumPy), and with cameras ``frames``
+    ({name: frame}), -> the deterministic action in the spec's units and limits
+    (what ``oil_nodes.sim.evaluate`` takes)."""
     device = torch.device(device)
+    encoder = getattr(policy, "encoder", None)
 
-    def act(obs: np.ndarray) -> np.ndarray:
+    def act(obs: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
         x = torch.as_tensor(normalizer.normalize(np.asarray(obs, dtype=np.float64).reshape(1, -1)),
                             dtype=torch.float32, device=device)
+        if encoder is not None:
+            x = flat_observation(x, frames or {}, encoder.config)
         with torch.no_grad():
             u = policy.act(x)[0].double().cpu().numpy()
         return scaler.from_unit(u)

@@ -8,7 +8,8 @@ its own seed) and builds ``Stack.module``: a copy of the first in which every
 through all K in one ``baddbmm`` per layer (the way CORL's
 ``VectorizedLinear`` holds an ensemble of critics). An ensemble layer
 (``policy._BatchedLinear``, already ``[M, in, out]``) is concatenated
-instead: K ensembles of M members become one of K x M. The rest of a
+instead: K ensembles of M members become one of K x M (convolutions the
+same way: ``vision.StackedConv2d``, ``vision.BatchedConv2d``). The rest of a
 network's forward (ReLU, clamps, concatenations on the last dimension, sums
 over it) does not depend on the rank of its inputs, so it runs unchanged.
 
@@ -42,6 +43,7 @@ import torch
 from torch import Tensor, nn
 
 from oil_nodes.learn.policy import _BatchedLinear
+from oil_nodes.learn.vision import BatchedConv2d, StackedConv2d
 
 
 class StackedLinear(nn.Module):
@@ -73,9 +75,14 @@ def _batched(modules: Sequence[nn.Module]) -> nn.Module:
     top = copy.deepcopy(modules[0])
     by_name = [dict(m.named_modules()) for m in modules]
     for name, sub in list(top.named_modules()):
-        if isinstance(sub, (nn.Linear, _BatchedLinear)):
+        if isinstance(sub, (nn.Linear, _BatchedLinear, nn.Conv2d, BatchedConv2d)):
             layers = [named[name] for named in by_name]
-            new = StackedLinear(layers) if isinstance(sub, nn.Linear) else _concatenated(layers)
+            if isinstance(sub, nn.Linear):
+                new = StackedLinear(layers)
+            elif isinstance(sub, nn.Conv2d):
+                new = StackedConv2d(layers)
+            else:  # an ensemble's layer: K ensembles of M are one of K x M
+                new = _concatenated(layers)
             parent_name, _, child = name.rpartition(".")
             parent = top.get_submodule(parent_name) if parent_name else top
             parent._modules[child] = new
