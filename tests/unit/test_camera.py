@@ -221,3 +221,28 @@ def test_spec_check_prints_each_camera(tmp_path, capsys):
     doc = json.loads(capsys.readouterr().out)
     assert doc["cameras"][1] == {"name": "wrist_depth", "shape": [32, 40, 1], "dtype": "uint16",
                                  "topic": "/wrist/depth", "type": COMPRESSED_IMAGE}
+
+
+def test_large_jpeg_is_decoded_smaller_with_the_same_result():
+    y, x = np.mgrid[0:480, 0:640]
+    big = np.stack([x * 255 // 640, y * 255 // 480, (x // 40 + y // 40) % 2 * 200], -1).astype(np.uint8)
+    data = cv2.imencode(".jpg", np.ascontiguousarray(big[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    from oil_nodes.camera import jpeg_size
+    assert jpeg_size(np.frombuffer(data, np.uint8)) == (480, 640)
+    msg = SimpleNamespace(format="rgb8; jpeg compressed bgr8", data=data)
+    frame, source = decode(cam(type=COMPRESSED_IMAGE, height=84, width=84), msg)
+    assert source == (480, 640) and frame.shape == (84, 84, 3)
+    full = cv2.resize(big, (84, 84), interpolation=cv2.INTER_AREA)
+    assert np.abs(frame.astype(int) - full).mean() < 3
+    # a crop in source pixels, divisible by the factor, then decoded at 1/4
+    cropped = preprocess(cam(type=COMPRESSED_IMAGE, height=84, width=84, crop=[0, 80, 480, 480]), msg)
+    want = cv2.resize(big[:, 80:560], (84, 84), interpolation=cv2.INTER_AREA)
+    assert np.abs(cropped.astype(int) - want).mean() < 3
+    odd = preprocess(cam(type=COMPRESSED_IMAGE, height=84, width=84, crop=[1, 81, 479, 479]), msg)  # full decode
+    assert np.abs(odd.astype(int) - cv2.resize(big[1:480, 81:560], (84, 84), interpolation=cv2.INTER_AREA)).mean() < 3
+    grey = preprocess(cam("mono", type=COMPRESSED_IMAGE, height=60, width=80), msg)
+    assert np.abs(grey[..., 0].astype(int) - grey_of(cv2.resize(big, (80, 60), interpolation=cv2.INTER_AREA))).mean() < 3
+
+
+def grey_of(rgb):
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(int)

@@ -7,15 +7,22 @@ pixels), resize to the spec's height x width, channel order RGB, HWC.
 
   * rgb and mono frames are uint8; depth frames are uint16 millimetres, 0 where
     the sensor has no reading (32FC1 metres are converted, NaN/inf/<= 0 -> 0).
+  * A JPEG much larger than the frame is decoded smaller in libjpeg-turbo's
+    DCT (1/2, 1/4 or 1/8, never below the frame's size; OpenCV's
+    IMREAD_REDUCED_*), then resized: a 640x480 JPEG to 84x84 decodes at
+    160x120, several times faster than a full decode, and the same in
+    ingest and serving, since both come here.
   * Resizing uses INTER_AREA (averaging, no aliasing when shrinking) for rgb and
     mono, and INTER_NEAREST for depth: averaging depth would blend a surface
     with the "no reading" zeros and the background into depths nothing has.
   * Decoding is OpenCV's (opencv-python-headless: libjpeg-turbo and libpng).
-    Measured here (2 shared cores, load 1.5, one thread; ``python -m
-    oil_nodes.camera``) decoding a 640x480 JPEG and resizing it to 84x84 RGB:
-    cv2 3.5 ms a frame, Pillow 3.7 ms (open + convert + resize(BOX)). About
-    even on speed; cv2 is chosen because it releases the GIL (threads decode
-    in parallel), reads 16-bit PNG depth, and does the colour conversions.
+    Measured here (2 shared cores, one thread; ``python -m oil_nodes.camera``)
+    decoding a 640x480 JPEG and resizing it to 84x84 RGB: full decodes, cv2
+    3.5 ms a frame and Pillow 3.7 ms at load 1.5 (9.3 and 8.4 ms at load 6);
+    ``preprocess`` (cv2, decoded at 1/4) 3.8 ms at load 6, 2.4x cv2's full
+    decode. About even on a full decode; cv2 is chosen because it releases
+    the GIL (threads decode in parallel), has the DCT-scaled decode, reads
+    16-bit PNG depth, and does the colour conversions.
 
 Building messages (sim_bridge, tests): ``image_fields`` and
 ``compressed_fields`` give the fields of a sensor_msgs Image and
@@ -138,6 +145,12 @@ def _compressed_array(cam: CameraSpec, msg: Any) -> tuple[np.ndarray, str]:
         raise FrameError(f"topic {cam.topic}: field format: {msg.format!r} is neither JPEG nor PNG")
     if buf.size == 0:
         raise FrameError(f"topic {cam.topic}: field data: empty")
+    factor, source = _jpeg_reduction(cam, buf) if depth_scale is None and cam.channels != "depth" else (1, None)
+    if factor > 1:  # libjpeg-turbo scales in the DCT: 1/2, 1/4, 1/8 of the work of a full decode
+        flag = _REDUCED[factor][cam.channels == "mono"] | cv2.IMREAD_IGNORE_ORIENTATION
+        pixels = cv2.imdecode(buf, flag)
+        if pixels is not None:
+            return pixels, ("mono8" if pixels.ndim == 2 else "bgr8"), factor, source
     pixels = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     if pixels is None:
         raise FrameError(f"topic {cam.topic}: field data: not a decodable image (format {msg.format!r})")
@@ -146,29 +159,83 @@ def _compressed_array(cam: CameraSpec, msg: Any) -> tuple[np.ndarray, str]:
         v = pixels.astype(np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
             metres = np.where(v > 0, a / (v - b), 0).astype(np.float32)
-        return metres, "32FC1"
+        return metres, "32FC1", 1, None
     if pixels.dtype == np.uint16:
-        return (pixels if pixels.ndim == 2 else pixels[..., 0]), ("16UC1" if "16uc1" in fmt else "mono16")
+        return (pixels if pixels.ndim == 2 else pixels[..., 0]), ("16UC1" if "16uc1" in fmt else "mono16"), 1, None
     if pixels.dtype != np.uint8:
         raise FrameError(f"topic {cam.topic}: field data: decoded to {pixels.dtype}, expected 8 or 16 bits")
     if pixels.ndim == 2:
-        return pixels, "mono8"
-    return pixels, "bgr8" if pixels.shape[2] == 3 else "bgra8"  # OpenCV decodes colour as BGR(A)
+        return pixels, "mono8", 1, None
+    return pixels, ("bgr8" if pixels.shape[2] == 3 else "bgra8"), 1, None  # OpenCV decodes colour as BGR(A)
+
+
+# cv2.imdecode flags that decode a JPEG at 1/f of its size: {f: (colour, grey)}
+_REDUCED = {2: (cv2.IMREAD_REDUCED_COLOR_2, cv2.IMREAD_REDUCED_GRAYSCALE_2),
+            4: (cv2.IMREAD_REDUCED_COLOR_4, cv2.IMREAD_REDUCED_GRAYSCALE_4),
+            8: (cv2.IMREAD_REDUCED_COLOR_8, cv2.IMREAD_REDUCED_GRAYSCALE_8)}
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def jpeg_size(data: np.ndarray) -> tuple[int, int] | None:
+    """(height, width) from a JPEG's frame header (SOFn), or None if it is not a JPEG.
+    OpenCV offers no header-only read; this walks the marker segments (ITU T.81, B.1)."""
+    b = data
+    if b.size < 4 or b[0] != 0xFF or b[1] != 0xD8:
+        return None
+    i, n = 2, b.size
+    while i + 9 < n:
+        if b[i] != 0xFF:
+            return None
+        marker = int(b[i + 1])
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        length = (int(b[i + 2]) << 8) | int(b[i + 3])
+        if marker in _SOF:
+            return (int(b[i + 5]) << 8) | int(b[i + 6]), (int(b[i + 7]) << 8) | int(b[i + 8])
+        i += 2 + length
+    return None
+
+
+def _jpeg_reduction(cam: CameraSpec, buf: np.ndarray) -> tuple[int, tuple[int, int] | None]:
+    """The largest factor (8, 4, 2) a JPEG can be decoded smaller by and still be no smaller
+    than what the crop and resize keep (so nothing is upsampled), and its full size."""
+    size = jpeg_size(buf)
+    if size is None:
+        return 1, None
+    h, w = size
+    for f in (8, 4, 2):
+        if cam.crop is not None:
+            top, left, ch, cw = cam.crop
+            if top % f or left % f or ch % f or cw % f or top + ch > h or left + cw > w:
+                continue
+            h_kept, w_kept = ch // f, cw // f
+        else:
+            if h % f or w % f:
+                continue
+            h_kept, w_kept = h // f, w // f
+        if h_kept >= cam.height and w_kept >= cam.width:
+            return f, size
+    return 1, size
 
 
 def decode(cam: CameraSpec, msg: Any) -> tuple[np.ndarray, tuple[int, int]]:
     """``preprocess``'s frame and the source image's (height, width), which
     ingest checks stays the same through a camera's stream."""
-    pixels, encoding = (_compressed_array if cam.is_compressed else _raw_array)(cam, msg)
+    if cam.is_compressed:
+        pixels, encoding, factor, source = _compressed_array(cam, msg)
+    else:
+        (pixels, encoding), factor, source = _raw_array(cam, msg), 1, None
     if encoding not in ACCEPTS[cam.channels]:
         raise FrameError(f"topic {cam.topic}: field encoding: {encoding} cannot be a {cam.channels} frame "
                          f"(a {cam.channels} camera takes {', '.join(ACCEPTS[cam.channels])})")
-    source = pixels.shape[:2]
+    source = source or pixels.shape[:2]
     if cam.crop is not None:
         top, left, h, w = cam.crop
         if top + h > source[0] or left + w > source[1]:
             raise FrameError(f"topic {cam.topic}: crop {list(cam.crop)} (top, left, height, width) "
                              f"does not fit the {source[0]}x{source[1]} image")
+        top, left, h, w = top // factor, left // factor, h // factor, w // factor  # a JPEG decoded smaller
         pixels = pixels[top:top + h, left:left + w]
     if cam.channels == "depth":
         if encoding == "32FC1":
@@ -289,15 +356,21 @@ def _measure() -> None:
     msg = SimpleNamespace(**compressed_fields(frame))
     cam = CameraSpec("front", "/camera", COMPRESSED_IMAGE, 84, 84, "rgb")
     n = 200
-    t = time.perf_counter()
-    for _ in range(n):
-        preprocess(cam, msg)
-    cv = (time.perf_counter() - t) / n
-    t = time.perf_counter()
-    for _ in range(n):
-        np.asarray(PILImage.open(io.BytesIO(msg.data)).convert("RGB").resize((84, 84), PILImage.BOX))
-    pil = (time.perf_counter() - t) / n
-    print(json.dumps({"cv2_ms": round(cv * 1e3, 3), "pillow_ms": round(pil * 1e3, 3)}))
+    buf = np.frombuffer(msg.data, np.uint8)
+
+    def timed(fn) -> float:
+        t = time.perf_counter()
+        for _ in range(n):
+            fn()
+        return round((time.perf_counter() - t) / n * 1e3, 3)
+
+    print(json.dumps({
+        "cv2_full_ms": timed(lambda: cv2.cvtColor(cv2.resize(cv2.imdecode(buf, cv2.IMREAD_COLOR), (84, 84),
+                                                             interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)),
+        "pillow_full_ms": timed(lambda: np.asarray(PILImage.open(io.BytesIO(msg.data)).convert("RGB")
+                                                   .resize((84, 84), PILImage.BOX))),
+        "preprocess_ms": timed(lambda: preprocess(cam, msg)),  # cv2, decoded at 1/4 in the DCT
+    }))
 
 
 if __name__ == "__main__":
