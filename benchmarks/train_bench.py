@@ -19,9 +19,14 @@ neighbour slows all of them alike; the figures to compare are the ratios
 within one run (``ratios``), not the absolute times across runs. With a
 GPU, the same is measured on it (``cuda``).
 
+Images (``images``): BC and DWBC with one RGB camera of 84x84 and of 128x128
+beside a 4-value vector (the default encoder: 3x3 convolutions of 32, 32, 32,
+32 keypoints; random shift 4), batch 256, one seed: ms per gradient step,
+frames read from the memory-mapped dataset as training does.
+
 Writes benchmarks/results/train.json (printed as one JSON line).
 
-    python benchmarks/train_bench.py [--quick] [--out PATH]
+    python benchmarks/train_bench.py [--quick] [--out PATH] [--only-images]
 """
 
 from __future__ import annotations
@@ -215,13 +220,78 @@ def measure(dataset: Dataset, device: torch.device, seed_counts: list[int], step
             "plain_wall_samples": [round(x, 3) for x in plain_wall]}
 
 
+def image_dataset(path: Path, size: int, transitions: int = 2048) -> Dataset:
+    """A dataset of 8 episodes with one ``size`` x ``size`` RGB camera (a moving disc) beside a 4-value vector."""
+    import numpy as np
+
+    from oil_nodes.dataset import EpisodeInfo, write_dataset
+    from oil_nodes.spec import TaskSpec
+
+    spec = TaskSpec.from_dict({
+        "version": 1, "task": "image_bench", "rate_hz": 30,
+        "observation": [{"topic": "/joint_states", "type": "sensor_msgs/msg/JointState", "joints": ["a", "b"],
+                         "fields": ["position", "velocity"]},
+                        {"image": {"name": "front", "topic": "/camera", "type": "sensor_msgs/msg/Image",
+                                   "height": size, "width": size, "channels": "rgb"}}],
+        "action": {"topic": "/cmd", "type": "std_msgs/msg/Float64MultiArray", "size": 2, "low": [-1, -1],
+                   "high": [1, 1]},
+        "episodes": {"from": "per_bag"}})
+    rng = np.random.default_rng(0)
+    n, episodes = transitions, 8
+    y, x = np.mgrid[0:size, 0:size]
+    centres = rng.uniform(0.2 * size, 0.8 * size, (n, 2))
+    frames = np.empty((n, size, size, 3), np.uint8)
+    for i, (cx, cy) in enumerate(centres):
+        disc = (x - cx) ** 2 + (y - cy) ** 2 < (size / 10) ** 2
+        frames[i] = np.where(disc[..., None], (240, 200, 40), (30, 60, 90))
+    length = n // episodes
+    arrays = dict(observations=rng.normal(size=(n, 4)), actions=np.tanh(centres / size - 0.5),
+                  rewards=np.zeros(n), terminals=np.zeros(n, bool),
+                  timeouts=np.tile(np.r_[np.zeros(length - 1, bool), True], episodes), stale=np.zeros(n, bool),
+                  timestamps=np.arange(n, dtype=np.int64))
+    eps = [EpisodeInfo(i, i * length, length, "expert" if i < 2 else "unlabelled", 0.0, "truncated")
+           for i in range(episodes)]
+    write_dataset(path, spec, arrays, eps, frames={"front": frames})
+    return Dataset.load(path)
+
+
+def measure_images(work: Path, device: torch.device, steps: int) -> dict:
+    """ms per gradient step (one seed, batch 256) of BC and DWBC on 84x84 and 128x128 images."""
+    out = {}
+    for size in (84, 128):
+        dataset = image_dataset(work / f"images_{size}.oilds", size)
+        for name in ("bc", "dwbc"):
+            cls, config = ALGOS[name]
+            algo = cls(dataset, {**config, "log_every": 10 ** 9, "batch_size": BATCH}, device=str(device))
+            algo.run(should_stop=lambda: algo.state["step"] >= 2)  # warm-up
+            sync(device)
+            t0, c0 = time.perf_counter(), time.process_time()
+            algo.run(should_stop=lambda: algo.state["step"] >= 2 + steps)
+            sync(device)
+            out[f"{name}_{size}x{size}"] = {"ms_per_step": round(1000.0 * (time.perf_counter() - t0) / steps, 1),
+                                            "cpu_ms_per_step": round(1000.0 * (time.process_time() - c0) / steps, 1)}
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="K = 1 and 2, a few steps, one round (what the tests run)")
     ap.add_argument("--steps", type=int, default=300, help="timed gradient steps per case and round")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--out", type=Path, default=RESULTS / "train.json")
+    ap.add_argument("--only-images", action="store_true", help="only the image cases")
     args = ap.parse_args()
+    image_steps = 3 if args.quick else 20
+    if args.only_images:
+        work = Path(tempfile.mkdtemp(prefix="oil_train_bench_"))
+        results = {"benchmark": "train", "quick": args.quick, "torch_threads": torch.get_num_threads(),
+                   "load_average_1min": round(os.getloadavg()[0], 2), "batch_size": BATCH, "steps": image_steps,
+                   "images": {"cpu": measure_images(work, torch.device("cpu"), image_steps)}}
+        if torch.cuda.is_available():
+            results["images"]["cuda"] = measure_images(work, torch.device("cuda"), image_steps)
+        results["load_average_1min_after"] = round(os.getloadavg()[0], 2)
+        emit(results, args.out.with_name("train_images.json") if args.out == RESULTS / "train.json" else args.out)
+        return 0
     seed_counts = [1, 2] if args.quick else [1, 5, 10]
     steps, rounds = (20, 1) if args.quick else (args.steps, args.rounds)
     work = Path(tempfile.mkdtemp(prefix="oil_train_bench_"))
@@ -234,8 +304,10 @@ def main() -> int:
                               "steps_per_case": steps, "rounds": rounds, "batch_size": BATCH, "hidden": list(HIDDEN),
                               "obs_dim": dataset.spec.obs_dim, "act_dim": dataset.spec.action_dim},
                "seed_counts": seed_counts, "cpu": measure(dataset, torch.device("cpu"), seed_counts, steps, rounds)}
+    results["images"] = {"cpu": measure_images(work, torch.device("cpu"), image_steps)}
     if torch.cuda.is_available():
         results["cuda"] = measure(dataset, torch.device("cuda"), seed_counts, steps, rounds)
+        results["images"]["cuda"] = measure_images(work, torch.device("cuda"), image_steps)
         results["conditions"]["gpu"] = torch.cuda.get_device_name(0)
     results["conditions"]["load_average_1min_after"] = round(os.getloadavg()[0], 2)
     emit(results, args.out)
