@@ -125,3 +125,43 @@ def test_encoder_refuses_images_too_small_and_wrong_widths():
                        "channels": [4], "keypoints": 2})
     with pytest.raises(ValueError, match="observation of 10 values, the encoder takes 65"):
         enc(torch.zeros(3, 10))
+
+
+def test_bags_to_a_policy_that_acts_on_preprocessed_messages(tmp_path):
+    """Camera bags ingested, trained on with held-out episodes, stopped and resumed through train(); the
+    checkpoint acts on frames made from bag messages by camera.preprocess, as policy_server makes them."""
+    from types import SimpleNamespace
+
+    from camera_bags import CAMERA_SPEC, frame, write_camera_bag
+    from oil_nodes.camera import compressed_fields, preprocess
+    from oil_nodes.dataset import Dataset
+    from oil_nodes.ingest import ingest
+    from oil_nodes.spec import TaskSpec
+    from oil_nodes.train import resumable_path, train
+
+    d = TaskSpec.from_yaml(CAMERA_SPEC).to_dict()
+    d["observation"][2]["image"].update(height=8, width=12)  # the crop's size: no resize; big enough to encode
+    spec = TaskSpec.from_dict(d)
+    bags = [write_camera_bag(tmp_path / f"bag{i}", "sqlite3" if i % 2 else "mcap", steps=10 + i) for i in range(3)]
+    ingest(bags, spec, tmp_path / "d.oilds")
+    config = {"steps": 8, "hidden": (8,), "batch_size": 8, **TINY}
+    stop = iter(range(100))
+    first = train(tmp_path / "d.oilds", "bc", tmp_path / "p.safetensors", config, holdout=[1],
+                  should_stop=lambda: next(stop) >= 3)
+    assert not first["finished"]
+    done = train(tmp_path / "d.oilds", "bc", tmp_path / "p.safetensors", config, holdout=[1],
+                 resume=resumable_path(tmp_path / "p.safetensors"))
+    assert done["finished"]
+    whole = train(tmp_path / "d.oilds", "bc", tmp_path / "q.safetensors", config, holdout=[1])
+    a, b = Checkpoint.load(done["checkpoint"]), Checkpoint.load(whole["checkpoint"])
+    for key, v in a.tensors.items():
+        assert torch.equal(v, b.tensors[key]), key
+    ds = Dataset.load(tmp_path / "d.oilds")
+    live = {"front": preprocess(spec.camera("front"), SimpleNamespace(
+                height=12, width=16, encoding="rgb8", is_bigendian=0, step=48, data=frame(4).tobytes())),
+            "wrist": preprocess(spec.camera("wrist"), SimpleNamespace(**compressed_fields(frame(4), "png")))}
+    row = 4  # bag 0's sample that saw frame 4
+    np.testing.assert_array_equal(live["front"], ds.frames("front")[row])
+    np.testing.assert_array_equal(live["wrist"], ds.frames("wrist")[row])
+    np.testing.assert_array_equal(a.act(ds.observations[row], live),
+                                  a.act(ds.observations[row], {n: ds.frames(n)[row] for n in live}))
