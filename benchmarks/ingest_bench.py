@@ -340,6 +340,9 @@ def main() -> int:
         work = Path(tempfile.mkdtemp(prefix="oil_ingest_bench_"))
         record = {"benchmark": "ingest", "quick": args.quick,
                   "camera_jpeg": camera_case(work, args.quick, args.camera_gb)}
+        import shutil
+
+        shutil.rmtree(work, ignore_errors=True)
         emit(record, args.out.with_name("ingest_cameras.json") if args.out == RESULTS else args.out)
         return 0
     steps = 2_000 if args.quick else 40_000

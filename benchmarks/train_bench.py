@@ -290,6 +290,9 @@ def main() -> int:
         if torch.cuda.is_available():
             results["images"]["cuda"] = measure_images(work, torch.device("cuda"), image_steps)
         results["load_average_1min_after"] = round(os.getloadavg()[0], 2)
+        import shutil
+
+        shutil.rmtree(work, ignore_errors=True)
         emit(results, args.out.with_name("train_images.json") if args.out == RESULTS / "train.json" else args.out)
         return 0
     seed_counts = [1, 2] if args.quick else [1, 5, 10]
