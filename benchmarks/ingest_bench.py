@@ -19,7 +19,8 @@ against the bag and the dataset. Writes benchmarks/results/ingest.json, prints o
 Cameras (``camera_jpeg``): a bag of 640x480 JPEG ``CompressedImage`` frames at
 30 Hz plus joint states and commands (``--camera-gb``, quick: 300 frames),
 ingested through a spec with an 84x84 RGB camera in a process of its own
-(frames per second, peak resident memory growth), against, in the same run,
+(frames per second, peak resident memory growth; quick: the medians of two
+runs of each), against, in the same run,
 a loop of rosbags' reader and deserialize plus the same decoder: OpenCV's
 full decode, resize and colour conversion (what a converter does), and, to
 show what comes of threads alone, oil's own ``camera.preprocess``.
@@ -271,7 +272,7 @@ def camera_case(work: Path, quick: bool, gigabytes: float) -> dict:
     write_s = time.perf_counter() - t0
     spec_path = work / "camera_spec.yaml"
     spec_path.write_text(CAMERA_SPEC)
-    repeats = REPEATS if quick else 1
+    repeats = 2 if quick else 1
     runs, cv2_s, pre_s = [], [], []
     ctx = multiprocessing.get_context("spawn")
     for r in range(repeats):  # alternated: this machine is shared and noisy

@@ -255,18 +255,33 @@ def image_dataset(path: Path, size: int, transitions: int = 2048) -> Dataset:
     return Dataset.load(path)
 
 
-def measure_images(work: Path, device: torch.device, steps: int) -> dict:
+def one_step(algo, name: str):
+    """One gradient step of ``algo``: DWBC's iteration itself (its run() ends by scoring the
+    whole dataset with the discriminator), BC's run() stopped after one step."""
+    if name == "dwbc":
+        return algo.train_step
+
+    def bc_step() -> None:
+        target = algo.state["step"] + 1
+        algo.run(should_stop=lambda: algo.state["step"] >= target)
+
+    return bc_step
+
+
+def measure_images(work: Path, device: torch.device, steps: int, batch: int = BATCH) -> dict:
     """ms per gradient step (one seed, batch 256) of BC and DWBC on 84x84 and 128x128 images."""
     out = {}
     for size in (84, 128):
-        dataset = image_dataset(work / f"images_{size}.oilds", size)
+        dataset = image_dataset(work / f"images_{size}.oilds", size, 2048 if batch == BATCH else 256)
         for name in ("bc", "dwbc"):
             cls, config = ALGOS[name]
-            algo = cls(dataset, {**config, "log_every": 10 ** 9, "batch_size": BATCH}, device=str(device))
-            algo.run(should_stop=lambda: algo.state["step"] >= 2)  # warm-up
+            algo = cls(dataset, {**config, "log_every": 10 ** 9, "batch_size": batch}, device=str(device))
+            step = one_step(algo, name)
+            step()  # warm-up
             sync(device)
             t0, c0 = time.perf_counter(), time.process_time()
-            algo.run(should_stop=lambda: algo.state["step"] >= 2 + steps)
+            for _ in range(steps):
+                step()
             sync(device)
             out[f"{name}_{size}x{size}"] = {"ms_per_step": round(1000.0 * (time.perf_counter() - t0) / steps, 1),
                                             "cpu_ms_per_step": round(1000.0 * (time.process_time() - c0) / steps, 1)}
@@ -281,14 +296,15 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=RESULTS / "train.json")
     ap.add_argument("--only-images", action="store_true", help="only the image cases")
     args = ap.parse_args()
-    image_steps = 3 if args.quick else 20
+    # Quick (the tests): batch 32, one step, to see that it runs; the figures are the full run's.
+    image_steps, image_batch = (1, 32) if args.quick else (20, BATCH)
     if args.only_images:
         work = Path(tempfile.mkdtemp(prefix="oil_train_bench_"))
         results = {"benchmark": "train", "quick": args.quick, "torch_threads": torch.get_num_threads(),
-                   "load_average_1min": round(os.getloadavg()[0], 2), "batch_size": BATCH, "steps": image_steps,
-                   "images": {"cpu": measure_images(work, torch.device("cpu"), image_steps)}}
+                   "load_average_1min": round(os.getloadavg()[0], 2), "batch_size": image_batch, "steps": image_steps,
+                   "images": {"cpu": measure_images(work, torch.device("cpu"), image_steps, image_batch)}}
         if torch.cuda.is_available():
-            results["images"]["cuda"] = measure_images(work, torch.device("cuda"), image_steps)
+            results["images"]["cuda"] = measure_images(work, torch.device("cuda"), image_steps, image_batch)
         results["load_average_1min_after"] = round(os.getloadavg()[0], 2)
         import shutil
 
@@ -307,10 +323,11 @@ def main() -> int:
                               "steps_per_case": steps, "rounds": rounds, "batch_size": BATCH, "hidden": list(HIDDEN),
                               "obs_dim": dataset.spec.obs_dim, "act_dim": dataset.spec.action_dim},
                "seed_counts": seed_counts, "cpu": measure(dataset, torch.device("cpu"), seed_counts, steps, rounds)}
-    results["images"] = {"cpu": measure_images(work, torch.device("cpu"), image_steps)}
+    results["images"] = {"batch_size": image_batch, "steps": image_steps,
+                         "cpu": measure_images(work, torch.device("cpu"), image_steps, image_batch)}
     if torch.cuda.is_available():
         results["cuda"] = measure(dataset, torch.device("cuda"), seed_counts, steps, rounds)
-        results["images"]["cuda"] = measure_images(work, torch.device("cuda"), image_steps)
+        results["images"]["cuda"] = measure_images(work, torch.device("cuda"), image_steps, image_batch)
         results["conditions"]["gpu"] = torch.cuda.get_device_name(0)
     results["conditions"]["load_average_1min_after"] = round(os.getloadavg()[0], 2)
     emit(results, args.out)

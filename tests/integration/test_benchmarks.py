@@ -35,6 +35,10 @@ def test_ingest_bench_quick(tmp_path):
         assert figures["messages"] > 8000 and figures["transitions"] == 2000
         assert figures["rosbags_read_deserialize_msgs_per_s"] > 0 and figures["ingest_msgs_per_s"] > 0
         assert figures["dataset_bytes"] > 0 and figures["ingest_peak_python_bytes"] > 0
+    cam = line["camera_jpeg"]
+    assert cam["frames"] == cam["transitions"] == 300 and cam["dataset_bytes"] > 300 * 84 * 84 * 3
+    assert cam["ingest_frames_per_s"] > 0 and cam["rosbags_cv2_frames_per_s"] > 0 and cam["ratio_vs_rosbags_cv2"] > 0
+    assert cam["peak_resident_growth_bytes"] >= 0 and cam["decode_ms_per_frame"] > 0
 
 
 def test_algo_bench_quick(tmp_path):
@@ -90,6 +94,9 @@ def test_train_bench_quick(tmp_path):
             assert figures["cpu_ms_per_seed_step"] > 0
     assert cpu["step_gflop"]["dwbc"] > cpu["step_gflop"]["bc"] > 0
     assert cpu["ratios"]["dwbc_over_bc_K1"] > 0 and cpu["ratios"]["floor_dwbc_over_bc"] > 1
+    images = line["images"]["cpu"]
+    assert set(images) == {"bc_84x84", "dwbc_84x84", "bc_128x128", "dwbc_128x128"}
+    assert all(f["ms_per_step"] > 0 and f["cpu_ms_per_step"] > 0 for f in images.values())
 
 
 def test_paper_bench_quick_resumes(tmp_path):
