@@ -30,7 +30,7 @@ from oil_nodes.atomic import write_json
 from oil_nodes.nodes.clients import SimClient, set_parameter
 from oil_nodes.nodes.rosmsg import EVENT_QOS
 from oil_nodes.sim.corpora import CORPORA, PlannedEpisode, plan
-from oil_nodes.sim.tasks import BUNDLED, TASKS, config_path, normalized_score
+from oil_nodes.sim.tasks import BUNDLED, TASKS, camera_every, config_path, expert_config, normalized_score
 from oil_nodes.spec import TaskSpec
 
 STORAGE_SUFFIX = {"mcap": "mcap", "sqlite3": "db3"}
@@ -71,6 +71,11 @@ def episode_row(task: str, episode: int, seed: int, level: str, label: str, step
 def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], name: str, log,
             episode_timeout_s: float, snapshots: Path | None) -> dict:
     spec = TaskSpec.load(config_path(task))
+    # A camera task's demonstrator reads its privileged spec's topics (the target point):
+    # the bags hold those too, so the same corpus also trains a state-based policy.
+    expert = TaskSpec.load(expert_config(task))
+    cameras = {c.topic: c.type for c in getattr(spec, "cameras", ())}
+    extra = {**cameras, **{t: ty for t, ty in expert.input_topics().items() if t not in spec.input_topics()}}
     logs = Path(tempfile.mkdtemp(prefix=f"oil_collect_{name}_"))
     first = episodes[0].level
     n_rec = len(bags)
@@ -78,7 +83,7 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
     # event topics, and this node the events. Counting them per topic, no reader that is
     # not a recorder can stand in for one that has not matched yet.
     readers = {"/clock": n_rec, spec.reward.topic: n_rec, spec.episodes.topic: n_rec + 2,
-               **{src.topic: n_rec + 1 for src in spec.observation}}
+               **{t: n_rec for t in extra}, **{src.topic: n_rec + 1 for src in expert.observation}}
     sim = procs.start("sim_bridge", {"task": task, "mode": "lockstep", "wait_for_subscribers": n_rec,
                                      "wait_for_readers": [f"{t}:{n}" for t, n in readers.items()]},
                       logs / "sim_bridge.log")
@@ -86,7 +91,8 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
                                         **({"snapshots": str(Path(snapshots).resolve())} if snapshots else {})},
                        logs / "demonstrator.log")
     recorders = [procs.start("record", {"task": task, "output": str(path), "storage": s, "use_sim_time": True,
-                              "compression": "zstd" if s == "mcap" else "none"},
+                              "compression": "zstd" if s == "mcap" else "none",
+                              **({"extra_topics": [f"{t}:{ty}" for t, ty in extra.items()]} if extra else {})},
                              logs / f"record_{s}.log") for s, path in bags.items()]
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -142,7 +148,11 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
         with Reader(path) as reader:
             counts = {c.topic: c.msgcount for c in reader.connections}
         exact = {spec.reward.topic: steps, spec.episodes.topic: 2 * len(episodes)}
-        at_least = {spec.action.topic: steps, **{src.topic: steps + len(episodes) for src in spec.observation}}
+        at_least = {spec.action.topic: steps, **{src.topic: steps + len(episodes) for src in expert.observation}}
+        # A camera renders every k-th step of an episode from its first state on.
+        for cam in getattr(spec, "cameras", ()):
+            every = camera_every(spec, cam)
+            at_least[cam.topic] = sum(e["steps"] // every + 1 for e in record["episodes"])
         missing = {t: f"{counts.get(t, 0)} of {n}" for t, n in exact.items() if counts.get(t, 0) != n}
         missing.update({t: f"{counts.get(t, 0)} of at least {n}" for t, n in at_least.items() if counts.get(t, 0) < n})
         if missing:

@@ -28,7 +28,7 @@ from oil_nodes.nodes.rosmsg import message_class, readers_short
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import ObservationAssembler
 from oil_nodes.sim.paper_corpora import make_actor
-from oil_nodes.sim.tasks import config_path
+from oil_nodes.sim.tasks import expert_config
 from oil_nodes.spec import TaskSpec
 
 
@@ -43,7 +43,8 @@ class DemonstratorNode(Node):
         p = lambda name: self.get_parameter(name).value  # noqa: E731
 
         self.task_name, self.seed, self.snapshots = p("task"), int(p("seed")), p("snapshots")
-        self.spec = TaskSpec.load(config_path(self.task_name))
+        # A camera task's demonstrators act on its privileged expert spec (the target point).
+        self.spec = TaskSpec.load(expert_config(self.task_name))
         self.demonstrator = self.make(p("level"))
         self.assembler = ObservationAssembler(self.spec, "synchronized")
         self.add_on_set_parameters_callback(self.on_parameters)

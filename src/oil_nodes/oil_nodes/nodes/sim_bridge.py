@@ -3,10 +3,13 @@
     ros2 run oil_nodes sim_bridge --ros-args -p task:=reacher -p mode:=lockstep
 
 Publishes sensor_msgs/JointState on /joint_states (joint names from the
-model), the task's extra observations (the reacher's /target), std_msgs/Float64
-on /reward, oil_msgs/EpisodeEvent on /episode and /clock; takes commands on the
-spec's action topic (std_msgs/Float64MultiArray, clipped to the actuator
-limits). All messages of one control step carry one stamp, the sim time.
+model), the task's extra observations (the reacher's /target), the frames of
+the spec's cameras (sensor_msgs/Image, and CompressedImage where the spec's
+type asks; rendered offscreen at each camera's rate_hz, see simmsgs.py),
+std_msgs/Float64 on /reward, oil_msgs/EpisodeEvent on /episode and /clock;
+takes commands on the spec's action topic (std_msgs/Float64MultiArray, clipped
+to the actuator limits). All messages of one control step carry one stamp, the
+sim time.
 
 Modes:
   lockstep  one control step per command, as fast as the policy answers
@@ -56,7 +59,7 @@ from oil_msgs.action import Evaluate
 from oil_msgs.msg import EpisodeEvent, EvaluationResult
 from oil_msgs.srv import ResetSim, StepSim
 from oil_nodes.nodes.rosmsg import EVENT_QOS, message_class, readers_short
-from oil_nodes.nodes.simmsgs import event_message, state_messages
+from oil_nodes.nodes.simmsgs import camera_topics, event_message, state_messages
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.sim.bridge import BridgeSession, EpisodeEnd, EpisodeStart
 from oil_nodes.sim.tasks import make_task
@@ -112,10 +115,13 @@ class SimBridge(Node):
         self.extra_pubs = {
             e.topic: self.create_publisher(message_class(e.type), e.topic, reliable) for e in task.extra_topics
         }
+        self.camera_pubs = {topic: self.create_publisher(cls, topic, reliable)
+                            for cam in task.cameras for topic, cls in camera_topics(cam).items()}
         self.reward_pub = self.create_publisher(Float64, self.spec.reward.topic if self.spec.reward else "/reward", reliable)
         self.event_pub = self.create_publisher(EpisodeEvent, self.spec.episodes.topic or "/episode", EVENT_QOS)
         self.publishers_by_topic = {pub.topic_name: pub for pub in
-                                    (self.clock_pub, self.joint_pub, self.reward_pub, *self.extra_pubs.values())}
+                                    (self.clock_pub, self.joint_pub, self.reward_pub, *self.extra_pubs.values(),
+                                     *self.camera_pubs.values())}
 
         self.command_sub = self.create_subscription(Float64MultiArray, self.spec.action.topic, self.on_command, reliable)
         self.create_service(ResetSim, "~/reset", self.on_reset)
@@ -134,7 +140,9 @@ class SimBridge(Node):
             self.start_episode(None, self.auto_label, self.auto_source)
         self.get_logger().info(
             f"task {task.name} ({task.definition.env_id}) in {self.mode} mode at {self.spec.rate_hz:g} Hz; "
-            f"commands on {self.spec.action.topic}")
+            f"commands on {self.spec.action.topic}"
+            + "".join(f"; camera {c.name} {c.width}x{c.height} {c.channels} every {task.camera_every(c)} step(s) "
+                      f"on {', '.join(camera_topics(c))}" for c in task.cameras))
 
     # ---- episodes ------------------------------------------------------------
 
@@ -233,7 +241,8 @@ class SimBridge(Node):
     def readers_missing(self) -> str:
         """Wait until every state and event writer has matched its wanted readers (wait_for_subscribers,
         or its topic's wait_for_readers); what is short."""
-        writers = [self.clock_pub, self.joint_pub, self.reward_pub, self.event_pub, *self.extra_pubs.values()]
+        writers = [self.clock_pub, self.joint_pub, self.reward_pub, self.event_pub, *self.extra_pubs.values(),
+                   *self.camera_pubs.values()]
         wanted = {w: self.wait_for_readers.get(w.topic_name, self.wait_for_subscribers) for w in writers}
         return readers_short(wanted, self.start_timeout_s)
 

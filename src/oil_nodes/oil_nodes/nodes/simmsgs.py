@@ -2,24 +2,67 @@
 an episode event, built in one place so that the corpus writer
 (``nodes/corpora.py``), which writes bags without DDS, puts the very same
 messages into its bags.
+
+Cameras: the spec's ``image:`` entries are rendered at the camera's own rate
+(every ``task.camera_every(cam)`` control steps, counted from the episode's
+first state, which always has a frame: the target moved at the reset). Each
+frame goes out as sensor_msgs/Image on the raw topic and, where the spec's
+type is CompressedImage, also compressed (JPEG; PNG for 16-bit depth) on the
+spec's topic. The raw topic is the spec's topic with a trailing
+``/compressed`` removed (image_transport's naming); a compressed topic not
+named so gets no raw twin.
 """
 
 from __future__ import annotations
 
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Float64
 
 from oil_msgs.msg import EpisodeEvent
 from oil_nodes.nodes.rosmsg import message_class, set_fields, time_msg
 from oil_nodes.sim.bridge import EpisodeEnd, EpisodeStart
 
+COMPRESSED = "sensor_msgs/msg/CompressedImage"
+ENCODINGS = {"rgb": "rgb8", "mono": "mono8", "depth": "16UC1"}
+
+
+def camera_topics(cam) -> dict[str, type]:
+    """{topic: message class} that sim_bridge publishes a spec camera's frames on."""
+    if cam.type != COMPRESSED:
+        return {cam.topic: Image}
+    out = {cam.topic: CompressedImage}
+    if cam.topic.endswith("/compressed"):
+        out[cam.topic[: -len("/compressed")]] = Image
+    return out
+
+
+def camera_messages(task, stamp, resend: bool = False) -> list[tuple[str, object]]:
+    """(topic, message) of the frames due at this control step (all of them when ``resend``:
+    a policy that missed the state also missed its frames)."""
+    from oil_nodes.camera import compressed_fields, image_fields
+
+    out: list[tuple[str, object]] = []
+    for cam in task.cameras:
+        if not resend and task.steps % task.camera_every(cam):
+            continue
+        frame = task.render(cam)
+        for topic, cls in camera_topics(cam).items():
+            if cls is Image:
+                msg = Image(**image_fields(frame, ENCODINGS[cam.channels]))
+            else:
+                msg = CompressedImage(**compressed_fields(frame, "png" if cam.channels == "depth" else "jpeg"))
+            msg.header.stamp, msg.header.frame_id = stamp, f"{cam.name}_camera"
+            out.append((topic, msg))
+    return out
+
 
 def state_messages(task, stamp_ns: int, reward: float | None = None, reward_topic: str = "/reward",
                    with_clock: bool = True) -> list[tuple[str, object]]:
     """(topic, message) of one control step, in publishing order: the clock, the
-    reward that step earned (if given), the task's extra observation topics, then
-    /joint_states last (a subscriber has a complete step once it arrives)."""
+    reward that step earned (if given), the task's extra observation topics, the
+    camera frames due, then /joint_states last (a subscriber has a complete step
+    once it arrives). ``with_clock`` False: a resend of the step."""
     stamp = time_msg(stamp_ns)
     out: list[tuple[str, object]] = []
     if with_clock:
@@ -31,6 +74,7 @@ def state_messages(task, stamp_ns: int, reward: float | None = None, reward_topi
         msg = set_fields(message_class(extra.type)(), extras[extra.topic])
         msg.header.stamp, msg.header.frame_id = stamp, extra.frame_id
         out.append((extra.topic, msg))
+    out += camera_messages(task, stamp, resend=not with_clock)
     names, pos, vel, eff = task.joint_state()
     js = JointState(name=list(names), position=pos.tolist(), velocity=vel.tolist(), effort=eff.tolist())
     js.header.stamp = stamp

@@ -9,7 +9,12 @@ these on topics.
     summary.normalized_score   # ~100
 """
 
-from oil_nodes.sim.demonstrators import (
+# Headless GL for camera tasks: must be chosen before anything imports mujoco.
+from oil_nodes.sim.render import default_gl
+
+default_gl()
+
+from oil_nodes.sim.demonstrators import (  # noqa: E402
     LEVELS,
     Demonstrator,
     Flaws,
@@ -19,8 +24,8 @@ from oil_nodes.sim.demonstrators import (
     make_skill_demonstrator,
     skill_flaws,
 )
-from oil_nodes.sim.evaluate import EpisodeResult, EvaluationSummary, evaluate, random_policy, run_episode
-from oil_nodes.sim.tasks import BUNDLED, LOCOMOTION, TASKS, SimTask, StepResult, TaskDef, config_path, make_task
+from oil_nodes.sim.evaluate import EpisodeResult, EvaluationSummary, evaluate, random_policy, run_episode  # noqa: E402
+from oil_nodes.sim.tasks import BUNDLED, LOCOMOTION, TASKS, SimTask, StepResult, TaskDef, config_path, make_task  # noqa: E402
 
 __all__ = [
     "BUNDLED",

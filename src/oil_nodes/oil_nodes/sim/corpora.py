@@ -31,8 +31,11 @@ class PlannedEpisode:
 MIXED = {
     "reacher": (2, 4, {"biased": 6, "low_gain": 6, "delayed": 6, "noisy": 3, "random": 3}),
     "inverted_double_pendulum": (1, 1, {"biased": 2, "low_gain": 2, "delayed": 3, "noisy": 1, "random": 2}),
+    # Camera frames make its bags ~20x larger per step: the committed corpora are small
+    # (`make bags-large` for training-sized ones).
+    "reacher_camera": (2, 2, {"biased": 2, "low_gain": 2, "delayed": 2, "noisy": 1, "random": 1}),
 }
-HISTORY = {"reacher": 30, "inverted_double_pendulum": 10}
+HISTORY = {"reacher": 30, "inverted_double_pendulum": 10, "reacher_camera": 10}
 SEED_BASE = {"mixed": 10_000, "history": 20_000}  # apart from evaluation seeds 0..999
 
 

@@ -133,6 +133,12 @@ SKILL_PATH: dict[str, tuple[tuple[float, Flaws], ...]] = {
 }
 
 
+# The camera reacher is the reacher behind a camera: the same demonstrators, acting
+# on the reacher's spec (the target point: a privileged expert, see tasks.py).
+LEVEL_FLAWS["reacher_camera"] = LEVEL_FLAWS["reacher"]
+SKILL_PATH["reacher_camera"] = SKILL_PATH["reacher"]
+
+
 def skill_flaws(task_name: str, skill: float) -> Flaws:
     """The flaws at ``skill`` in [0, 1], interpolated linearly along
     ``SKILL_PATH[task]`` (0 about random, 1 the expert)."""
@@ -347,16 +353,18 @@ class PendulumLaw:
 
 EXPERT_LAWS: dict[str, Callable[[Any], Any]] = {
     "reacher": ReacherLaw,
+    "reacher_camera": ReacherLaw,
     "inverted_double_pendulum": PendulumLaw,
 }
 
 
 @functools.lru_cache(maxsize=None)
 def _design(task_name: str) -> tuple[Any, TaskSpec, np.ndarray, np.ndarray]:
-    """The expert law of a task, designed once from its model (cached)."""
-    from oil_nodes.sim.tasks import make_task
+    """The expert law of a task, designed once from its model (cached), on the
+    spec it acts on (a camera task's: the privileged ``expert_spec``)."""
+    from oil_nodes.sim.tasks import expert_config, make_task
 
-    task = make_task(task_name)
+    task = make_task(task_name, expert_config(task_name))
     try:
         law = EXPERT_LAWS[task_name](task)
         return law, task.spec, task.action_low.copy(), task.action_high.copy()

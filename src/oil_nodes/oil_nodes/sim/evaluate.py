@@ -55,17 +55,20 @@ def run_episode(task: Any, act_fn: ActFn, seed: int, max_steps: int | None = Non
     each control step, until terminated, truncated or ``max_steps``.
 
     If ``act_fn`` has a ``reset(seed)`` method (a demonstrator, a stateful
-    policy) it is called first with the same seed.
+    policy) it is called first with the same seed. One with a ``spec`` (a
+    demonstrator) gets the observation of its own spec: a camera task's
+    privileged expert reads the target the task's own vector leaves out.
     """
     reset = getattr(act_fn, "reset", None)
     if callable(reset):
         reset(seed)
     act = getattr(act_fn, "act", act_fn)
+    spec = getattr(act_fn, "spec", None) or task.spec
     task.reset(seed)
     limit = task.max_episode_steps if max_steps is None else min(int(max_steps), task.max_episode_steps)
     total, outcome = 0.0, "max_steps"
     for _ in range(limit):
-        step = task.step(act(task.observation()))
+        step = task.step(act(spec.observation_vector(task.latest_messages())))
         total += step.reward
         if step.terminated:
             outcome = "terminated"

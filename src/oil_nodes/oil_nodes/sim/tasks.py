@@ -51,6 +51,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from oil_nodes.sim.render import FrameRenderer, SimCamera
 from oil_nodes.spec import JOINT_STATE, TaskSpec, checked_vector
 
 PACKAGE = "oil_nodes"
@@ -146,6 +147,10 @@ class TaskDef:
     published: Mapping[str, float] = field(default_factory=dict)
     notes: str = ""
     suite: str = "bundled"  # "bundled" or "locomotion" (see the module docstring)
+    cameras: tuple[SimCamera, ...] = ()  # what the spec's image entries may name
+    # The config whose observation the demonstrators act on, where it is not the task's own:
+    # a camera task's expert is privileged (it reads the target its policy must see).
+    expert_spec: str = ""
 
 
 # Published returns, for a reader to compare the expert with (same model XML):
@@ -183,6 +188,26 @@ TASKS: dict[str, TaskDef] = {
         notes="2-joint planar arm (gear 200, armature 1), target uniform in a "
         "0.2 m disc, reward -|fingertip - target| - |a|^2 (the v5 code's control "
         "weight is 1), 50 steps at 50 Hz.",
+    ),
+    # The reacher with its target only in the camera image: the spec's vector has the joints
+    # alone, so a policy must find the target in the top-down frame. The model, the
+    # physics, the reward and the demonstrators are the reacher's; /target is still
+    # published (the privileged expert acts on it, and a bag then also serves a
+    # state-based policy for comparison), but the camera task's spec leaves it out.
+    "reacher_camera": TaskDef(
+        name="reacher_camera",
+        env_id="Reacher-v5",
+        max_episode_steps=50,
+        random_return=-42.789,  # the reacher's: same model, reward and demonstrators
+        expert_return=-3.507,
+        hidden_joints=("target_x", "target_y"),
+        extras=(ExtraTopic("/target", "geometry_msgs/msg/PointStamped", _body_point("target")),),
+        # Straight down on the arena's centre: at MuJoCo's 45 degree field of view
+        # 0.56 m up sees +-0.23 m, the arm's reach (0.21 m) and the target disc (0.2 m).
+        cameras=(SimCamera("top", lookat=(0.0, 0.0, 0.0), distance=0.56),),
+        expert_spec="reacher",
+        notes="the reacher (same model and reward) with a fixed top-down camera; "
+        "its spec observes the joints and the image, not the target point.",
     ),
     "inverted_double_pendulum": TaskDef(
         name="inverted_double_pendulum",
@@ -308,6 +333,18 @@ def config_path(name: str) -> Path:
     )
 
 
+def camera_every(spec: TaskSpec, cam: Any) -> int:
+    """Control steps between two frames of the spec camera ``cam``: its rate_hz (default: every step)."""
+    if cam.rate_hz is None:
+        return 1
+    return max(1, int(round(spec.rate_hz / cam.rate_hz)))
+
+
+def expert_config(name: str) -> Path:
+    """The spec YAML the demonstrators of ``name`` act on (its own, or the privileged ``expert_spec``)."""
+    return config_path((TASKS[name].expert_spec if name in TASKS else "") or name)
+
+
 def make_task(name: str, spec: TaskSpec | str | Path | None = None) -> "SimTask":
     """Build the task ``name`` of ``TASKS`` (spec: its YAML in config/ unless given)."""
     if name not in TASKS:
@@ -393,6 +430,7 @@ class SimTask:
         self.seed: int | None = None
         self.done = True  # no episode until reset()
         self.last_action = np.zeros(self.spec.action_dim)
+        self._renderer: FrameRenderer | None = None  # made on the first frame (a GL context)
 
     # ---- checks ---------------------------------------------------------
 
@@ -401,6 +439,14 @@ class SimTask:
         if not math.isclose(s.rate_hz, 1.0 / self.dt, rel_tol=1e-9):
             raise ValueError(f"{where}: rate_hz {s.rate_hz} != 1/dt = {1.0 / self.dt} of the model")
         published = {"/joint_states": JOINT_STATE, **{e.topic: e.type for e in self.definition.extras}}
+        known = {c.name for c in self.definition.cameras}
+        for cam in self.cameras:
+            if cam.name not in known:
+                raise ValueError(f"{where}: camera {cam.name!r} is not one of the task's cameras "
+                                 f"({', '.join(sorted(known)) or 'it has none'})")
+            if cam.rate_hz is not None and cam.rate_hz > s.rate_hz * (1 + 1e-9):
+                raise ValueError(f"{where}: camera {cam.name} rate_hz {cam.rate_hz:g} is above the control rate "
+                                 f"{s.rate_hz:g} (a frame is rendered at most once per control step)")
         for src in s.observation:
             if src.topic not in published:
                 raise ValueError(
@@ -522,6 +568,22 @@ class SimTask:
         """The spec's observation vector, built like the policy server builds it."""
         return self.spec.observation_vector(self.latest_messages())
 
+    # ---- cameras --------------------------------------------------------------
+
+    @property
+    def cameras(self) -> tuple:
+        """The spec's cameras (``oil_nodes.camera.CameraSpec``), each one of the task's ``SimCamera``s."""
+        return tuple(getattr(self.spec, "cameras", ()))
+
+    def camera_every(self, cam: Any) -> int:
+        return camera_every(self.spec, cam)
+
+    def render(self, cam: Any) -> np.ndarray:
+        """The frame ``cam`` (a spec camera) sees now: cam.shape, cam.dtype, RGB channel order."""
+        if self._renderer is None:
+            self._renderer = FrameRenderer(self.model, self.data, self.definition.cameras)
+        return self._renderer.render(cam.name, cam.height, cam.width, cam.channels)
+
     # ---- scores -------------------------------------------------------------
 
     @property
@@ -537,6 +599,9 @@ class SimTask:
         return normalized_score(self.definition, ret)
 
     def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         self.env.close()
 
     def __repr__(self) -> str:
