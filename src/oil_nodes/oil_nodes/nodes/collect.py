@@ -29,6 +29,7 @@ from oil_nodes import procs
 from oil_nodes.atomic import write_json
 from oil_nodes.nodes.clients import SimClient, set_parameter
 from oil_nodes.nodes.rosmsg import EVENT_QOS
+from oil_nodes.nodes.simmsgs import camera_topics
 from oil_nodes.sim.corpora import CORPORA, PlannedEpisode, plan
 from oil_nodes.sim.tasks import BUNDLED, TASKS, camera_every, config_path, expert_config, normalized_score
 from oil_nodes.spec import TaskSpec
@@ -82,7 +83,9 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
     # Every recorder reads every topic; the demonstrator also reads the observation and
     # event topics, and this node the events. Counting them per topic, no reader that is
     # not a recorder can stand in for one that has not matched yet.
-    readers = {"/clock": n_rec, spec.reward.topic: n_rec, spec.episodes.topic: n_rec + 2,
+    # A compressed camera's raw twin (simmsgs.camera_topics) is not recorded: nobody to wait for.
+    readers = {**{t: 0 for cam in getattr(spec, "cameras", ()) for t in camera_topics(cam)},
+               "/clock": n_rec, spec.reward.topic: n_rec, spec.episodes.topic: n_rec + 2,
                **{t: n_rec for t in extra}, **{src.topic: n_rec + 1 for src in expert.observation}}
     sim = procs.start("sim_bridge", {"task": task, "mode": "lockstep", "wait_for_subscribers": n_rec,
                                      "wait_for_readers": [f"{t}:{n}" for t, n in readers.items()]},
