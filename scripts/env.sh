@@ -11,6 +11,9 @@ export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
 # Fast DDS multicasts discovery on every interface by default; never leave loopback.
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export PYTHONUNBUFFERED=1
+# Headless offscreen rendering (camera tasks): EGL uses the GPU where there is one and
+# Mesa's llvmpipe otherwise; MUJOCO_GL=osmesa (libosmesa6) is the software alternative.
+export MUJOCO_GL="${MUJOCO_GL:-egl}"
 if [ -f "$_oil_root/ros2_ws/install/local_setup.bash" ] && [ -n "${BASH_VERSION:-}" ]; then
   # colcon's scripts read unset variables; relax nounset while they run.
   _oil_u=$(set +o | grep nounset); set +u

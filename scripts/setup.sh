@@ -28,6 +28,26 @@ else
   step "venv up to date"
 fi
 
+# 1b. Headless GL for the camera tasks' offscreen rendering (MUJOCO_GL, scripts/env.sh:
+# egl by default, or osmesa). Debian packages: installed here where they are missing and
+# this runs as root with apt; otherwise named, and camera tasks fail until they are there.
+gl="${MUJOCO_GL:-egl}"
+case "$gl" in
+  egl) gl_libs="libEGL.so.1"; gl_pkgs="libegl1 libegl-mesa0 libgl1-mesa-dri" ;;
+  osmesa) gl_libs="libOSMesa.so.8 libOSMesa.so.6"; gl_pkgs="libosmesa6" ;;
+  *) gl_libs=""; gl_pkgs="" ;;
+esac
+gl_found() { for lib in $gl_libs; do ldconfig -p 2>/dev/null | grep -qF "$lib" && return 0; done; return 1; }
+if [ -n "$gl_libs" ] && ! gl_found; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    step "installing $gl_pkgs (offscreen rendering with MUJOCO_GL=$gl)"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $gl_pkgs >/dev/null
+  else
+    step "WARNING: offscreen rendering (MUJOCO_GL=$gl) needs the Debian packages $gl_pkgs; install them" \
+         "(sudo apt-get install $gl_pkgs) or camera tasks (reacher_camera) cannot render"
+  fi
+fi
+
 # 2. The colcon workspace (ros2_ws/src -> ../src). Python sources are
 # symlinked (--symlink-install), so only build files and new files need a rebuild.
 set +u; . scripts/env.sh; set -u

@@ -15,3 +15,7 @@ uint64 policy_loads          # checkpoints swapped in through ~/load since start
 # Shadow mode (a bag replayed): the policy's actions against the recorded commands
 uint64 compared_commands
 float64[] action_error_mean_abs  # per action dimension, spec order
+# Cameras (the spec's image entries), in spec order: each one's latest frame
+string[] camera_names
+float64[] camera_age_ms      # now minus the frame's header stamp (NaN: no frame yet)
+float64[] camera_decode_ms   # decoding it (decode, crop, resize: oil_nodes.camera.preprocess)

@@ -12,6 +12,18 @@ Two triggers:
   * ``latest``: ready on every message once each topic has been seen.
 Unstamped types (no std_msgs/Header) count with their receive time.
 
+Cameras (spec ``image:`` entries) are decoded on arrival by
+``oil_nodes.camera.preprocess`` (the function ingest uses, so the policy sees
+the pixels it trained on) and held: each observation carries the latest frame
+of every camera, as-of, as ingest aligns them. A camera never completes a
+synchronized step (cameras run at rates of their own, and one frame serves
+several control steps); in ``latest`` mode a frame is a new observation like
+any message. Until every camera has a frame, no observation is ready
+(``missing_topics`` names the camera's topic); a frame older than the
+camera's ``max_age_s`` is stale like a topic. Per camera the assembler keeps
+the last frame's stamp and decode time (``camera_status``), which the policy
+server's diagnostics report.
+
 Frames (spec entries ``tf: {parent, child}``): messages on /tf and /tf_static
 feed a ``tf.TfTree``; each frame entry is then the pose from the latest
 transform of every edge on its path, as old as the oldest moving edge. They
@@ -20,12 +32,14 @@ never complete a synchronized step on their own.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
+from oil_nodes.camera import FrameError, preprocess
 from oil_nodes.spec import TF_TOPICS, MessageError, TaskSpec
 from oil_nodes.tf import NEVER_STALE, TfError, TfTree
 
@@ -41,7 +55,17 @@ def stamp_ns(msg: Any) -> int:
 @dataclass(frozen=True)
 class Observation:
     vector: np.ndarray
-    stamp_ns: int  # newest stamp among the parts
+    stamp_ns: int  # newest stamp among the vector's parts
+    frames: Mapping[str, np.ndarray] = field(default_factory=dict)  # camera name -> its latest frame
+
+
+@dataclass(frozen=True)
+class CameraStatus:
+    """A camera's last frame: its header stamp, when it came (receive clock) and how long decoding took."""
+
+    stamp_ns: int
+    receive_ns: int
+    decode_ms: float
 
 
 class ObservationAssembler:
@@ -57,6 +81,9 @@ class ObservationAssembler:
         self._by_stamp: dict[int, dict[str, Any]] = {}  # synchronized: stamp -> the parts heard so far
         self.tree = TfTree()
         self._never_stale: set[str] = set()  # frame entries whose path is static
+        self.cameras = {c.topic: c for c in spec.cameras}
+        self.frames: dict[str, np.ndarray] = {}  # camera name -> latest frame
+        self.camera_status: dict[str, CameraStatus] = {}  # camera name -> its last frame's facts
 
     def reset(self) -> None:
         """Forget the topics' messages (what came before activation may be long stale);
@@ -65,12 +92,17 @@ class ObservationAssembler:
         self.stamps.clear()
         self._by_stamp.clear()
         self._last_emitted = None
+        self.frames.clear()
+        self.camera_status.clear()
         moving = TfTree()
         moving.edges = {c: e for c, e in self.tree.edges.items() if e.static}
         self.tree = moving
 
     def add(self, topic: str, msg: Any, receive_ns: int) -> Observation | None:
-        """Take one message; return the observation if this completes one."""
+        """Take one message; return the observation if this completes one. A camera
+        frame that cannot be decoded raises MessageError naming the topic and field."""
+        if topic in self.cameras:
+            return self._add_frame(self.cameras[topic], msg, receive_ns)
         if topic in TF_TOPICS and self.spec.tf_entries:
             self.stamps[topic] = receive_ns
             self._add_frames(msg, topic == "/tf_static", receive_ns)
@@ -81,14 +113,29 @@ class ObservationAssembler:
             self.stamps[topic] = stamp_ns(msg) if topic in self._stamped else receive_ns
         if self.trigger == "synchronized" and topic in self._stamped:
             return self._add_synchronized(topic, msg)
-        if len(self.latest) < len(self.spec.observation):
+        if len(self.latest) < len(self.spec.observation) or len(self.frames) < len(self.cameras):
             return None
         newest = max(self.stamps.values())
         if self.trigger == "synchronized" and (any(self.stamps[t] != newest for t in self._stamped)
                                                or newest == self._last_emitted):
             return None
         self._last_emitted = newest
-        return Observation(self.spec.observation_vector(self.latest), newest)
+        return Observation(self.spec.observation_vector(self.latest), newest, dict(self.frames))
+
+    def _add_frame(self, cam: Any, msg: Any, receive_ns: int) -> Observation | None:
+        t0 = time.perf_counter()
+        try:
+            frame = preprocess(cam, msg)
+        except FrameError as exc:
+            raise MessageError(str(exc)) from None
+        decode_ms = (time.perf_counter() - t0) * 1e3
+        has_header = hasattr(msg, "header")
+        self.frames[cam.name] = frame
+        self.camera_status[cam.name] = CameraStatus(stamp_ns(msg) if has_header else receive_ns, receive_ns, decode_ms)
+        if self.trigger != "latest" or len(self.latest) < len(self.spec.observation) \
+                or len(self.frames) < len(self.cameras):
+            return None
+        return Observation(self.spec.observation_vector(self.latest), max(self.stamps.values()), dict(self.frames))
 
     def _add_frames(self, msg: Any, static: bool, receive_ns: int) -> None:
         self.tree.add_message(msg, static)
@@ -113,14 +160,15 @@ class ObservationAssembler:
             return None
         parts = self._by_stamp.setdefault(stamp, {})
         parts[topic] = msg
-        if len(parts) < len(self._stamped) or len(self.latest) < len(self.spec.observation):
+        if (len(parts) < len(self._stamped) or len(self.latest) < len(self.spec.observation)
+                or len(self.frames) < len(self.cameras)):
             for old in sorted(self._by_stamp)[:-keep]:
                 del self._by_stamp[old]
             return None
         self._last_emitted = stamp
         for done in [s for s in self._by_stamp if s <= stamp]:
             del self._by_stamp[done]
-        return Observation(self.spec.observation_vector({**self.latest, **parts}), stamp)
+        return Observation(self.spec.observation_vector({**self.latest, **parts}), stamp, dict(self.frames))
 
     def emit_again(self) -> None:
         """The answer to the last observation went nowhere (the command writer had no
@@ -131,10 +179,15 @@ class ObservationAssembler:
     def current(self) -> Observation:
         """The latest message of every topic as one observation, whatever the trigger
         (raises MessageError while a topic has none, or a message does not fit the spec)."""
-        return Observation(self.spec.observation_vector(self.latest), max(self.stamps.values(), default=0))
+        missing = [c.topic for c in self.cameras.values() if c.name not in self.frames]
+        if missing:
+            raise MessageError(f"no frame yet on {', '.join(missing)}")
+        return Observation(self.spec.observation_vector(self.latest), max(self.stamps.values(), default=0),
+                           dict(self.frames))
 
     def missing_topics(self) -> list[str]:
-        return [s.topic for s in self.spec.observation if s.topic not in self.latest]
+        return ([s.topic for s in self.spec.observation if s.topic not in self.latest]
+                + [c.topic for c in self.cameras.values() if c.name not in self.frames])
 
     def stale_topics(self, now_ns: int) -> list[str]:
         """Topics whose latest message is older than their ``max_age_s`` at ``now_ns``."""
@@ -143,7 +196,11 @@ class ObservationAssembler:
             if src.max_age_s is not None and src.topic in self.stamps and src.topic not in self._never_stale:
                 if now_ns - self.stamps[src.topic] > src.max_age_s * 1e9:
                     out.append(src.topic)
+        for cam in self.cameras.values():
+            status = self.camera_status.get(cam.name)
+            if cam.max_age_s is not None and status is not None and now_ns - status.stamp_ns > cam.max_age_s * 1e9:
+                out.append(cam.topic)
         return out
 
 
-__all__ = ["ObservationAssembler", "Observation", "MessageError", "stamp_ns", "TRIGGERS"]
+__all__ = ["CameraStatus", "ObservationAssembler", "Observation", "MessageError", "stamp_ns", "TRIGGERS"]

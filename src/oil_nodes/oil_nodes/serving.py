@@ -7,6 +7,10 @@ One cycle: an observation, or the reason there is none (missing topic,
 wrong size, non-finite, stale), goes in; a ``Decision`` comes out. The
 policy can be swapped between cycles; a checkpoint made for other topics,
 fields or limits is refused with what differs, and the old one keeps running.
+A spec with cameras: the observation carries each camera's latest frame (the
+assembler decoded it, observe.py), and the policy acts on the vector and the
+frames together; a frame missing or of another shape than the spec's is an
+invalid observation.
 """
 
 from __future__ import annotations
@@ -110,6 +114,8 @@ class CommandGuard:
             elif not np.isfinite(obs.vector).all():
                 bad = [n for n, v in zip(self.spec.observation_names(), obs.vector) if not math.isfinite(v)]
                 problem, kind = f"non-finite observation values: {', '.join(bad)}", INVALID
+            elif self.frame_problem(obs):
+                problem, kind = self.frame_problem(obs), INVALID
             else:
                 problem = self.age_problem(obs, now_ns)
                 kind = STALE if problem else ""
@@ -125,11 +131,25 @@ class CommandGuard:
         self.counters.commands_published += 1
         return Decision(command, OK, "", obs.stamp_ns, inference_ms)
 
+    def frame_problem(self, obs: Observation) -> str:
+        """What is wrong with the observation's camera frames for this spec ('' if nothing)."""
+        for cam in self.spec.cameras:
+            frame = obs.frames.get(cam.name)
+            if frame is None:
+                return f"no frame from camera {cam.name} ({cam.topic})"
+            if frame.shape != cam.shape or frame.dtype != cam.dtype:
+                return (f"camera {cam.name}: frame {frame.shape} {frame.dtype}, the policy takes "
+                        f"{cam.shape} {cam.dtype}")
+        return ""
+
     def policy_command(self, obs: Observation) -> np.ndarray | None:
         """The policy's action for ``obs`` within the limits; None if it is not finite."""
         with self._swap:
             checkpoint = self.checkpoint
-        action = checkpoint.act(obs.vector)
+        if self.spec.cameras:
+            action = checkpoint.act(obs.vector, frames=obs.frames)
+        else:
+            action = checkpoint.act(obs.vector)
         return np.clip(action, self.low, self.high) if np.isfinite(action).all() else None
 
     def fallback(self, reason: str, stamp_ns: int = 0, inference_ms: float = 0.0) -> Decision:

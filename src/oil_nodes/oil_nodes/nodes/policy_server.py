@@ -21,6 +21,13 @@ watchdog also sends it when observations stop coming. ~/load
 failed load keeps the old policy. With ``shadow`` the actions go to
 ~/shadow_command instead, and the recorded commands on the spec's command
 topic (a bag replayed) are compared with them, per dimension.
+
+Cameras (the spec's ``image:`` entries): each camera topic is subscribed with
+sensor-data QoS (best effort, the last few frames; ``camera_reliable:=true``
+for reliable, as a replayed bag needs), each frame decoded on arrival by
+oil_nodes.camera.preprocess (the pixels ingest stored), and the policy acts on
+the vector and every camera's latest frame; a frame older than its camera's
+max_age_s is stale. Diagnostics give each camera's frame age and decode time.
 """
 
 from __future__ import annotations
@@ -67,6 +74,7 @@ class PolicyServer(LifecycleNode):
         # Observations best effort (sensor data QoS: matches any publisher) or reliable, every one
         # kept until taken (a replayed bag, whose every message counts; matches reliable publishers only).
         self.declare_parameter("observation_reliable", False)
+        self.declare_parameter("camera_reliable", False)  # camera topics: sensor-data QoS unless true
         self.declare_parameter("diagnostics_every", 1)  # publish diagnostics every n-th cycle (and on every problem)
         self.declare_parameter("shadow", False)
         self.declare_parameter("warn_every_s", 2.0)
@@ -131,6 +139,7 @@ class PolicyServer(LifecycleNode):
             self.command_class = message_class(spec.action.type)
             self.point_class = message_class(JOINT_TRAJECTORY_POINT) if spec.action.point_field else None
             observation_classes = {topic: message_class(t) for topic, t in spec.input_topics().items()}
+            camera_classes = {topic: message_class(t) for topic, t in spec.camera_topics().items()}
         except (CheckpointError, PolicyMismatch, SpecError, ValueError, LookupError) as exc:
             log.error(str(exc))
             return TransitionCallbackReturn.FAILURE
@@ -152,6 +161,12 @@ class PolicyServer(LifecycleNode):
             qos = TF_STATIC_QOS if topic == "/tf_static" else observation_qos
             self.subscriptions_made.append(self.create_subscription(
                 cls, topic, lambda msg, info, topic=topic: self.on_message(topic, msg, info), qos))
+        # Frames are big and only the newest counts: a short queue, best effort unless asked otherwise.
+        camera_qos = (QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE) if self.param("camera_reliable")
+                      else qos_profile_sensor_data)
+        for topic, cls in camera_classes.items():
+            self.subscriptions_made.append(self.create_subscription(
+                cls, topic, lambda msg, info, topic=topic: self.on_message(topic, msg, info), camera_qos))
         self.comparison = None
         if shadow:  # made last: the executor serves an observation before a command that waits with it
             self.comparison = ActionComparison(spec.action_dim)
@@ -231,14 +246,14 @@ class PolicyServer(LifecycleNode):
             obs, problem = None, str(exc)
         else:
             problem = ""
-        if self.comparison is not None:
+        if self.comparison is not None and topic in self.assembler.stamps:  # the vector's topics pair commands
             stamp = self.assembler.stamps[topic]
             self.published_ns[stamp] = max(self.published_ns.get(stamp, 0), info["source_timestamp"])
             while len(self.published_ns) > 256:
                 del self.published_ns[next(iter(self.published_ns))]
         if problem:
             if self.active:
-                self.cycle(None, now, problem, INVALID, self.assembler.stamps[topic])
+                self.cycle(None, now, problem, INVALID, self.assembler.stamps.get(topic, 0))
             return
         if obs is not None and self.active and self.mode == "observation":
             self.cycle(obs, now)
@@ -308,6 +323,12 @@ class PolicyServer(LifecycleNode):
             stale_observations=c.stale_observations, invalid_observations=c.invalid_observations,
             missing_topics=c.missing_topics, no_commands=c.no_commands, policy_loads=self.loads)
         msg.header.stamp = self.get_clock().now().to_msg()
+        if self.spec.cameras:
+            now = self.get_clock().now().nanoseconds
+            status = [self.assembler.camera_status.get(c.name) for c in self.spec.cameras]
+            msg.camera_names = [c.name for c in self.spec.cameras]
+            msg.camera_age_ms = [(now - s.stamp_ns) / 1e6 if s else math.nan for s in status]
+            msg.camera_decode_ms = [s.decode_ms if s else math.nan for s in status]
         if self.comparison is not None:
             msg.compared_commands = self.comparison.count
             msg.action_error_mean_abs = self.comparison.mean_abs.tolist()
