@@ -20,10 +20,12 @@ from oil_nodes.sim import (
     run_episode,
 )
 from oil_nodes.sim.demonstrators import LEVEL_FLAWS, linearize, skill_flaws
-from oil_nodes.sim.tasks import BUNDLED, config_path
+from oil_nodes.sim.tasks import BUNDLED, TASKS, config_path
 from oil_nodes.spec import TaskSpec
 
-TASK_NAMES = list(BUNDLED)  # the locomotion tasks: tests/unit/test_locomotion.py
+# The locomotion tasks: tests/unit/test_locomotion.py; the camera tasks (their demonstrators act on
+# a privileged spec): tests/unit/test_sim_camera.py.
+TASK_NAMES = [n for n in BUNDLED if not TASKS[n].cameras]
 # Seeds for the quality checks (held out from the reference seeds 0..99).
 SEEDS = {"reacher": range(1000, 1010), "inverted_double_pendulum": range(1000, 1004)}
 
