@@ -15,6 +15,16 @@ is measured in-process (Checkpoint.act, median). A sweep then raises the
 rate until cycles are late, and with --soak-s the server runs at 500 Hz for
 that long while its resident memory is sampled.
 
+Camera: the camera task (reacher_camera) with its camera at 128x128, a BC
+policy with the image encoder trained briefly on the task's bag (its 84x84
+frames ingested at 128x128), served at 30 Hz, as a camera robot runs. Each
+cycle the driver publishes a JPEG CompressedImage of a rendered 128x128 frame
+(the sim's own picture, encoded once), then the joint states, all with one
+stamp; the figure is from publishing the frame to the command: p50, p99, late
+and dropped cycles (target: p50 under 10 ms, no drops), against the echo floor
+(which answers once the frame and the joints of a stamp are in), and the
+policy's in-process inference with a frame and the frame's decode time.
+
 Writes benchmarks/results/policy_latency.json (printed as one JSON line).
 
     python benchmarks/policy_latency.py [--quick] [--seconds 60] [--soak-s 600] [--out PATH]
@@ -37,16 +47,42 @@ REPO = Path(__file__).resolve().parents[1]
 TASKS = ("reacher", "inverted_double_pendulum")
 RATE_HZ = 500
 SWEEP_HZ = (500, 1000, 2000, 4000)
+CAMERA_TASK, CAMERA_SIZE, CAMERA_RATE_HZ = "reacher_camera", 128, 30.0
+_frames: dict = {}  # camera topic -> the CompressedImage fields published every cycle
+
+
+def camera_frame(spec, cam) -> dict:
+    """A JPEG of the camera task's own scene at the camera's size, rendered and encoded once."""
+    if cam.topic not in _frames:
+        from oil_nodes.camera import compressed_fields
+        from oil_nodes.sim.tasks import make_task
+
+        task = make_task(CAMERA_TASK, spec)
+        task.reset(0)
+        _frames[cam.topic] = compressed_fields(task.render(cam))
+        task.close()
+    return _frames[cam.topic]
+
+
+def observation_topics(spec) -> list:
+    """(topic, type) in publishing order: the cameras first (a robot's frame of a step is
+    out before its joint states), then the vector's topics."""
+    return [(c.topic, c.type) for c in spec.cameras] + [(s.topic, s.type) for s in spec.observation]
 
 
 def observation_messages(spec, stamp_ns: int) -> list:
-    """One message per observation topic of ``spec``, all stamped ``stamp_ns``, small arbitrary values."""
+    """One message per topic of ``observation_topics``, all stamped ``stamp_ns``, small arbitrary values
+    (a camera: the task's rendered frame)."""
     from geometry_msgs.msg import PointStamped
-    from sensor_msgs.msg import JointState
+    from sensor_msgs.msg import CompressedImage, JointState
 
     from oil_nodes.nodes.rosmsg import time_msg
 
     out = []
+    for cam in spec.cameras:
+        msg = CompressedImage(**camera_frame(spec, cam))
+        msg.header.stamp = time_msg(stamp_ns)
+        out.append(msg)
     for src in spec.observation:
         if src.type == "sensor_msgs/msg/JointState":
             msg = JointState(name=list(src.joints), position=[0.05] * len(src.joints),
@@ -71,8 +107,8 @@ class Robot:
         from oil_nodes.nodes.rosmsg import message_class
 
         self.node, self.spec = node, spec
-        self.pubs = [node.create_publisher(message_class(s.type), s.topic, qos_profile_sensor_data)
-                     for s in spec.observation]
+        self.pubs = [node.create_publisher(message_class(t), topic, qos_profile_sensor_data)
+                     for topic, t in observation_topics(spec)]
         self.received: list[int] = []
         node.create_subscription(Float64MultiArray, spec.action.topic,
                                  lambda _: self.received.append(time.perf_counter_ns()),
@@ -136,7 +172,7 @@ def rss_kib(pid: int) -> int:
     return 0
 
 
-def echo_main(task: str) -> int:
+def echo_main(task: str, spec_path: str = "") -> int:
     """The floor: answer each complete stamp with a zero command, nothing else."""
     import rclpy
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -146,7 +182,8 @@ def echo_main(task: str) -> int:
     from oil_nodes.sim.tasks import config_path
     from oil_nodes.spec import TaskSpec
 
-    spec = TaskSpec.load(config_path(task))
+    spec = TaskSpec.load(spec_path or config_path(task))
+    topics = observation_topics(spec)
     rclpy.init()
     node = rclpy.create_node("echo")
     pub = node.create_publisher(Float64MultiArray, spec.action.topic,
@@ -157,12 +194,12 @@ def echo_main(task: str) -> int:
     def on_msg(msg):
         key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
         counts[key] = counts.get(key, 0) + 1
-        if counts[key] == len(spec.observation):
+        if counts[key] == len(topics):
             del counts[key]
             pub.publish(Float64MultiArray(data=zeros))
 
-    for src in spec.observation:
-        node.create_subscription(message_class(src.type), src.topic, on_msg, qos_profile_sensor_data)
+    for topic, t in topics:
+        node.create_subscription(message_class(t), topic, on_msg, qos_profile_sensor_data)
     try:
         rclpy.spin(node)
     except KeyboardInterrupt:
@@ -172,12 +209,105 @@ def echo_main(task: str) -> int:
 
 def inference_ms(checkpoint, calls: int = 2000) -> float:
     obs = np.full(checkpoint.spec.obs_dim, 0.05)
+    frames = {c.name: np.full(c.shape, 100, dtype=c.dtype) for c in checkpoint.spec.cameras}
     times = []
     for _ in range(calls):
         t0 = time.perf_counter_ns()
-        checkpoint.act(obs)
+        checkpoint.act(obs, frames) if frames else checkpoint.act(obs)
         times.append(time.perf_counter_ns() - t0)
     return float(np.median(times)) / 1e6
+
+
+def decode_ms(spec, calls: int = 500) -> float:
+    """Median of oil_nodes.camera.preprocess on the published frame (what the server does on arrival)."""
+    from types import SimpleNamespace
+
+    from oil_nodes.camera import preprocess
+
+    cam = spec.cameras[0]
+    msg = SimpleNamespace(**camera_frame(spec, cam))
+    times = []
+    for _ in range(calls):
+        t0 = time.perf_counter_ns()
+        preprocess(cam, msg)
+        times.append(time.perf_counter_ns() - t0)
+    return float(np.median(times)) / 1e6
+
+
+def camera_spec(work: Path) -> Path:
+    """The camera task's spec with its camera at CAMERA_SIZE x CAMERA_SIZE."""
+    import yaml
+
+    from oil_nodes.sim.tasks import config_path
+
+    doc = yaml.safe_load(config_path(CAMERA_TASK).read_text())
+    for item in doc["observation"]:
+        if "image" in item:
+            item["image"].update(height=CAMERA_SIZE, width=CAMERA_SIZE, rate_hz=CAMERA_RATE_HZ)
+    path = work / f"{CAMERA_TASK}_{CAMERA_SIZE}.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def measure_camera(args, work: Path) -> dict:
+    """policy_server at 30 Hz with a 128x128 camera (the module docstring)."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from oil_nodes import procs
+    from oil_nodes.checkpoint import Checkpoint
+    from oil_nodes.ingest import ingest
+    from oil_nodes.spec import TaskSpec
+    from oil_nodes.train import train
+
+    spec_path = camera_spec(work)
+    dataset = work / f"{CAMERA_TASK}.oilds"
+    ingest([REPO / "bags" / f"{CAMERA_TASK}_mixed_mcap"], spec_path, dataset)
+    checkpoint_path = train(dataset, "bc", work / f"{CAMERA_TASK}.safetensors", {"steps": 20})["checkpoint"]
+    checkpoint = Checkpoint.load(checkpoint_path)
+    spec = TaskSpec.load(spec_path)
+    seconds = 3.0 if args.quick else args.seconds
+    figures: dict = {"camera": f"{CAMERA_SIZE}x{CAMERA_SIZE} rgb, JPEG CompressedImage",
+                     "frame_bytes": len(camera_frame(spec, spec.cameras[0])["data"]),
+                     "rate_hz": CAMERA_RATE_HZ, "inference_ms": round(inference_ms(checkpoint, 300), 4),
+                     "decode_ms": round(decode_ms(spec), 4)}
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("camera_robot", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    robot = Robot(node, checkpoint.spec)
+
+    def wire(proc):
+        try:
+            robot.answered(executor, proc)
+        except RuntimeError as exc:
+            raise RuntimeError(f"{CAMERA_TASK}: {exc} (logs in {work})") from None
+        robot.run(executor, CAMERA_RATE_HZ, 1.0)  # warm-up, discarded
+
+    try:
+        echo = subprocess.Popen([sys.executable, __file__, "--echo", CAMERA_TASK, "--echo-spec", str(spec_path)],
+                                stdout=open(work / "echo_camera.log", "w"), stderr=subprocess.STDOUT)
+        try:
+            wire(echo)
+            figures["echo"] = robot.run(executor, CAMERA_RATE_HZ, seconds)
+        finally:
+            procs.stop(echo)
+        server = procs.start("policy_server", {"checkpoint": str(checkpoint_path)}, work / "policy_server_camera.log")
+        try:
+            wire(server)
+            figures["policy_server"] = robot.run(executor, CAMERA_RATE_HZ, seconds)
+        finally:
+            procs.stop(server)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+    served = figures["policy_server"]
+    figures["target_p50_ms"] = 10.0
+    figures["target_met"] = bool(served["p50_ms"] is not None and served["p50_ms"] < 10.0
+                                 and served["dropped"] == 0 and served["late_cycles"] == 0)
+    return figures
 
 
 def measure(task: str, args, work: Path) -> dict:
@@ -263,14 +393,17 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0, help="length of each 500 Hz measurement")
     ap.add_argument("--soak-s", type=float, default=0.0, help="also run a memory soak this long (make bench SOAK=600)")
     ap.add_argument("--echo", metavar="TASK", help=argparse.SUPPRESS)  # the echo node's process
+    ap.add_argument("--echo-spec", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--camera-only", action="store_true", help="only the camera measurement")
     ap.add_argument("--out", type=Path, default=RESULTS / "policy_latency.json")
     args = ap.parse_args()
     ros_environment()
     if args.echo:
-        return echo_main(args.echo)
+        return echo_main(args.echo, args.echo_spec)
     work = Path(tempfile.mkdtemp(prefix="oil_policy_latency_"))
     results = {"benchmark": "policy_latency", "quick": args.quick, "rate_hz": RATE_HZ,
-               "tasks": {task: measure(task, args, work) for task in TASKS}}
+               "tasks": {} if args.camera_only else {task: measure(task, args, work) for task in TASKS},
+               "camera": measure_camera(args, work)}
     emit(results, args.out)
     return 0
 
