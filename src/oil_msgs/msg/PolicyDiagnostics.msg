@@ -19,3 +19,5 @@ float64[] action_error_mean_abs  # per action dimension, spec order
 string[] camera_names
 float64[] camera_age_ms      # now minus the frame's header stamp (NaN: no frame yet)
 float64[] camera_decode_ms   # decoding it (decode, crop, resize: oil_nodes.camera.preprocess)
+builtin_interfaces/Time[] camera_stamp  # that frame's header stamp
+uint32[] camera_crc32        # zlib.crc32 of the frame the policy saw (H x W x C bytes, as a dataset stores it)

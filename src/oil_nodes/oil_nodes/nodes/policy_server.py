@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+import zlib
 
 import numpy as np
 from rclpy.executors import SingleThreadedExecutor
@@ -329,6 +330,10 @@ class PolicyServer(LifecycleNode):
             msg.camera_names = [c.name for c in self.spec.cameras]
             msg.camera_age_ms = [(now - s.stamp_ns) / 1e6 if s else math.nan for s in status]
             msg.camera_decode_ms = [s.decode_ms if s else math.nan for s in status]
+            msg.camera_stamp = [time_msg(s.stamp_ns if s else 0) for s in status]
+            # A checksum of the pixels acted on, to check against the frames ingest wrote (cheap: ~20 us).
+            msg.camera_crc32 = [zlib.crc32(self.assembler.frames[c.name]) if c.name in self.assembler.frames else 0
+                                for c in self.spec.cameras]
         if self.comparison is not None:
             msg.compared_commands = self.comparison.count
             msg.action_error_mean_abs = self.comparison.mean_abs.tolist()
