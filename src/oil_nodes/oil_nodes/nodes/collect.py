@@ -43,19 +43,20 @@ def bag_name(task: str, corpus: str, storage: str) -> str:
 
 def collect(task: str, episodes: list[PlannedEpisode], out_dir: Path, name: str,
             storages=("mcap", "sqlite3"), log=print, episode_timeout_s: float = 120.0,
-            snapshots: Path | None = None) -> dict:
+            snapshots: Path | None = None, record_topics: dict[str, str] | None = None) -> dict:
     """Record ``episodes`` into bags ``out_dir/<name>_<mcap|db3>``; returns the log.
 
     No recorder misses a message: the simulator starts an episode, and the
     demonstrator answers, only once their writers have matched every recorder
     (``wait_for_subscribers``); for a reliable reader that is readiness.
-    ``snapshots``: where the demonstrator finds ``snapshot:<learner>/<file>`` levels."""
+    ``snapshots``: where the demonstrator finds ``snapshot:<learner>/<file>`` levels;
+    ``record_topics``: {topic: type} to record besides the spec's (a camera's raw twin, say)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     bags = {s: out_dir / f"{name}_{STORAGE_SUFFIX[s]}" for s in storages}
     for path in bags.values():
         if path.exists():
             raise FileExistsError(f"bag {path} exists; remove it first")
-    record = _record(task, episodes, bags, name, log, episode_timeout_s, snapshots)
+    record = _record(task, episodes, bags, name, log, episode_timeout_s, snapshots, record_topics or {})
     manifest = out_dir / f"{name}.json"
     write_json(manifest, record)
     return record
@@ -70,13 +71,14 @@ def episode_row(task: str, episode: int, seed: int, level: str, label: str, step
 
 
 def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], name: str, log,
-            episode_timeout_s: float, snapshots: Path | None) -> dict:
+            episode_timeout_s: float, snapshots: Path | None, record_topics: dict[str, str]) -> dict:
     spec = TaskSpec.load(config_path(task))
     # A camera task's demonstrator reads its privileged spec's topics (the target point):
     # the bags hold those too, so the same corpus also trains a state-based policy.
     expert = TaskSpec.load(expert_config(task))
     cameras = {c.topic: c.type for c in getattr(spec, "cameras", ())}
-    extra = {**cameras, **{t: ty for t, ty in expert.input_topics().items() if t not in spec.input_topics()}}
+    extra = {**cameras, **{t: ty for t, ty in expert.input_topics().items() if t not in spec.input_topics()},
+             **record_topics}
     logs = Path(tempfile.mkdtemp(prefix=f"oil_collect_{name}_"))
     first = episodes[0].level
     n_rec = len(bags)

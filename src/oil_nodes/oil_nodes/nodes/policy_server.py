@@ -157,17 +157,19 @@ class PolicyServer(LifecycleNode):
                                                  command_qos)
         self.diagnostics_pub = self.create_publisher(PolicyDiagnostics, "~/diagnostics", STATUS_QOS)
         observation_qos = KEEP_EVERY if self.param("observation_reliable") else qos_profile_sensor_data
-        for topic, cls in observation_classes.items():
-            # /tf_static is latched (transient local): a late subscriber still gets the static frames.
-            qos = TF_STATIC_QOS if topic == "/tf_static" else observation_qos
-            self.subscriptions_made.append(self.create_subscription(
-                cls, topic, lambda msg, info, topic=topic: self.on_message(topic, msg, info), qos))
         # Frames are big and only the newest counts: a short queue, best effort unless asked otherwise.
+        # Made before the vector's: when a step's frame and its joint states wait together, the
+        # executor takes the frame first, so the step acts on its own frame.
         camera_qos = (QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE) if self.param("camera_reliable")
                       else qos_profile_sensor_data)
         for topic, cls in camera_classes.items():
             self.subscriptions_made.append(self.create_subscription(
                 cls, topic, lambda msg, info, topic=topic: self.on_message(topic, msg, info), camera_qos))
+        for topic, cls in observation_classes.items():
+            # /tf_static is latched (transient local): a late subscriber still gets the static frames.
+            qos = TF_STATIC_QOS if topic == "/tf_static" else observation_qos
+            self.subscriptions_made.append(self.create_subscription(
+                cls, topic, lambda msg, info, topic=topic: self.on_message(topic, msg, info), qos))
         self.comparison = None
         if shadow:  # made last: the executor serves an observation before a command that waits with it
             self.comparison = ActionComparison(spec.action_dim)

@@ -3,7 +3,7 @@
     ros2 run oil_nodes record --ros-args -p output:=bags/run1 -p task:=reacher
 
 rosbag2 is not on PyPI, so this records with rosbags. By default it records
-the topics of a task spec: observations, action, reward and episode events.
+the topics of a task spec: observations (cameras too), action, reward and episode events.
 Messages are stored as they came off the wire (CDR), each topic's message
 definition embedded. Log time: the receive time on the node clock; with
 ``use_sim_time:=true`` the sim time at which the message was published, by
@@ -70,7 +70,7 @@ def recording_typestore(types: list[str], spec: TaskSpec | None):
 
 
 def spec_topics(spec: TaskSpec) -> dict[str, str]:
-    topics = spec.input_topics()
+    topics = {**spec.input_topics(), **spec.camera_topics()}
     topics[spec.action.topic] = spec.action.type
     if spec.reward:
         topics[spec.reward.topic] = spec.reward.type
