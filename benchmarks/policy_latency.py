@@ -23,7 +23,8 @@ cycle the driver publishes a JPEG CompressedImage of a rendered 128x128 frame
 stamp; the figure is from publishing the frame to the command: p50, p99, late
 and dropped cycles (target: p50 under 10 ms, no drops), against the echo floor
 (which answers once the frame and the joints of a stamp are in), and the
-policy's in-process inference with a frame and the frame's decode time.
+policy's in-process inference with a frame (one torch thread, as policy_server
+infers by default) and the frame's decode time.
 
 Writes benchmarks/results/policy_latency.json (printed as one JSON line).
 
@@ -263,14 +264,19 @@ def measure_camera(args, work: Path) -> dict:
     spec_path = camera_spec(work)
     dataset = work / f"{CAMERA_TASK}.oilds"
     ingest([REPO / "bags" / f"{CAMERA_TASK}_mixed_mcap"], spec_path, dataset)
-    checkpoint_path = train(dataset, "bc", work / f"{CAMERA_TASK}.safetensors", {"steps": 20})["checkpoint"]
+    checkpoint_path = train(dataset, "bc", work / f"{CAMERA_TASK}.safetensors", {"steps": 2, "batch_size": 8})["checkpoint"]
     checkpoint = Checkpoint.load(checkpoint_path)
     spec = TaskSpec.load(spec_path)
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as policy_server infers (its inference_threads)
     seconds = 3.0 if args.quick else args.seconds
     figures: dict = {"camera": f"{CAMERA_SIZE}x{CAMERA_SIZE} rgb, JPEG CompressedImage",
                      "frame_bytes": len(camera_frame(spec, spec.cameras[0])["data"]),
                      "rate_hz": CAMERA_RATE_HZ, "inference_ms": round(inference_ms(checkpoint, 300), 4),
-                     "decode_ms": round(decode_ms(spec), 4)}
+                     "decode_ms": round(decode_ms(spec), 4), "inference_threads": 1}
+    torch.set_num_threads(threads)
     context = rclpy.Context()
     rclpy.init(context=context)
     node = rclpy.create_node("camera_robot", context=context)

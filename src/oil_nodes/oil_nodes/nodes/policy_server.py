@@ -69,6 +69,10 @@ class PolicyServer(LifecycleNode):
         self.declare_parameter("safe_command", "hold")  # hold, zero or none
         self.declare_parameter("stale_periods", 3.0)  # an observation older than this many periods is stale
         self.declare_parameter("device", "cpu")  # cpu, cuda or auto
+        # torch's CPU threads for inference (0: torch's default, one per core). One answers a single
+        # observation fastest on a busy machine: measured with a 128x128 camera on 2 loaded cores,
+        # 8.5 ms a cycle on one thread and 220 ms on two (they wait for each other).
+        self.declare_parameter("inference_threads", 1)
         self.declare_parameter("autostart", True)
         self.declare_parameter("command_reliable", True)  # ros2_control's forward controllers subscribe reliably
         self.declare_parameter("command_depth", 1)
@@ -115,10 +119,12 @@ class PolicyServer(LifecycleNode):
     def load_checkpoint(self, path: str) -> Checkpoint:
         if not path:
             raise CheckpointError("parameter checkpoint: no checkpoint given (-p checkpoint:=policy.safetensors)")
+        import torch
+
+        if int(self.param("inference_threads")) > 0:
+            torch.set_num_threads(int(self.param("inference_threads")))
         device = self.param("device")
         if device == "auto":
-            import torch
-
             device = "cuda" if torch.cuda.is_available() else "cpu"
         return Checkpoint.load(path, device=device)
 
