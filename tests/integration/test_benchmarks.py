@@ -26,6 +26,10 @@ def test_sim_bench_quick(tmp_path):
         assert figures["ros_over_in_process"] == round(
             figures["ros_lockstep_steps_per_s"] / figures["in_process_steps_per_s"], 4) or abs(
             figures["ros_over_in_process"] - figures["ros_lockstep_steps_per_s"] / figures["in_process_steps_per_s"]) < 1e-3
+    rendering = line["rendering"]
+    assert rendering["task"] == "reacher_camera" and rendering["mujoco_gl"]
+    for size in ("84x84", "128x128"):
+        assert rendering[size]["sim_bridge_frames_per_s"] > 0 and rendering[size]["steps_with_frame_per_s"] > 0
 
 
 def test_ingest_bench_quick(tmp_path):
@@ -64,6 +68,10 @@ def test_policy_latency_quick(tmp_path):
             assert run["cycles"] == 1000 and run["commands"] > 0, (who, run)
             assert 0 < run["p50_ms"] <= run["p99_ms"]
         assert "500" in figures["sweep"] and figures["p50_over_floor_ms"] is not None
+    camera = line["camera"]
+    assert camera["rate_hz"] == 30 and camera["inference_ms"] > 0 and camera["decode_ms"] > 0
+    for who in ("echo", "policy_server"):
+        assert camera[who]["cycles"] == 90 and camera[who]["commands"] > 0, (who, camera[who])
 
 
 def test_rank_bench_quick(tmp_path):
