@@ -252,10 +252,8 @@ def camera_spec(work: Path) -> Path:
 
 def measure_camera(args, work: Path) -> dict:
     """policy_server at 30 Hz with a 128x128 camera (the module docstring)."""
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
+    import torch
 
-    from oil_nodes import procs
     from oil_nodes.checkpoint import Checkpoint
     from oil_nodes.ingest import ingest
     from oil_nodes.spec import TaskSpec
@@ -267,48 +265,15 @@ def measure_camera(args, work: Path) -> dict:
     checkpoint_path = train(dataset, "bc", work / f"{CAMERA_TASK}.safetensors", {"steps": 2, "batch_size": 8})["checkpoint"]
     checkpoint = Checkpoint.load(checkpoint_path)
     spec = TaskSpec.load(spec_path)
-    import torch
-
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as policy_server infers (its inference_threads)
-    seconds = 3.0 if args.quick else args.seconds
     figures: dict = {"camera": f"{CAMERA_SIZE}x{CAMERA_SIZE} rgb, JPEG CompressedImage",
                      "frame_bytes": len(camera_frame(spec, spec.cameras[0])["data"]),
                      "rate_hz": CAMERA_RATE_HZ, "inference_ms": round(inference_ms(checkpoint, 300), 4),
                      "decode_ms": round(decode_ms(spec), 4), "inference_threads": 1}
     torch.set_num_threads(threads)
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("camera_robot", context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    robot = Robot(node, checkpoint.spec)
-
-    def wire(proc):
-        try:
-            robot.answered(executor, proc)
-        except RuntimeError as exc:
-            raise RuntimeError(f"{CAMERA_TASK}: {exc} (logs in {work})") from None
-        robot.run(executor, CAMERA_RATE_HZ, 1.0)  # warm-up, discarded
-
-    try:
-        echo = subprocess.Popen([sys.executable, __file__, "--echo", CAMERA_TASK, "--echo-spec", str(spec_path)],
-                                stdout=open(work / "echo_camera.log", "w"), stderr=subprocess.STDOUT)
-        try:
-            wire(echo)
-            figures["echo"] = robot.run(executor, CAMERA_RATE_HZ, seconds)
-        finally:
-            procs.stop(echo)
-        server = procs.start("policy_server", {"checkpoint": str(checkpoint_path)}, work / "policy_server_camera.log")
-        try:
-            wire(server)
-            figures["policy_server"] = robot.run(executor, CAMERA_RATE_HZ, seconds)
-        finally:
-            procs.stop(server)
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.shutdown(context=context)
+    figures.update(echo_then_server(CAMERA_TASK, checkpoint, work, CAMERA_RATE_HZ, 3.0 if args.quick else args.seconds,
+                                    ["--echo-spec", str(spec_path)]))
     served = figures["policy_server"]
     figures["target_p50_ms"] = 10.0
     figures["target_met"] = bool(served["p50_ms"] is not None and served["p50_ms"] < 10.0
@@ -316,23 +281,17 @@ def measure_camera(args, work: Path) -> dict:
     return figures
 
 
-def measure(task: str, args, work: Path) -> dict:
+def echo_then_server(task: str, checkpoint, work: Path, rate_hz: float, seconds: float, echo_args=(),
+                     with_server=None) -> dict:
+    """The driver at ``rate_hz`` for ``seconds`` against the echo floor, then against
+    policy_server serving ``checkpoint``: {"echo": figures, "policy_server": figures}, and what
+    ``with_server(executor, robot, server process)`` adds while the server still runs."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
     from oil_nodes import procs
-    from oil_nodes.checkpoint import Checkpoint
-    from oil_nodes.ingest import ingest
-    from oil_nodes.sim.tasks import config_path
-    from oil_nodes.train import train
 
-    dataset = work / f"{task}.oilds"
-    ingest([REPO / "bags" / f"{task}_mixed_mcap"], config_path(task), dataset)
-    checkpoint_path = train(dataset, "bc", work / f"{task}.safetensors", {"steps": 100})["checkpoint"]
-    checkpoint = Checkpoint.load(checkpoint_path)
-    seconds = 2.0 if args.quick else args.seconds
-    sweep_s = 1.0 if args.quick else 10.0
-    figures: dict = {"inference_ms": round(inference_ms(checkpoint), 4)}
+    figures: dict = {}
     context = rclpy.Context()
     rclpy.init(context=context)
     node = rclpy.create_node("robot", context=context)
@@ -345,36 +304,60 @@ def measure(task: str, args, work: Path) -> dict:
             robot.answered(executor, proc)
         except RuntimeError as exc:
             raise RuntimeError(f"{task}: {exc} (logs in {work})") from None
-        robot.run(executor, RATE_HZ, 0.5)  # warm-up, discarded
+        robot.run(executor, rate_hz, max(0.5, 15 / rate_hz))  # warm-up, discarded
 
     try:
-        echo = subprocess.Popen([sys.executable, __file__, "--echo", task], stdout=open(work / f"echo_{task}.log", "w"),
-                                stderr=subprocess.STDOUT)
+        echo = subprocess.Popen([sys.executable, __file__, "--echo", task, *echo_args],
+                                stdout=open(work / f"echo_{task}.log", "w"), stderr=subprocess.STDOUT)
         try:
             wire(echo)
-            figures["echo"] = robot.run(executor, RATE_HZ, seconds)
+            figures["echo"] = robot.run(executor, rate_hz, seconds)
         finally:
             procs.stop(echo)
-        server = procs.start("policy_server", {"checkpoint": str(checkpoint_path)}, work / f"policy_server_{task}.log")
+        server = procs.start("policy_server", {"checkpoint": str(checkpoint.path)}, work / f"policy_server_{task}.log")
         try:
             wire(server)
-            figures["policy_server"] = robot.run(executor, RATE_HZ, seconds)
-            sweep = {}
-            for rate in SWEEP_HZ:
-                sweep[rate] = robot.run(executor, rate, sweep_s)
-                if sweep[rate]["late_cycles"] or sweep[rate]["dropped"]:
-                    break
-            figures["sweep"] = sweep
-            held = [r for r, f in sweep.items() if not f["late_cycles"] and not f["dropped"]]
-            figures["highest_rate_without_late_cycles_hz"] = max(held) if held else 0
-            if args.soak_s and task == TASKS[0]:
-                figures["soak"] = soak(executor, robot, server.pid, args.soak_s)
+            figures["policy_server"] = robot.run(executor, rate_hz, seconds)
+            if with_server is not None:
+                figures.update(with_server(executor, robot, server))
         finally:
             procs.stop(server)
     finally:
         executor.shutdown()
         node.destroy_node()
         rclpy.shutdown(context=context)
+    return figures
+
+
+def measure(task: str, args, work: Path) -> dict:
+    from oil_nodes.checkpoint import Checkpoint
+    from oil_nodes.ingest import ingest
+    from oil_nodes.sim.tasks import config_path
+    from oil_nodes.train import train
+
+    dataset = work / f"{task}.oilds"
+    ingest([REPO / "bags" / f"{task}_mixed_mcap"], config_path(task), dataset)
+    checkpoint_path = train(dataset, "bc", work / f"{task}.safetensors", {"steps": 100})["checkpoint"]
+    checkpoint = Checkpoint.load(checkpoint_path)
+    seconds = 2.0 if args.quick else args.seconds
+    sweep_s = 1.0 if args.quick else 10.0
+    figures: dict = {"inference_ms": round(inference_ms(checkpoint), 4)}
+
+    def sweep_and_soak(executor, robot, server) -> dict:
+        out: dict = {}
+        sweep = {}
+        for rate in SWEEP_HZ:
+            sweep[rate] = robot.run(executor, rate, sweep_s)
+            if sweep[rate]["late_cycles"] or sweep[rate]["dropped"]:
+                break
+        out["sweep"] = sweep
+        held = [r for r, f in sweep.items() if not f["late_cycles"] and not f["dropped"]]
+        out["highest_rate_without_late_cycles_hz"] = max(held) if held else 0
+        if args.soak_s and task == TASKS[0]:
+            out["soak"] = soak(executor, robot, server.pid, args.soak_s)
+        return out
+
+    figures.update(echo_then_server(task, checkpoint, work, RATE_HZ, seconds, with_server=sweep_and_soak))
     floor, served = figures["echo"]["p50_ms"], figures["policy_server"]["p50_ms"]
     if floor is not None and served is not None:
         figures["p50_over_floor_ms"] = round(served - floor, 4)
