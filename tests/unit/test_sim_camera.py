@@ -110,3 +110,35 @@ def test_privileged_expert_and_graded_levels(task):
     for level in ("biased", "delayed", "noisy", "random"):
         score = evaluate(task, make_demonstrator("reacher_camera", level), SEEDS).normalized_score
         assert score < expert - 5, (level, score)
+
+
+@pytest.mark.parametrize("corpus", ["mixed", "history"])
+def test_bundled_camera_bags_hold_the_collectors_episodes_and_their_pictures(tmp_path, corpus):
+    """`make bags`' camera corpora: both storages give the logged episodes and the same frames,
+    each first frame is the picture of its seed, and the same bag read with reacher.yaml gives
+    its target (the state baseline)."""
+    import json
+
+    from conftest import CONFIG, REPO
+    from oil_nodes.dataset import Dataset
+    from oil_nodes.ingest import ingest
+
+    name = f"reacher_camera_{corpus}"
+    manifest = json.loads((REPO / "bags" / f"{name}.json").read_text())["episodes"]
+    ds = {}
+    for storage in ("mcap", "db3"):
+        ingest([REPO / "bags" / f"{name}_{storage}"], CONFIG / "reacher_camera.yaml", tmp_path / f"{storage}.oilds")
+        ds[storage] = Dataset.load(tmp_path / f"{storage}.oilds")
+        assert [e.seed for e in ds[storage].episodes] == [m["seed"] for m in manifest]
+        np.testing.assert_allclose(ds[storage].returns(), [m["return"] for m in manifest], rtol=0, atol=1e-9)
+    assert np.array_equal(np.asarray(ds["mcap"].frames("top")), np.asarray(ds["db3"].frames("top")))
+    ingest([REPO / "bags" / f"{name}_mcap"], CONFIG / "reacher.yaml", tmp_path / "state.oilds")
+    state = Dataset.load(tmp_path / "state.oilds")
+    assert len(state) == len(ds["mcap"]) and state.spec.obs_dim == 6
+    frames = np.asarray(ds["mcap"].frames("top"))
+    sim = make_task("reacher_camera")
+    for e in state.episodes:  # each episode's first step: the picture and the target of its seed
+        sim.reset(e.seed)
+        assert np.abs(sim.render(sim.cameras[0]).astype(int) - frames[e.start].astype(int)).mean() < 3  # JPEG
+        np.testing.assert_allclose(state.observations[e.start, 4:6], sim.data.body("target").xpos[:2], atol=1e-12)
+    sim.close()
