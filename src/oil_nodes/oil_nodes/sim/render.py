@@ -8,11 +8,16 @@ so preprocessing (``oil_nodes.camera``) has nothing to resize.
 
 Speed (the target is 200 frames/s at 84x84 on 2 shared cores, software GL):
   * one ``mujoco.Renderer`` per frame size, made once and reused (making one
-    costs a GL context and buffers: tens of milliseconds);
+    costs a GL context and buffers: tens of milliseconds; a renderer made per
+    frame is what gives tens of frames per second);
   * the offscreen buffer is the frame's own size (no downscaling);
   * shadows, reflections, skybox, fog and haze off: a camera policy needs the
-    arm and the target, and each of these is an extra render pass in llvmpipe.
-``benchmarks/sim_bench.py`` measures frames per second at 84x84 and 128x128.
+    arm and the target. At 84x84 in llvmpipe this measured no faster here
+    (within the noise of a shared machine); it saves passes on larger frames.
+Measured (Mesa 22.3 llvmpipe, no GPU): a step plus an 84x84 frame ~300/s with
+the machine near idle, 110-200/s with it loaded 3-4x; EGL and OSMesa the same
+within that noise (both are llvmpipe here). ``benchmarks/sim_bench.py``
+measures frames per second at 84x84 and 128x128, in-process and in sim_bridge.
 
 Threads: a GL context is current in one thread at a time (EGL refuses to
 make one current in a second thread while the first holds it), and a ROS node
@@ -21,9 +26,10 @@ runs on one worker thread of this renderer's own; ``render`` hands it the job
 and waits.
 
 Headless GL: ``MUJOCO_GL`` picks the backend when mujoco is first imported;
-``egl`` (libEGL: the GPU where there is one, Mesa's llvmpipe otherwise) is the
-default here (scripts/env.sh, and ``oil_nodes.sim`` before it imports mujoco),
-``osmesa`` (libosmesa6, software only) the alternative. A backend that cannot
+``egl`` (libEGL: the GPU where there is one, through the vendor's EGL, e.g.
+NVIDIA's; Mesa's llvmpipe otherwise) is the default here (scripts/env.sh, and
+``oil_nodes.sim`` before it imports mujoco), ``osmesa`` (libosmesa6, software
+only, never a GPU) the alternative where EGL is missing. A backend that cannot
 start raises ``RenderError`` saying which packages it needs.
 
 This module does not import rclpy.
