@@ -142,3 +142,33 @@ def test_bundled_camera_bags_hold_the_collectors_episodes_and_their_pictures(tmp
         assert np.abs(sim.render(sim.cameras[0]).astype(int) - frames[e.start].astype(int)).mean() < 3  # JPEG
         np.testing.assert_allclose(state.observations[e.start, 4:6], sim.data.body("target").xpos[:2], atol=1e-12)
     sim.close()
+
+
+@pytest.mark.parametrize("channels, compressed", [("rgb", False), ("mono", True), ("depth", False), ("depth", True)])
+def test_sim_bridge_messages_decode_to_the_rendered_frame(task, channels, compressed):
+    """What sim_bridge publishes for each kind of camera (simmsgs.camera_messages) decodes, through the
+    preprocessing ingest and policy_server use, to the frame rendered: exactly where lossless (raw, PNG)."""
+    from oil_nodes.camera import preprocess
+    from oil_nodes.nodes.rosmsg import time_msg
+    from oil_nodes.nodes.simmsgs import camera_messages, camera_topics
+
+    base = task.cameras[0]
+    topic = "/camera/top/image_raw" + ("/compressed" if compressed else "")
+    cam = replace(base, channels=channels, topic=topic,
+                  type="sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image")
+    sim = make_task("reacher_camera", replace(task.spec, cameras=(cam,)))
+    sim.reset(1002)
+    out = dict(camera_messages(sim, time_msg(5)))
+    assert set(out) == set(camera_topics(cam)) == ({topic, "/camera/top/image_raw"} if compressed else {topic})
+    frame = sim.render(cam)
+    for name, msg in out.items():
+        raw = name == "/camera/top/image_raw"
+        got = preprocess(cam if not raw else replace(cam, topic=name, type="sensor_msgs/msg/Image"), msg)
+        assert got.shape == cam.shape and got.dtype == cam.dtype and msg.header.stamp.nanosec == 5
+        if raw or channels == "depth":  # raw, or PNG: lossless
+            assert np.array_equal(got, frame), name
+        else:
+            assert np.abs(got.astype(int) - frame.astype(int)).mean() < 3
+    sim.step(np.zeros(2))  # an odd step of a 25 Hz camera in a 50 Hz task: no frame due
+    assert camera_messages(sim, time_msg(6)) == [] and len(camera_messages(sim, time_msg(6), resend=True)) == len(out)
+    sim.close()
