@@ -32,6 +32,15 @@ NVIDIA's; Mesa's llvmpipe otherwise) is the default here (scripts/env.sh, and
 only, never a GPU) the alternative where EGL is missing. A backend that cannot
 start raises ``RenderError`` saying which packages it needs.
 
+LLVM twice: Mesa's llvmpipe loads the system libLLVM when the first GL
+context starts, and triton (which torch imports on its first
+``use_deterministic_algorithms``, i.e. when training starts) carries an LLVM
+of its own; loaded in that order in one process, triton's import segfaults
+(Mesa 22.3, triton 3.9). Loaded the other way round both work, so triton,
+where it is installed, is imported before the first context (~0.2 s). Without
+this, a process that renders and then trains (the unit-test session; an
+in-process evaluation of a camera policy) dies.
+
 This module does not import rclpy.
 """
 
@@ -107,6 +116,7 @@ class FrameRenderer:
         if key not in self._renderers:
             import mujoco
 
+            load_triton_first()
             # The offscreen buffer must hold the frame: grow the model's (the XML's) where it is smaller.
             vis = self.model.vis.global_
             vis.offwidth, vis.offheight = max(vis.offwidth, width), max(vis.offheight, height)
@@ -152,6 +162,14 @@ class FrameRenderer:
             self._worker.submit(free).result()
         finally:
             self._worker.shutdown(wait=True)
+
+
+def load_triton_first() -> None:
+    """Import triton, where it is installed, before a GL context loads Mesa's LLVM (module docstring)."""
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        import triton  # noqa: F401
 
 
 def default_gl() -> None:
