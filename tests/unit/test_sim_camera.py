@@ -172,3 +172,16 @@ def test_sim_bridge_messages_decode_to_the_rendered_frame(task, channels, compre
     sim.step(np.zeros(2))  # an odd step of a 25 Hz camera in a 50 Hz task: no frame due
     assert camera_messages(sim, time_msg(6)) == [] and len(camera_messages(sim, time_msg(6), resend=True)) == len(out)
     sim.close()
+
+
+def test_a_process_that_rendered_can_still_train():
+    """Mesa's LLVM loaded first made triton's import (torch's first use_deterministic_algorithms)
+    segfault; render.py loads triton before the first GL context. In a fresh process, as a node runs."""
+    import subprocess
+    import sys
+
+    code = ("from oil_nodes.sim import make_task\n"
+            "t = make_task('reacher_camera'); t.reset(0); t.render(t.cameras[0])\n"
+            "import torch; torch.use_deterministic_algorithms(True); print('trained after rendering')\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "trained after rendering" in proc.stdout, (proc.returncode, proc.stderr[-2000:])
