@@ -37,11 +37,13 @@ case "$gl" in
   osmesa) gl_libs="libOSMesa.so.8 libOSMesa.so.6"; gl_pkgs="libosmesa6" ;;
   *) gl_libs=""; gl_pkgs="" ;;
 esac
-gl_found() { for lib in $gl_libs; do ldconfig -p 2>/dev/null | grep -qF "$lib" && return 0; done; return 1; }
+# grep without -q reads all of ldconfig's output: with pipefail, an early exit would fail the pipe (SIGPIPE).
+gl_found() { for lib in $gl_libs; do ldconfig -p 2>/dev/null | grep -F "$lib" >/dev/null && return 0; done; return 1; }
 if [ -n "$gl_libs" ] && ! gl_found; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     step "installing $gl_pkgs (offscreen rendering with MUJOCO_GL=$gl)"
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $gl_pkgs >/dev/null
+    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $gl_pkgs >/dev/null; } ||
+      step "WARNING: apt-get could not install $gl_pkgs: camera tasks (reacher_camera) cannot render until they are there"
   else
     step "WARNING: offscreen rendering (MUJOCO_GL=$gl) needs the Debian packages $gl_pkgs; install them" \
          "(sudo apt-get install $gl_pkgs) or camera tasks (reacher_camera) cannot render"
