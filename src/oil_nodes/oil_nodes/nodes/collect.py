@@ -29,8 +29,9 @@ from oil_nodes import procs
 from oil_nodes.atomic import write_json
 from oil_nodes.nodes.clients import SimClient, set_parameter
 from oil_nodes.nodes.rosmsg import EVENT_QOS
+from oil_nodes.nodes.simmsgs import camera_topics
 from oil_nodes.sim.corpora import CORPORA, PlannedEpisode, plan
-from oil_nodes.sim.tasks import BUNDLED, TASKS, config_path, normalized_score
+from oil_nodes.sim.tasks import BUNDLED, TASKS, camera_every, config_path, expert_config, normalized_score
 from oil_nodes.spec import TaskSpec
 
 STORAGE_SUFFIX = {"mcap": "mcap", "sqlite3": "db3"}
@@ -42,19 +43,20 @@ def bag_name(task: str, corpus: str, storage: str) -> str:
 
 def collect(task: str, episodes: list[PlannedEpisode], out_dir: Path, name: str,
             storages=("mcap", "sqlite3"), log=print, episode_timeout_s: float = 120.0,
-            snapshots: Path | None = None) -> dict:
+            snapshots: Path | None = None, record_topics: dict[str, str] | None = None) -> dict:
     """Record ``episodes`` into bags ``out_dir/<name>_<mcap|db3>``; returns the log.
 
     No recorder misses a message: the simulator starts an episode, and the
     demonstrator answers, only once their writers have matched every recorder
     (``wait_for_subscribers``); for a reliable reader that is readiness.
-    ``snapshots``: where the demonstrator finds ``snapshot:<learner>/<file>`` levels."""
+    ``snapshots``: where the demonstrator finds ``snapshot:<learner>/<file>`` levels;
+    ``record_topics``: {topic: type} to record besides the spec's (a camera's raw twin, say)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     bags = {s: out_dir / f"{name}_{STORAGE_SUFFIX[s]}" for s in storages}
     for path in bags.values():
         if path.exists():
             raise FileExistsError(f"bag {path} exists; remove it first")
-    record = _record(task, episodes, bags, name, log, episode_timeout_s, snapshots)
+    record = _record(task, episodes, bags, name, log, episode_timeout_s, snapshots, record_topics or {})
     manifest = out_dir / f"{name}.json"
     write_json(manifest, record)
     return record
@@ -69,16 +71,24 @@ def episode_row(task: str, episode: int, seed: int, level: str, label: str, step
 
 
 def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], name: str, log,
-            episode_timeout_s: float, snapshots: Path | None) -> dict:
+            episode_timeout_s: float, snapshots: Path | None, record_topics: dict[str, str]) -> dict:
     spec = TaskSpec.load(config_path(task))
+    # A camera task's demonstrator reads its privileged spec's topics (the target point):
+    # the bags hold those too, so the same corpus also trains a state-based policy.
+    expert = TaskSpec.load(expert_config(task))
+    cameras = {c.topic: c.type for c in getattr(spec, "cameras", ())}
+    extra = {**cameras, **{t: ty for t, ty in expert.input_topics().items() if t not in spec.input_topics()},
+             **record_topics}
     logs = Path(tempfile.mkdtemp(prefix=f"oil_collect_{name}_"))
     first = episodes[0].level
     n_rec = len(bags)
     # Every recorder reads every topic; the demonstrator also reads the observation and
     # event topics, and this node the events. Counting them per topic, no reader that is
     # not a recorder can stand in for one that has not matched yet.
-    readers = {"/clock": n_rec, spec.reward.topic: n_rec, spec.episodes.topic: n_rec + 2,
-               **{src.topic: n_rec + 1 for src in spec.observation}}
+    # A compressed camera's raw twin (simmsgs.camera_topics) is not recorded: nobody to wait for.
+    readers = {**{t: 0 for cam in getattr(spec, "cameras", ()) for t in camera_topics(cam)},
+               "/clock": n_rec, spec.reward.topic: n_rec, spec.episodes.topic: n_rec + 2,
+               **{t: n_rec for t in extra}, **{src.topic: n_rec + 1 for src in expert.observation}}
     sim = procs.start("sim_bridge", {"task": task, "mode": "lockstep", "wait_for_subscribers": n_rec,
                                      "wait_for_readers": [f"{t}:{n}" for t, n in readers.items()]},
                       logs / "sim_bridge.log")
@@ -86,7 +96,8 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
                                         **({"snapshots": str(Path(snapshots).resolve())} if snapshots else {})},
                        logs / "demonstrator.log")
     recorders = [procs.start("record", {"task": task, "output": str(path), "storage": s, "use_sim_time": True,
-                              "compression": "zstd" if s == "mcap" else "none"},
+                              "compression": "zstd" if s == "mcap" else "none",
+                              **({"extra_topics": [f"{t}:{ty}" for t, ty in extra.items()]} if extra else {})},
                              logs / f"record_{s}.log") for s, path in bags.items()]
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -142,7 +153,11 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
         with Reader(path) as reader:
             counts = {c.topic: c.msgcount for c in reader.connections}
         exact = {spec.reward.topic: steps, spec.episodes.topic: 2 * len(episodes)}
-        at_least = {spec.action.topic: steps, **{src.topic: steps + len(episodes) for src in spec.observation}}
+        at_least = {spec.action.topic: steps, **{src.topic: steps + len(episodes) for src in expert.observation}}
+        # A camera renders every k-th step of an episode from its first state on.
+        for cam in getattr(spec, "cameras", ()):
+            every = camera_every(spec, cam)
+            at_least[cam.topic] = sum(e["steps"] // every + 1 for e in record["episodes"])
         missing = {t: f"{counts.get(t, 0)} of {n}" for t, n in exact.items() if counts.get(t, 0) != n}
         missing.update({t: f"{counts.get(t, 0)} of at least {n}" for t, n in at_least.items() if counts.get(t, 0) < n})
         if missing:

@@ -23,6 +23,13 @@ loads only files in the starting checkpoint's directory or ``load_directories``
 (symlinks followed: one that leads out is refused), of at most ``load_max_mb``.
 With ``shadow`` the actions go to ~/shadow_command instead, and the recorded commands on the spec's command
 topic (a bag replayed) are compared with them, per dimension.
+
+Cameras (the spec's ``image:`` entries): each camera topic is subscribed with
+sensor-data QoS (best effort, the last few frames; ``camera_reliable:=true``
+for reliable, as a replayed bag needs), each frame decoded on arrival by
+oil_nodes.camera.preprocess (the pixels ingest stored), and the policy acts on
+the vector and every camera's latest frame; a frame older than its camera's
+max_age_s is stale. Diagnostics give each camera's frame age and decode time.
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -64,12 +72,17 @@ class PolicyServer(LifecycleNode):
         self.declare_parameter("safe_command", "hold")  # hold, zero or none
         self.declare_parameter("stale_periods", 3.0)  # an observation older than this many periods is stale
         self.declare_parameter("device", "cpu")  # cpu, cuda or auto
+        # torch's CPU threads for inference (0: torch's default, one per core). One answers a single
+        # observation fastest on a busy machine: measured with a 128x128 camera on 2 loaded cores,
+        # 8.5 ms a cycle on one thread and 220 ms on two (they wait for each other).
+        self.declare_parameter("inference_threads", 1)
         self.declare_parameter("autostart", True)
         self.declare_parameter("command_reliable", True)  # ros2_control's forward controllers subscribe reliably
         self.declare_parameter("command_depth", 1)
         # Observations best effort (sensor data QoS: matches any publisher) or reliable, every one
         # kept until taken (a replayed bag, whose every message counts; matches reliable publishers only).
         self.declare_parameter("observation_reliable", False)
+        self.declare_parameter("camera_reliable", False)  # camera topics: sensor-data QoS unless true
         self.declare_parameter("diagnostics_every", 1)  # publish diagnostics every n-th cycle (and on every problem)
         self.declare_parameter("shadow", False)
         self.declare_parameter("warn_every_s", 2.0)
@@ -113,10 +126,12 @@ class PolicyServer(LifecycleNode):
     def load_checkpoint(self, path: str) -> Checkpoint:
         if not path:
             raise CheckpointError("parameter checkpoint: no checkpoint given (-p checkpoint:=policy.safetensors)")
+        import torch
+
+        if int(self.param("inference_threads")) > 0:
+            torch.set_num_threads(int(self.param("inference_threads")))
         device = self.param("device")
         if device == "auto":
-            import torch
-
             device = "cuda" if torch.cuda.is_available() else "cpu"
         return Checkpoint.load(path, device=device)
 
@@ -138,6 +153,7 @@ class PolicyServer(LifecycleNode):
             self.command_class = message_class(spec.action.type)
             self.point_class = message_class(JOINT_TRAJECTORY_POINT) if spec.action.point_field else None
             observation_classes = {topic: message_class(t) for topic, t in spec.input_topics().items()}
+            camera_classes = {topic: message_class(t) for topic, t in spec.camera_topics().items()}
         except (CheckpointError, PolicyMismatch, SpecError, ValueError, LookupError) as exc:
             log.error(str(exc))
             return TransitionCallbackReturn.FAILURE
@@ -154,6 +170,14 @@ class PolicyServer(LifecycleNode):
                                                  command_qos)
         self.diagnostics_pub = self.create_publisher(PolicyDiagnostics, "~/diagnostics", STATUS_QOS)
         observation_qos = KEEP_EVERY if self.param("observation_reliable") else qos_profile_sensor_data
+        # Frames are big and only the newest counts: a short queue, best effort unless asked otherwise.
+        # Made before the vector's: when a step's frame and its joint states wait together, the
+        # executor takes the frame first, so the step acts on its own frame.
+        camera_qos = (QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE) if self.param("camera_reliable")
+                      else qos_profile_sensor_data)
+        for topic, cls in camera_classes.items():
+            self.subscriptions_made.append(self.create_subscription(
+                cls, topic, lambda msg, info, topic=topic: self.on_message(topic, msg, info), camera_qos))
         for topic, cls in observation_classes.items():
             # /tf_static is latched (transient local): a late subscriber still gets the static frames.
             qos = TF_STATIC_QOS if topic == "/tf_static" else observation_qos
@@ -238,14 +262,14 @@ class PolicyServer(LifecycleNode):
             obs, problem = None, str(exc)
         else:
             problem = ""
-        if self.comparison is not None:
+        if self.comparison is not None and topic in self.assembler.stamps:  # the vector's topics pair commands
             stamp = self.assembler.stamps[topic]
             self.published_ns[stamp] = max(self.published_ns.get(stamp, 0), info["source_timestamp"])
             while len(self.published_ns) > 256:
                 del self.published_ns[next(iter(self.published_ns))]
         if problem:
             if self.active:
-                self.cycle(None, now, problem, INVALID, self.assembler.stamps[topic])
+                self.cycle(None, now, problem, INVALID, self.assembler.stamps.get(topic, 0))
             return
         if obs is not None and self.active and self.mode == "observation":
             self.cycle(obs, now)
@@ -315,6 +339,16 @@ class PolicyServer(LifecycleNode):
             stale_observations=c.stale_observations, invalid_observations=c.invalid_observations,
             missing_topics=c.missing_topics, no_commands=c.no_commands, policy_loads=self.loads)
         msg.header.stamp = self.get_clock().now().to_msg()
+        if self.spec.cameras:
+            now = self.get_clock().now().nanoseconds
+            status = [self.assembler.camera_status.get(c.name) for c in self.spec.cameras]
+            msg.camera_names = [c.name for c in self.spec.cameras]
+            msg.camera_age_ms = [(now - s.stamp_ns) / 1e6 if s else math.nan for s in status]
+            msg.camera_decode_ms = [s.decode_ms if s else math.nan for s in status]
+            msg.camera_stamp = [time_msg(s.stamp_ns if s else 0) for s in status]
+            # A checksum of the pixels acted on, to check against the frames ingest wrote (cheap: ~20 us).
+            msg.camera_crc32 = [zlib.crc32(self.assembler.frames[c.name]) if c.name in self.assembler.frames else 0
+                                for c in self.spec.cameras]
         if self.comparison is not None:
             msg.compared_commands = self.comparison.count
             msg.action_error_mean_abs = self.comparison.mean_abs.tolist()
