@@ -9,6 +9,7 @@ trainer:
     output: policies/reacher_dwbc.safetensors
     seed: 0
     device: cpu              # cpu | cuda | auto
+    checkpoint_every: 500    # steps between resumable checkpoints (0: none); rerun a killed job with -p resume_from:=auto
     config:
       steps: 2000            # a first try; the algorithm's default is 10000
       alpha: 7.5

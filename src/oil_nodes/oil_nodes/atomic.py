@@ -1,23 +1,82 @@
 """Files written whole or not at all: under a temporary name beside the
-destination, then renamed over it (a kill mid-write leaves the old file)."""
+destination, then renamed over it (a kill mid-write leaves the old file).
+
+The temporary name is ``.<name>.partial-<pid>``. A writer killed outright
+(SIGKILL, power loss) cannot remove its own; ``stale_siblings`` finds those
+whose process is gone, for the next writer to remove (``remove_stale``), so
+they neither accumulate nor get mistaken for the real thing (their names
+start with a dot and never end like the destination's)."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 from pathlib import Path
 from typing import Any
 
 
-def write_text(path: str | Path, text: str) -> Path:
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def stale_siblings(path: str | Path, kind: str = "partial") -> list[Path]:
+    """The ``.<name>.<kind>-<pid>`` entries beside ``path`` whose writer process is gone."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    pattern = re.compile(rf"\.{re.escape(path.name)}\.{re.escape(kind)}-(\d+)")
+    try:
+        entries = list(path.parent.iterdir())
+    except OSError:  # no folder yet (or not one): nothing stale; the write itself says what is wrong
+        return []
+    return [p for p in entries if (m := pattern.fullmatch(p.name)) and int(m[1]) != os.getpid()
+            and not pid_alive(int(m[1]))]
+
+
+def remove_stale(path: str | Path, kind: str = "partial") -> list[Path]:
+    """Remove what killed writers of ``path`` left (see ``stale_siblings``); returns what was removed."""
+    removed = stale_siblings(path, kind)
+    for p in removed:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+    return removed
+
+
+def write_error(path: str | Path, exc: BaseException) -> str:
+    """What a failed write says: the path, and why (a full disk, a read-only folder, a file in the way)."""
+    path = Path(path)
+    why = getattr(exc, "strerror", None) or str(exc)
+    blocker = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
+    if blocker is not None:
+        why = f"{blocker} is a file, not a folder"
+    return f"cannot write {path} ({why}); nothing was written under that name"
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` whole or not at all; an OSError (full disk,
+    read-only folder) propagates with ``path`` as its filename."""
+    path = Path(path)
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale(path)
         tmp.write_text(text)
         os.replace(tmp, path)
+    except OSError as exc:
+        raise OSError(exc.errno, write_error(path, exc)) from None
     finally:
-        tmp.unlink(missing_ok=True)
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:  # no such folder: nothing was made there
+            pass
     return path
 
 

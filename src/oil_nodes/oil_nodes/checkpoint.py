@@ -14,6 +14,7 @@ JSON header only, so loading runs no code from the file (unlike pickle, which
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -25,6 +26,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
+from oil_nodes.atomic import remove_stale, write_error
 from oil_nodes.learn.policy import build_policy
 from oil_nodes.learn.preprocessing import ActionScaler, Normalizer
 from oil_nodes.spec import TaskSpec
@@ -75,13 +77,17 @@ def save_checkpoint(path: str | Path, algorithm: Any, dataset: Any, metrics: dic
         state_tensors, state_meta = algorithm.state_dict()
         tensors.update(_prefixed("resume", state_tensors))
         meta["resume"] = state_meta
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale(path)  # what a killed trainer left half-written
         save_file(tensors, str(tmp), metadata={"oil": json.dumps(meta)})
         os.replace(tmp, path)
+    except (OSError, SafetensorError) as exc:  # a full disk, a read-only folder
+        raise CheckpointError(f"checkpoint {write_error(path, exc)}") from None
     finally:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
     return path
 
 

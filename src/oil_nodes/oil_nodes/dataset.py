@@ -20,7 +20,8 @@ Format ``oil-dataset`` version 1, a directory (by convention ``*.oilds``):
 Arrays are plain .npy files, so ``Dataset.load`` maps them into memory
 without copying or reading them whole, and any tool that reads NumPy reads
 them. A dataset is written under a temporary name beside its destination and
-renamed into place: a failed write leaves nothing under the final name.
+renamed into place: a failed write leaves nothing under the final name, and
+the next write removes what a killed one left (``recover_interrupted_write``).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from oil_nodes.atomic import remove_stale, stale_siblings, write_error
 from oil_nodes.spec import TaskSpec
 
 FORMAT = "oil-dataset"
@@ -108,8 +110,12 @@ def write_dataset(path: str | Path, spec: TaskSpec, arrays: dict[str, np.ndarray
     if sum(e.length for e in episodes) != n:
         raise DatasetError(f"dataset {path}: episodes cover {sum(e.length for e in episodes)} of {n} transitions")
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    try:
+        recover_interrupted_write(path)
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    except OSError as exc:
+        raise DatasetError(f"dataset {write_error(path, exc)}") from None
     try:
         digest = hashlib.sha256()
         for name, dtype in ARRAYS.items():
@@ -142,10 +148,27 @@ def write_dataset(path: str | Path, spec: TaskSpec, arrays: dict[str, np.ndarray
             shutil.rmtree(old)
         else:
             os.replace(tmp, path)
+    except OSError as exc:  # a full disk, a size limit: nothing under the final name
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise DatasetError(f"dataset {write_error(path, exc)}") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return path
+
+
+def recover_interrupted_write(path: str | Path) -> None:
+    """Undo what a writer of ``path`` killed mid-write left: its half-written
+    ``.partial-<pid>`` folders are removed; an ``.old-<pid>`` one (the previous
+    dataset, moved aside for the instant between two renames) is put back if
+    nothing took its place, else removed."""
+    path = Path(path)
+    remove_stale(path, "partial")
+    for old in stale_siblings(path, "old"):
+        if not path.exists():
+            os.replace(old, path)
+        else:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 class Dataset:

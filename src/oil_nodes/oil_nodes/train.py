@@ -18,6 +18,14 @@ the same seed. A finished job writes ``output`` and removes the resumable one.
 a single run of that seed would; a stopped batch writes each seed's
 resumable checkpoint, and ``resume`` takes them back (one path per seed, or
 one with ``{seed}`` in it).
+
+``checkpoint_every=N`` also writes the resumable checkpoint(s) every N steps
+(of the first seed) while training, so a job killed outright (SIGKILL, power
+loss) loses at most N steps: ``resume`` from them ends, bit for bit, as an
+undisturbed run (the run is only paused and continued in the same process to
+write them). ``resume="auto"`` resumes from ``output``'s resumable
+checkpoint(s) where they exist and starts afresh where they do not: rerunning
+a killed job's command with it continues the job.
 """
 
 from __future__ import annotations
@@ -72,7 +80,11 @@ def seed_output(output: str | Path, seed: int, seeds: Sequence[int]) -> Path:
     return output.with_name(f"{stem}.seed{seed}.safetensors")
 
 
-def _resume_paths(resume: str | Path | Sequence[str | Path] | None, seeds: Sequence[int]) -> list[Path] | None:
+def _resume_paths(resume: str | Path | Sequence[str | Path] | None, seeds: Sequence[int],
+                  output: str | Path) -> list[Path] | None:
+    if resume == "auto":  # the job's own resumable checkpoints, if a killed or stopped run left them
+        paths = [resumable_path(seed_output(output, s, seeds)) for s in seeds]
+        return paths if all(p.is_file() for p in paths) else None
     if resume is None or resume == "" or (not isinstance(resume, (str, Path)) and len(resume) == 0):
         return None
     if isinstance(resume, (str, Path)):
@@ -118,11 +130,14 @@ def train(dataset_path: str | Path, algorithm: str, output: str | Path, config: 
           device: str = "cpu", resume: str | Path | Sequence[str | Path] | None = None,
           progress: Callable[[dict], None] | None = None, should_stop: Callable[[], bool] = lambda: False,
           policy_id: str | None = None, seeds: Sequence[int] | None = None,
-          holdout: Sequence[int] | None = None) -> dict[str, Any]:
+          holdout: Sequence[int] | None = None, checkpoint_every: int = 0) -> dict[str, Any]:
     """Run a job; returns {"finished", "checkpoint", "metrics"} of the first seed, and
     "seeds", "checkpoints" and "member_metrics" of every seed. ``holdout``: episodes
     (indices into the dataset's episode table) training never sees, kept back for
-    ``rank`` to score policies on; the checkpoints name them."""
+    ``rank`` to score policies on; the checkpoints name them. ``checkpoint_every``:
+    steps between periodic resumable checkpoints (0: none)."""
+    if int(checkpoint_every) < 0:
+        raise TrainError(f"checkpoint_every must be >= 0 steps (0: no periodic checkpoints), got {checkpoint_every}")
     seeds = [int(s) for s in (seeds if seeds else [seed])]
     if len(set(seeds)) != len(seeds):
         raise TrainError(f"seeds {seeds}: each seed once")
@@ -133,7 +148,7 @@ def train(dataset_path: str | Path, algorithm: str, output: str | Path, config: 
     full = validate(algorithm, dataset, config or {})
     cls = algorithm_class(algorithm)
     algo = cls(dataset, full, device=pick_device(device), seeds=seeds)
-    resume_paths = _resume_paths(resume, seeds)
+    resume_paths = _resume_paths(resume, seeds, output)
     if resume_paths:
         try:
             states = [Checkpoint.load(p) for p in resume_paths]
@@ -144,19 +159,38 @@ def train(dataset_path: str | Path, algorithm: str, output: str | Path, config: 
             algo.load_state_dicts([ck.resume_state() for ck in states])
         except (CheckpointError, ValueError, KeyError) as exc:
             raise TrainError(f"cannot resume from {', '.join(map(str, resume_paths))}: {exc}") from None
-    result = algo.run(progress, should_stop)
-    per_seed = result.get("members", [result])
-    finished = all(st.get("done") for st in algo.states)
-    paths = []
-    for k, s in enumerate(seeds):
-        out = seed_output(output, s, seeds)
-        pid = None if policy_id is None else (policy_id if len(seeds) == 1 else f"{policy_id}-seed{s}")
-        metrics = {**per_seed[k], "seeds_in_run": len(seeds)}
-        if finished:
-            paths.append(str(save_checkpoint(out, algo.member(k), dataset, metrics, policy_id=pid, name=algorithm)))
-            resumable_path(out).unlink(missing_ok=True)
-        else:
-            paths.append(str(save_checkpoint(resumable_path(out), algo.member(k), dataset, metrics, resumable=True,
-                                             policy_id=pid, name=algorithm)))
+
+    def save(per_seed: list[dict], finished: bool) -> list[str]:
+        paths = []
+        for k, s in enumerate(seeds):
+            out = seed_output(output, s, seeds)
+            pid = None if policy_id is None else (policy_id if len(seeds) == 1 else f"{policy_id}-seed{s}")
+            metrics = {**per_seed[k], "seeds_in_run": len(seeds)}
+            try:
+                if finished:
+                    paths.append(str(save_checkpoint(out, algo.member(k), dataset, metrics, policy_id=pid,
+                                                     name=algorithm)))
+                    resumable_path(out).unlink(missing_ok=True)
+                else:
+                    paths.append(str(save_checkpoint(resumable_path(out), algo.member(k), dataset, metrics,
+                                                     resumable=True, policy_id=pid, name=algorithm)))
+            except CheckpointError as exc:  # a full disk, a read-only folder: the job fails, nothing half-written
+                raise TrainError(str(exc)) from None
+        return paths
+
+    # Periodic checkpoints: pause the run every checkpoint_every steps, save, continue. The algorithms keep
+    # all their state in the instance, so a paused and continued run computes what one run does.
+    period = int(checkpoint_every)
+    next_save = algo.states[0]["step"] + period
+    while True:
+        step_before = algo.states[0]["step"]
+        result = algo.run(progress, lambda: should_stop() or (period > 0 and algo.states[0]["step"] >= next_save))
+        per_seed = result.get("members", [result])
+        finished = all(st.get("done") for st in algo.states)
+        if finished or should_stop() or period == 0 or algo.states[0]["step"] == step_before:
+            break
+        save(per_seed, finished=False)
+        next_save = algo.states[0]["step"] + period
+    paths = save(per_seed, finished)
     return {"finished": finished, "checkpoint": paths[0], "metrics": per_seed[0], "seeds": seeds,
             "checkpoints": paths, "member_metrics": per_seed}

@@ -21,6 +21,11 @@ seeds together as one batched model and writes one checkpoint per seed
 ``holdout_episodes`` (a list of episode indices) keeps those episodes out of
 training, for ``rank`` to score the policies on; the checkpoints name them.
 The train action's goal has the same ``seeds`` and ``holdout_episodes``.
+``checkpoint_every`` (steps; 0: off) also writes the resumable checkpoint
+every that many steps, so a job killed outright loses at most that much:
+``resume_from:=auto`` resumes from it if there is one (else starts afresh),
+so rerunning a killed job's command with it continues the job, ending as an
+undisturbed run would.
 """
 
 from __future__ import annotations
@@ -100,7 +105,8 @@ class Trainer(Node):
         declare("algorithm", "coil")
         declare("config_file", "")  # a YAML file of hyperparameters
         declare("output", "policy.safetensors")
-        declare("resume_from", "")
+        declare("resume_from", "")  # a resumable checkpoint, or auto: output's, if a stopped or killed job left one
+        declare("checkpoint_every", 0)  # steps between periodic resumable checkpoints (0: none)
         declare("seed", 0)
         for name in ("seeds", "holdout_episodes"):  # seeds trained together (empty: [seed]); episodes kept back
             if not self.has_parameter(name):
@@ -127,7 +133,8 @@ class Trainer(Node):
         job = dict(dataset_path=p("dataset"), algorithm=p("algorithm"), output=p("output"),
                    config={**load_config("", p("config_file")), **self.config_parameters()}, seed=int(p("seed")),
                    seeds=[int(s) for s in (p("seeds") or [])] or None, device=p("device"),
-                   resume=p("resume_from") or None, holdout=[int(i) for i in (p("holdout_episodes") or [])])
+                   resume=p("resume_from") or None, holdout=[int(i) for i in (p("holdout_episodes") or [])],
+                   checkpoint_every=int(p("checkpoint_every")))
         self.wait_for_subscribers = bool(p("wait_for_subscribers"))
         self.worker = threading.Thread(target=self.run_job, args=(job,), daemon=True)
         self.worker.start()

@@ -1,0 +1,140 @@
+"""Every node killed mid-work with SIGKILL (no chance to clean up), then run
+again: nothing reported done is lost, nothing half-written is left where a
+reader would take it as whole, and the rerun succeeds.
+
+Real executables, real DDS, real training and MuJoCo; the kill is a real
+SIGKILL of the real process."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import CONFIG, REPO
+from oil_nodes import procs
+from oil_nodes.checkpoint import Checkpoint
+from oil_nodes.dataset import Dataset
+from oil_nodes.ingest import ingest
+from oil_nodes.train import resumable_path, train
+
+BAG = REPO / "bags" / "reacher_mixed_mcap"
+SPEC = CONFIG / "reacher.yaml"
+HELPERS = Path(__file__).resolve().parent / "helpers"
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ds") / "reacher_mixed.oilds"
+    ingest([BAG], SPEC, path)
+    return path
+
+
+def wait_for(predicate, timeout_s: float, proc: subprocess.Popen | None = None, what: str = ""):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"{what}: the process ended ({proc.returncode}) first")
+        time.sleep(0.02)
+    raise AssertionError(f"{what}: not within {timeout_s} s")
+
+
+def kill(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait(10) == -signal.SIGKILL
+
+
+# -- the trainer --------------------------------------------------------------
+
+def test_trainer_killed_resumes_from_its_periodic_checkpoint_bit_for_bit(tmp_path, ros_domain, dataset):
+    out = tmp_path / "bc.safetensors"
+    config = {"steps": 2400, "log_every": 100, "hidden": [64, 64]}
+    params = {"dataset": dataset, "algorithm": "bc", "output": out, "seed": 4, "checkpoint_every": 300,
+              **{f"config.{k}": v for k, v in config.items()}}
+    job = procs.start("trainer", params, tmp_path / "trainer.log")
+    resume = resumable_path(out)
+    try:  # killed once it has written its second periodic checkpoint
+        wait_for(lambda: resume.is_file() and Checkpoint.load(resume).metrics["steps"] >= 600, 120, job,
+                 "a periodic checkpoint at step 600")
+        kill(job)
+    finally:
+        procs.stop(job)
+    assert not out.exists(), "a killed job wrote its final checkpoint"
+    saved = Checkpoint.load(resume)
+    assert saved.resumable and saved.metrics["steps"] % 300 == 0 and saved.metrics["steps"] < 2400
+    rerun = procs.start("trainer", {**params, "resume_from": "auto"}, tmp_path / "rerun.log")
+    assert rerun.wait(180) == 0, (tmp_path / "rerun.log").read_text()
+    assert out.is_file() and not resume.exists()
+    assert not [p for p in tmp_path.iterdir() if ".partial-" in p.name]
+    whole = train(dataset, "bc", tmp_path / "whole.safetensors", config, seed=4)
+    a = Checkpoint.load(out).policy.state_dict()
+    b = Checkpoint.load(whole["checkpoint"]).policy.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert Checkpoint.load(out).metrics["steps"] == 2400
+
+
+# -- ingest -------------------------------------------------------------------
+
+def killed_ingest(tmp_path: Path, out: Path, when: str) -> subprocess.CompletedProcess:
+    """Ingest in a process that SIGKILLs itself at ``when`` of its dataset write (see the helper)."""
+    return subprocess.run([sys.executable, HELPERS / "kill_during_write.py", when, BAG, SPEC, out],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_ingest_killed_mid_write_leaves_no_dataset_and_the_rerun_cleans_up(tmp_path, dataset):
+    out = tmp_path / "data" / "r.oilds"
+    run = killed_ingest(tmp_path, out, "after-observations")
+    assert run.returncode == -signal.SIGKILL, run.stdout + run.stderr
+    left = sorted(p.name for p in out.parent.iterdir())
+    assert not out.exists() and len(left) == 1 and left[0].startswith(".r.oilds.partial-"), left
+    assert (out.parent / left[0] / "observations.npy").is_file()  # it was killed halfway, not before
+    again = subprocess.run([procs.executable_path("ingest"), BAG, "--spec", SPEC, "-o", out],
+                           capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stderr
+    assert sorted(p.name for p in out.parent.iterdir()) == ["r.oilds"]  # the stale temporary is gone
+    assert Dataset.load(out).id == Dataset.load(dataset).id
+
+
+def test_ingest_killed_while_replacing_a_dataset_loses_neither(tmp_path, dataset):
+    """Killed between moving the old dataset aside and renaming the new one in:
+    the next write puts the old one back before anything else."""
+    out = tmp_path / "r.oilds"
+    ingest([BAG], SPEC, out)
+    before = Dataset.load(out).id
+    run = killed_ingest(tmp_path, out, "between-renames")
+    assert run.returncode == -signal.SIGKILL, run.stdout + run.stderr
+    assert not out.exists() and any(".r.oilds.old-" in p.name for p in tmp_path.iterdir())
+    from oil_nodes.dataset import recover_interrupted_write
+    recover_interrupted_write(out)
+    assert Dataset.load(out).id == before
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".r.oilds")) == []
+
+
+def test_a_live_writers_temporary_is_not_removed(tmp_path):
+    """Only what dead processes left is cleaned: a concurrent writer's temporary stays."""
+    from oil_nodes.atomic import remove_stale
+
+    out = tmp_path / "r.oilds"
+    sleeper = subprocess.Popen(["sleep", "30"])
+    try:
+        live = tmp_path / f".r.oilds.partial-{sleeper.pid}"
+        live.mkdir()
+        dead = subprocess.Popen(["true"])
+        dead.wait()
+        gone = tmp_path / f".r.oilds.partial-{dead.pid}"
+        gone.mkdir()
+        other = tmp_path / ".other.oilds.partial-999999"
+        other.mkdir()
+        assert remove_stale(out) == [gone]
+        assert live.is_dir() and other.is_dir() and not gone.exists()
+    finally:
+        sleeper.kill()
+        sleeper.wait()
