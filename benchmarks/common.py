@@ -7,7 +7,7 @@ import os
 from pathlib import Path
 from typing import Callable
 
-from oil_nodes.atomic import write_json
+from oil_nodes.atomic import write_error, write_json
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -21,12 +21,15 @@ def update_results(path: Path, change: Callable[[dict], None], empty: dict) -> d
     """Apply ``change`` to the results file as it is on disk now (``empty`` if there is none)
     and write it back atomically. Runs in parallel (two tasks on two cores) may update the
     same file part by part: a lock makes each read-modify-write whole."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.with_name(f".{path.name}.lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        doc = json.loads(path.read_text()) if path.is_file() else json.loads(json.dumps(empty))
-        change(doc)
-        write_json(path, doc)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path.with_name(f".{path.name}.lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            doc = json.loads(path.read_text()) if path.is_file() else json.loads(json.dumps(empty))
+            change(doc)
+            write_json(path, doc)
+    except OSError as exc:  # a full disk, a read-only folder: say where; the old file stays as it was
+        raise OSError(exc.errno, write_error(path, exc, "results")) from None
     return doc
 
 

@@ -9,9 +9,11 @@ start with a dot and never end like the destination's)."""
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
+import resource
 import shutil
 from pathlib import Path
 from typing import Any
@@ -50,14 +52,33 @@ def remove_stale(path: str | Path, kind: str = "partial") -> list[Path]:
     return removed
 
 
-def write_error(path: str | Path, exc: BaseException) -> str:
-    """What a failed write says: the path, and why (a full disk, a read-only folder, a file in the way)."""
+def _out_of_space(path: Path) -> str:
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY:
+        return f"the file size limit of {limit} bytes (RLIMIT_FSIZE) was reached"
+    folder = next((p for p in path.parents if p.is_dir()), None)
+    try:
+        free = os.statvfs(folder).f_bavail * os.statvfs(folder).f_frsize if folder else None
+    except OSError:
+        free = None
+    if free is not None and free < 1 << 20:
+        return f"no space left on the device of {folder} ({free} bytes free)"
+    return "the disk is full or a file size limit was reached"
+
+
+def write_error(path: str | Path, exc: BaseException, what: str = "") -> str:
+    """What a failed write of ``what`` (dataset, checkpoint, ...) says: the path, and why
+    (a full disk, a size limit, a read-only folder, a file in the way)."""
     path = Path(path)
     why = getattr(exc, "strerror", None) or str(exc)
+    rust_errno = re.search(r"os error (\d+)\)", why)  # safetensors' errors carry the errno in their text only
+    code = getattr(exc, "errno", None) or (int(rust_errno[1]) if rust_errno else None)
+    if code in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT) or "requested and" in why:
+        why = f"{why}: {_out_of_space(path)}"  # numpy says only "N requested and M written"
     blocker = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
     if blocker is not None:
         why = f"{blocker} is a file, not a folder"
-    return f"cannot write {path} ({why}); nothing was written under that name"
+    return f"{what} {path}: cannot write it ({why}); nothing was written under that name".lstrip()
 
 
 def write_text(path: str | Path, text: str) -> Path:

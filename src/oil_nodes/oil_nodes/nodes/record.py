@@ -15,6 +15,7 @@ its final name only then.
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 from pathlib import Path
@@ -27,6 +28,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock
 
 from oil_nodes import msgtypes
+from oil_nodes.atomic import write_error
 from oil_nodes.bagio import BagWriter, SimTimeOrderer, header_stamp_ns, typestore_with
 from oil_nodes.nodes.rosmsg import message_class
 from oil_nodes.nodes.runner import run_node
@@ -150,13 +152,15 @@ class Recorder(Node):
             self.bag.close()
         except Exception as exc:  # reported by shutdown(); the bag keeps no final name
             self.writer_error = exc
-            self.bag.abort()
+            with contextlib.suppress(Exception):  # closing on a full disk fails too; the partial folder goes anyway
+                self.bag.abort()
+            self.finished = True  # stop now (a full disk), not at Ctrl-C with the queue grown meanwhile
 
     def shutdown(self) -> None:
         self.queue.put(None)
         self.writer.join()
         if self.writer_error is not None:
-            raise RuntimeError(f"bag {self.bag.path}: {self.writer_error}")
+            raise RuntimeError(write_error(self.bag.path, self.writer_error, "bag"))
         counts = ", ".join(f"{t} {n}" for t, n in self.bag.counts.items())
         self.get_logger().info(f"wrote {self.bag.path}: {counts}")
 
