@@ -138,3 +138,63 @@ def test_a_live_writers_temporary_is_not_removed(tmp_path):
     finally:
         sleeper.kill()
         sleeper.wait()
+
+
+# -- sim_bridge, during rank's closed-loop evaluation --------------------------
+
+@pytest.fixture(scope="module")
+def candidates(tmp_path_factory, dataset):
+    work = tmp_path_factory.mktemp("rank")
+    judge = train(dataset, "dwbc", work / "judge.safetensors", {"steps": 200}, holdout=[1])["checkpoint"]
+    paths = [train(dataset, "bc", work / f"bc{steps}.safetensors", {"steps": steps}, holdout=[1])["checkpoint"]
+             for steps in (30, 100, 200, 400)]
+    return judge, paths
+
+
+def test_rank_retries_or_reports_the_candidate_whose_sim_bridge_died(tmp_path, ros_domain, dataset, candidates):
+    """sim_bridge SIGKILLed during the second candidate's evaluation and back a second later:
+    the retry evaluates it. Killed again during the third's and back only once rank has
+    given that one up: the third is reported failed, by name, and the fourth evaluated."""
+    from oil_nodes.sim.evaluate import evaluate
+    from oil_nodes.sim.tasks import make_task
+    from simsys import logs, sim_system
+
+    judge, paths = candidates
+    out = tmp_path / "ranking.json"
+    rank_log = tmp_path / "rank.log"
+    with sim_system(tmp_path, ros_domain, "reacher", level=None) as (node, executor, client, running):
+        running["policy_server"] = procs.start("policy_server", {"checkpoint": judge, "use_sim_time": True},
+                                               tmp_path / "policy_server.log")
+        job = procs.start("rank", {"dataset": dataset, "judge": judge, "candidates": paths, "evaluate_episodes": 3,
+                                   "first_seed": 40, "output": out, "evaluation_stall_s": 4.0, "bridge_wait_s": 6.0},
+                          rank_log)
+        running["rank"] = job
+        log = lambda: rank_log.read_text() if rank_log.exists() else ""  # noqa: E731
+
+        def restart(k):
+            running["sim_bridge"] = procs.start("sim_bridge", {"task": "reacher", "mode": "lockstep"},
+                                                tmp_path / f"sim_bridge_{k}.log")
+
+        wait_for(lambda: "[1/4]" in log(), 180, job, "the first candidate's evaluation")
+        time.sleep(0.3)  # the second's under way
+        kill(running["sim_bridge"])
+        time.sleep(1.0)
+        restart(1)
+        wait_for(lambda: "[2/4]" in log(), 90, job, "the second candidate, retried")
+        time.sleep(0.3)
+        kill(running["sim_bridge"])
+        wait_for(lambda: "[3/4]" in log(), 90, job, "the third candidate given up")
+        restart(2)
+        assert job.wait(180) == 0, logs(tmp_path)
+    record = json.loads(out.read_text())
+    assert [c["checkpoint"] for c in record["candidates"]] == paths
+    third = record["candidates"][2]
+    assert np.isnan(third["closed_loop"])
+    assert third["closed_loop_error"].startswith(f"candidate {Path(paths[2]).stem}: closed-loop evaluation failed")
+    assert "closed loop FAILED" in log() and log().count("trying once more") == 2
+    task = make_task("reacher")
+    for i in (0, 1, 3):  # evaluated (the second on its retry) as if nothing had happened
+        c = record["candidates"][i]
+        local = evaluate(task, Checkpoint.load(c["checkpoint"]).act, range(40, 43)).normalized_score
+        assert "closed_loop_error" not in c and abs(c["closed_loop"] - local) <= 5.0, (c, local)
+    assert record["criteria"]  # compared over the three evaluated

@@ -20,7 +20,10 @@ With closed-loop scores (the sim_bridge's normalized score, or in-process
 evaluation, which the policy_server tests show to be the same), ``compare``
 gives each criterion's Spearman and Kendall correlation with them and the
 regret of trusting it: the best closed-loop score minus that of the
-criterion's top pick.
+criterion's top pick. A candidate whose evaluation fails (``closed_loop``
+raises ``EvaluationFailed``: the simulator died) keeps its offline scores,
+says why under ``closed_loop_error``, ranks last in closed loop and is left
+out of the correlations; the other candidates are evaluated as usual.
 """
 
 from __future__ import annotations
@@ -161,12 +164,18 @@ class OfflineScorer:
                 "action_mse": -float((error ** 2).sum(-1).mean())}
 
 
+class EvaluationFailed(RuntimeError):
+    """One candidate's closed-loop evaluation failed (sim_bridge died, stopped answering);
+    ``rank`` records it against that candidate and goes on with the others."""
+
+
 @dataclass
 class Candidate:
     name: str
     checkpoint: str
     offline: dict[str, float] = field(default_factory=dict)
     closed_loop: float = math.nan
+    closed_loop_error: str = ""  # why its closed-loop evaluation failed (closed_loop is then NaN)
 
 
 def rank_order(values: Sequence[float]) -> list[int]:
@@ -183,7 +192,9 @@ def criteria_of(candidates: Sequence[Candidate]) -> list[str]:
 
 
 def compare(candidates: Sequence[Candidate]) -> dict[str, dict[str, float]]:
-    """Per criterion: Spearman and Kendall against the closed-loop scores, and the regret of its top pick."""
+    """Per criterion: Spearman and Kendall against the closed-loop scores, and the regret of its top pick
+    (over the candidates whose evaluation did not fail)."""
+    candidates = [c for c in candidates if not c.closed_loop_error]
     closed = np.array([c.closed_loop for c in candidates])
     out = {}
     for criterion in criteria_of(candidates):
@@ -205,13 +216,16 @@ def table(candidates: Sequence[Candidate]) -> str:
     ``DEFAULT_CRITERION`` first where there are no closed-loop scores)."""
     criteria = criteria_of(candidates)
     ranks = {k: rank_order([c.offline[k] for c in candidates]) for k in criteria}
-    evaluated = not any(math.isnan(c.closed_loop) for c in candidates)
-    closed_rank = rank_order([c.closed_loop for c in candidates]) if evaluated else ranks[DEFAULT_CRITERION]
+    evaluated = not any(math.isnan(c.closed_loop) and not c.closed_loop_error for c in candidates)
+    # A failed evaluation ranks last (NaN would sort anywhere).
+    closed_rank = (rank_order([-math.inf if c.closed_loop_error else c.closed_loop for c in candidates])
+                   if evaluated else ranks[DEFAULT_CRITERION])
     lines = ["| candidate | closed loop (rank) | " + " | ".join(f"{HEADINGS[k]} (rank)" for k in criteria) + " |",
              "|---|---|" + "---|" * len(criteria)]
     for i in sorted(range(len(candidates)), key=lambda i: closed_rank[i]):
         c = candidates[i]
-        closed = f"{c.closed_loop:.1f} ({closed_rank[i]})" if evaluated else "not evaluated"
+        closed = ("evaluation failed" if c.closed_loop_error else f"{c.closed_loop:.1f} ({closed_rank[i]})") \
+            if evaluated else "not evaluated"
         lines.append(f"| {c.name} | {closed} | " + " | ".join(f"{c.offline[k]:.4g} ({ranks[k][i]})" for k in criteria)
                      + " |")
     return "\n".join(lines)
@@ -242,10 +256,14 @@ def rank(dataset: str | Path, judge: str | Path, checkpoints: Sequence[str | Pat
             c.offline[FQE_CRITERION] = float(value)
     for i, c in enumerate(candidates, start=1):
         if closed_loop is not None:
-            c.closed_loop = float(closed_loop(c))
+            try:
+                c.closed_loop = float(closed_loop(c))
+            except EvaluationFailed as exc:  # that candidate's, not the ranking's: the others go on
+                c.closed_loop_error = str(exc)
         if progress is not None:
             progress(i, c)
-    return candidates, compare(candidates) if closed_loop is not None and len(candidates) > 1 else None, scorer.episodes
+    evaluated = sum(not c.closed_loop_error for c in candidates)
+    return candidates, compare(candidates) if closed_loop is not None and evaluated > 1 else None, scorer.episodes
 
 
 def train_snapshots(dataset: str | Path, algorithm: str, output: str | Path, config: dict, seeds: int | Sequence[int],

@@ -132,18 +132,47 @@ class SimClient:
         return wait_future(self.executor, self.reset_client.call_async(req), timeout_s, f"{self.name}/reset")
 
     def evaluate(self, num_episodes: int, first_seed: int = 0, policy_id: str = "", max_episode_steps: int = 0,
-                 command_timeout_s: float = 0.0, feedback=None, timeout_s: float = 600.0) -> Evaluate.Result:
+                 command_timeout_s: float = 0.0, feedback=None, timeout_s: float = 600.0,
+                 stall_s: float = 0.0, server_timeout_s: float = 30.0) -> Evaluate.Result:
+        """The evaluation's result. ``stall_s`` > 0: a TimeoutError once no episode has ended for that
+        long (a sim_bridge killed mid-evaluation answers nothing, and DDS notices it gone only
+        after its lease, 20 s by default); ``server_timeout_s``: how long to wait for the server."""
         goal = Evaluate.Goal(policy_id=policy_id, num_episodes=num_episodes, first_seed=first_seed,
                              max_episode_steps=max_episode_steps, command_timeout_s=command_timeout_s)
-        handle = send_goal(self.executor, self.evaluate_client, goal,
-                           (lambda msg: feedback(msg.feedback)) if feedback else None)
-        return wait_future(self.executor, handle.get_result_async(), timeout_s, f"{self.name}/evaluate").result
+        last = [time.monotonic()]
+
+        def on_feedback(msg):
+            last[0] = time.monotonic()
+            if feedback:
+                feedback(msg.feedback)
+
+        handle = send_goal(self.executor, self.evaluate_client, goal, on_feedback, timeout_s=server_timeout_s)
+        last[0] = time.monotonic()
+        future = handle.get_result_async()
+        what = f"{self.name}/evaluate"
+        if stall_s <= 0:
+            return wait_future(self.executor, future, timeout_s, what).result
+        deadline = time.monotonic() + timeout_s
+        while not future.done():
+            now = time.monotonic()
+            if now > deadline:
+                raise TimeoutError(f"{what}: no answer within {timeout_s:g} s")
+            if now - last[0] > stall_s:  # given up: a server that is alive after all must not go on with it
+                handle.cancel_goal_async()
+                raise TimeoutError(f"{what}: no episode ended for {stall_s:g} s (is sim_bridge still running?)")
+            if self.executor is None:
+                time.sleep(0.05)
+            else:
+                self.executor.spin_once(timeout_sec=0.05)
+        return future.result().result
 
     def score_checkpoint(self, checkpoint: str, num_episodes: int, first_seed: int = 0,
-                         policy_server: str = "/policy_server") -> float:
+                         policy_server: str = "/policy_server", stall_s: float = 0.0,
+                         server_timeout_s: float = 30.0) -> float:
         """Swap ``checkpoint`` into a running policy_server, evaluate it; the normalized score."""
         policy_id = load_policy(self.node, self.executor, checkpoint, policy_server)
-        res = self.evaluate(num_episodes, first_seed=first_seed, policy_id=policy_id)
+        res = self.evaluate(num_episodes, first_seed=first_seed, policy_id=policy_id, stall_s=stall_s,
+                            server_timeout_s=server_timeout_s)
         if not res.success:
             raise RuntimeError(f"evaluating {checkpoint}: {res.message}")
         return res.result.normalized_score

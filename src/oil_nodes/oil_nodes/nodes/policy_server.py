@@ -34,6 +34,8 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 import rclpy
+from rclpy.clock import JumpThreshold
+from rclpy.duration import Duration
 
 from oil_msgs.msg import PolicyDiagnostics
 from oil_msgs.srv import LoadPolicy
@@ -89,6 +91,11 @@ class PolicyServer(LifecycleNode):
         self.side_node = rclpy.create_node("policy_server_loader", context=self.context)
         self.side_executor = SingleThreadedExecutor
         self.side_node.create_service(LoadPolicy, f"{self.get_fully_qualified_name()}/load", self.on_load)
+        # Time going back (a simulator restarted, sim time from 0 again) makes every new stamp look
+        # older than the last one used; forget the old run's messages, as tf2 clears its buffer.
+        self.time_jump = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=None, min_backward=Duration(seconds=-0.5), on_clock_change=False),
+            post_callback=lambda _jump: self.on_time_back())
         if self.param("autostart"):
             self.trigger_configure()
             if self.guard is None:
@@ -160,6 +167,13 @@ class PolicyServer(LifecycleNode):
         log.info(f"configured: policy {checkpoint.policy_id} ({checkpoint.algorithm}) for {spec.task}, "
                  f"{mode} mode, {'shadow: actions on ~/shadow_command' if shadow else 'commands on ' + spec.action.topic}")
         return TransitionCallbackReturn.SUCCESS
+
+    def on_time_back(self) -> None:
+        with self.cycle_lock:
+            if getattr(self, "assembler", None) is not None:  # made by configure
+                self.assembler.reset()
+            self.last_cycle_ns = self.now_ns()
+        self.get_logger().warning("time went back (a restarted simulator?): earlier messages forgotten")
 
     def on_activate(self, state) -> TransitionCallbackReturn:
         self.assembler.reset()  # what came before activation may be long stale

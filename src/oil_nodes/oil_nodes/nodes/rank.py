@@ -16,7 +16,11 @@ refused by name. With ``evaluate_episodes``
 > 0 each is also scored in closed loop: swapped into a running policy_server
 (~/load) while a running sim_bridge evaluates it (~/evaluate), and the table
 says how well each offline criterion predicted the closed-loop ranking
-(Spearman, Kendall, regret of its top pick). As a job it prints the table,
+(Spearman, Kendall, regret of its top pick). An evaluation that fails (no
+episode ended for ``evaluation_stall_s``: sim_bridge died) is tried once more,
+as soon as a sim_bridge answers again (waiting up to ``bridge_wait_s``); failed
+twice, that candidate is reported as failed, by name, with its offline scores,
+and the others are evaluated as usual. As a job it prints the table,
 writes ``output`` (JSON) and exits; with ``serve:=true`` it serves the
 ``~/rank`` action (oil_msgs/Rank) instead.
 """
@@ -41,7 +45,7 @@ from oil_nodes.checkpoint import CheckpointError
 from oil_nodes.dataset import DatasetError
 from oil_nodes.nodes.clients import SimClient
 from oil_nodes.nodes.runner import run_node
-from oil_nodes.ranking import DEFAULT_CRITERION, RankingError, criteria_of, criteria_table, rank, rank_order, table
+from oil_nodes.ranking import DEFAULT_CRITERION, EvaluationFailed, RankingError, criteria_of, criteria_table, rank, rank_order, table
 
 
 class Ranker(Node):
@@ -58,9 +62,12 @@ class Ranker(Node):
         self.declare_parameter("policy_server", "/policy_server")
         self.declare_parameter("sim_bridge", "/sim_bridge")
         self.declare_parameter("serve", False)
+        self.declare_parameter("evaluation_stall_s", 120.0)  # no episode ended for this long: the evaluation failed
+        self.declare_parameter("bridge_wait_s", 30.0)  # how long a retry waits for sim_bridge to answer again
         p = lambda name: self.get_parameter(name).value  # noqa: E731
         self.finished, self.exit_status = False, 0
         self.policy_server = p("policy_server")
+        self.stall_s, self.bridge_wait_s = float(p("evaluation_stall_s")), float(p("bridge_wait_s"))
         self.sim = SimClient(self, None, p("sim_bridge"))  # called from the worker; this node's executor spins
         if p("serve"):
             self.side_node = rclpy.create_node("rank_action", context=self.context)
@@ -83,7 +90,16 @@ class Ranker(Node):
             return None
 
         def score(candidate) -> float:  # load_policy and send_goal wait for their servers
-            return self.sim.score_checkpoint(candidate.checkpoint, episodes, first_seed, self.policy_server)
+            for attempt in (1, 2):
+                try:
+                    return self.sim.score_checkpoint(candidate.checkpoint, episodes, first_seed, self.policy_server,
+                                                     stall_s=self.stall_s, server_timeout_s=self.bridge_wait_s)
+                except (TimeoutError, RuntimeError) as exc:
+                    if attempt == 2:
+                        raise EvaluationFailed(f"candidate {candidate.name}: closed-loop evaluation failed "
+                                               f"twice, last: {exc}") from None
+                    self.get_logger().warning(f"candidate {candidate.name}: closed-loop evaluation failed ({exc}); "
+                                              f"trying once more when {self.sim.name} answers")
 
         return score
 
@@ -92,6 +108,8 @@ class Ranker(Node):
         try:
             def progress(i, c):
                 closed = f", closed loop {c.closed_loop:.1f}" if not math.isnan(c.closed_loop) else ""
+                if c.closed_loop_error:
+                    closed = f", closed loop FAILED: {c.closed_loop_error}"
                 log.info(f"[{i}/{len(job['checkpoints'])}] {c.name}: {DEFAULT_CRITERION} "
                          f"{c.offline[DEFAULT_CRITERION]:.4f}{closed}")
 
@@ -104,6 +122,7 @@ class Ranker(Node):
             record = {"dataset": job["dataset"], "judge": job["judge"], "holdout_episodes": scored_on,
                       "criteria": criteria,
                       "candidates": [{"name": c.name, "checkpoint": c.checkpoint, "closed_loop": c.closed_loop,
+                                      **({"closed_loop_error": c.closed_loop_error} if c.closed_loop_error else {}),
                                       **c.offline} for c in candidates]}
             write_json(output, record)
             log.info(f"wrote {output}")
@@ -149,7 +168,9 @@ class Ranker(Node):
             result.kendall = [v["kendall"] for v in criteria.values()]
             result.regret = [v["regret"] for v in criteria.values()]
         goal_handle.succeed()
-        result.success, result.message = True, f"ranked {len(candidates)} candidates"
+        failed = [c.name for c in candidates if c.closed_loop_error]
+        result.success, result.message = True, f"ranked {len(candidates)} candidates" + (
+            f"; closed-loop evaluation failed for {', '.join(failed)}" if failed else "")
         return result
 
 
