@@ -198,3 +198,67 @@ def test_rank_retries_or_reports_the_candidate_whose_sim_bridge_died(tmp_path, r
         local = evaluate(task, Checkpoint.load(c["checkpoint"]).act, range(40, 43)).normalized_score
         assert "closed_loop_error" not in c and abs(c["closed_loop"] - local) <= 5.0, (c, local)
     assert record["criteria"]  # compared over the three evaluated
+
+
+# -- policy_server --------------------------------------------------------------
+
+def test_policy_server_killed_the_command_stream_stops_and_it_comes_back_inactive(tmp_path, ros_domain, dataset):
+    """A robot streaming one observation at 50 Hz: every command it gets is the policy's answer
+    to it; the SIGKILL stops the stream (no stray or safe command: nothing is sent); a restarted
+    server (lifecycle-managed, autostart:=false, as on a robot) commands nothing until it is
+    configured and activated, and then the same command again."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+    from oil_nodes.nodes.clients import call, wait_future
+    from rosutil import ros_node, spin_until
+    from test_policy_server import FakeRobot
+
+    policy = train(dataset, "bc", tmp_path / "bc.safetensors", {"steps": 200})["checkpoint"]
+    params = {"checkpoint": policy, "autostart": False, "safe_command": "zero"}
+
+    def managed(node, executor, log):
+        server = procs.start("policy_server", params, log)
+        change = node.create_client(ChangeState, "/policy_server/change_state")
+        state = node.create_client(GetState, "/policy_server/get_state")
+        label = lambda: call(executor, state, GetState.Request(), "get_state", timeout_s=120.0).current_state.label  # noqa: E731
+
+        def transition(tid):
+            req = ChangeState.Request()
+            req.transition.id = tid
+            assert wait_future(executor, change.call_async(req), 30.0, "change_state").success, tid
+        return server, label, transition
+
+    with ros_node("robot", ros_domain) as (node, executor):
+        robot = FakeRobot(node)
+        stream = lambda seconds: spin_until(executor, lambda: False, seconds, step=robot.publish)  # noqa: E731
+        server, label, transition = managed(node, executor, tmp_path / "policy_server.log")
+        try:
+            assert label() == "unconfigured"
+            transition(Transition.TRANSITION_CONFIGURE)
+            transition(Transition.TRANSITION_ACTIVATE)
+            assert label() == "active"
+            assert spin_until(executor, lambda: len(robot.commands) >= 20, 60, step=robot.publish)
+            answer = robot.commands[-1]
+            assert answer != [0.0, 0.0] and all(c == answer for c in robot.commands), "one observation, one answer"
+            kill(server)
+            stream(0.3)  # what was in flight
+            after_kill = len(robot.commands)
+            stream(2.0)
+            assert len(robot.commands) == after_kill, "commands after the kill"
+            assert all(c == answer for c in robot.commands), "a wrong command came with the kill"
+        finally:
+            procs.stop(server)
+        server, label, transition = managed(node, executor, tmp_path / "policy_server_again.log")
+        try:
+            assert label() == "unconfigured"
+            stream(1.0)
+            assert len(robot.commands) == after_kill, "a restarted server commanded before it was activated"
+            transition(Transition.TRANSITION_CONFIGURE)
+            assert label() == "inactive"
+            stream(1.0)
+            assert len(robot.commands) == after_kill, "an inactive server commanded"
+            transition(Transition.TRANSITION_ACTIVATE)
+            assert spin_until(executor, lambda: len(robot.commands) >= after_kill + 10, 60, step=robot.publish)
+            assert all(c == answer for c in robot.commands)
+        finally:
+            procs.stop(server)
