@@ -48,6 +48,7 @@ import numpy as np
 
 from common import RESULTS, update_results
 from dwbc_weights import weights_by_source
+from oil_nodes.atomic import write_text
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
 from oil_nodes.sim import TASKS as TASK_DEFS, evaluate, make_task
@@ -228,7 +229,7 @@ def write_table(doc: dict, path: Path) -> None:
         rows += [f"| {name} | {label} | {json.dumps(r['options'])} | {r['return_mean']:.0f} ± {r['return_std']:.0f} "
                  f"({r['normalized_mean']:.1f}) | {', '.join(str(round(p['return'])) for p in r['per_seed'])} |"
                  for name, label, r in variants]
-    path.write_text("\n".join(rows) + "\n")
+    write_text(path, "\n".join(rows) + "\n")  # whole or not at all, as paper.json
 
 
 def main(argv=None) -> int:

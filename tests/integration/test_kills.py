@@ -262,3 +262,79 @@ def test_policy_server_killed_the_command_stream_stops_and_it_comes_back_inactiv
             assert all(c == answer for c in robot.commands)
         finally:
             procs.stop(server)
+
+
+# -- the corpora command and paper_bench -------------------------------------------
+
+def killpg_when(proc: subprocess.Popen, predicate, timeout_s: float, what: str) -> None:
+    """SIGKILL the process and its workers (its whole process group, as an OOM kill or a power
+    loss takes them) as soon as ``predicate`` holds."""
+    try:
+        wait_for(predicate, timeout_s, proc, what)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+
+
+def test_corpora_killed_between_two_corpora_resumes_with_the_second_only(tmp_path):
+    scores = tmp_path / "learners.json"
+    scores.write_text(json.dumps({"hopper_sac": json.loads((REPO / "benchmarks/results/learners.json").read_text())["hopper_sac"]}))
+    out, results = tmp_path / "corpora", tmp_path / "corpora.json"
+    command = [sys.executable, "-m", "oil_nodes.nodes.corpora", "--task", "hopper", "--corpus", "random", "--corpus",
+               "medium", "--transitions", "100", "--other-episodes", "10", "--out", out, "--snapshots", REPO / "learners",
+               "--scores", scores, "--results", results, "--jobs", "1"]
+    first = subprocess.Popen([str(c) for c in command], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             start_new_session=True)
+    done = out / "hopper_random.oilds"
+    killpg_when(first, done.exists, 180, "the first corpus ingested")
+    assert not (out / "hopper_medium.oilds").exists(), "killed too late to leave the second corpus cut"
+    assert (out / "hopper_medium.json").is_file() and (out / "hopper_medium_mcap").is_dir()  # written, not ingested
+    kept = done.stat().st_ino, (done / "meta.json").stat().st_mtime_ns
+    again = subprocess.run([str(c) for c in command], capture_output=True, text=True, timeout=180)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "hopper_random: written and ingested before: skipped" in again.stdout
+    assert "hopper_medium: written before; ingesting it" in again.stdout
+    assert "pool done" not in again.stdout  # nothing rolled out again
+    assert (done.stat().st_ino, (done / "meta.json").stat().st_mtime_ns) == kept
+    rows = json.loads(results.read_text())["tasks"]["hopper"]["corpora"]
+    assert rows["random"]["dataset_sha256"] == Dataset.load(done).sha256
+    assert rows["medium"]["dataset_sha256"] == Dataset.load(out / "hopper_medium.oilds").sha256
+    assert rows["medium"]["episodes"] == 10
+    assert sorted(p.name for p in out.iterdir()) == ["hopper_medium.json", "hopper_medium.oilds", "hopper_medium_mcap",
+                                                     "hopper_random.json", "hopper_random.oilds", "hopper_random_mcap"]
+
+
+def test_paper_bench_killed_mid_run_redoes_only_the_parts_not_recorded(tmp_path):
+    from oil_nodes.nodes.corpora import write_bag
+    from oil_nodes.sim.corpora import PlannedEpisode
+    from oil_nodes.sim.tasks import config_path
+
+    expert, early = "snapshot:hopper_sac/snapshot_0003.safetensors", "snapshot:hopper_sac/snapshot_0001.safetensors"
+    corpora = tmp_path / "corpora"
+    plan = [PlannedEpisode(30_000 + i, early if i < 6 else expert, "unlabelled") for i in range(8)]
+    write_bag("hopper", plan, corpora, "hopper_final", REPO / "learners")
+    ingest([corpora / "hopper_final_mcap"], config_path("hopper"), corpora / "hopper_final.oilds")
+    out = tmp_path / "paper.json"
+    command = [str(c) for c in (sys.executable, REPO / "benchmarks" / "paper_bench.py", "--quick", "--tasks", "hopper",
+                                "--corpora", "final", "--algos", "bc", "bc_topk", "--corpora-dir", corpora, "--out", out)]
+    first = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             start_new_session=True)
+
+    def recorded():
+        try:  # written whole or not at all: a reader never sees half a file
+            return len(json.loads(out.read_text())["corpora"]["hopper/final"]["algorithms"]) if out.exists() else 0
+        except ValueError as exc:
+            raise AssertionError(f"{out} half-written: {exc}") from None
+
+    killpg_when(first, lambda: recorded() >= 1, 300, "a first part recorded")
+    before = json.loads(out.read_text())["corpora"]["hopper/final"]["algorithms"]
+    assert len(before) == 1, "killed too late to cut the run"
+    assert not [p.name for p in tmp_path.iterdir() if ".partial-" in p.name]  # the kill left no temporary
+    again = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stdout + again.stderr
+    summary = json.loads(again.stdout.strip().splitlines()[-1])
+    assert (summary["parts_skipped"], summary["parts_run"]) == (1, 1)
+    after = json.loads(out.read_text())["corpora"]["hopper/final"]["algorithms"]
+    assert set(after) == {"bc", "bc_topk"}
+    assert all(after[algo] == before[algo] for algo in before)  # what was done stays as it was
+    assert "hopper/final" in (tmp_path / "paper.md").read_text()

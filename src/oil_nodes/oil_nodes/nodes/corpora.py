@@ -22,6 +22,12 @@ step that earned it), the same topics and type definitions (``record``'s
 writer). ``tests/integration/test_corpora.py`` writes a small corpus both
 ways and ingests both to identical arrays.
 
+A run that was killed (or stopped) is resumed by running it again with the
+same arguments: a corpus whose manifest is there (written after its bag is
+closed) is not written again, and one whose dataset is there (written whole
+or not at all) is not ingested again; what a killed run left half-done is
+removed and redone. ``--force`` redoes everything.
+
 One rollout serves every bag that holds its episode: corpora share their
 pools' first episodes (say the 1000 random ones), so each episode is rolled
 out once and its messages written to each of its bags with that bag's clock
@@ -52,8 +58,8 @@ from oil_nodes.nodes.record import oil_msg_files, spec_topics
 from oil_nodes.nodes.simmsgs import event_message, state_messages
 from oil_nodes.sim.bridge import BridgeSession, EpisodeEnd, EpisodeStart
 from oil_nodes.sim.corpora import PlannedEpisode
-from oil_nodes.sim.paper_corpora import (CORPORA, LEARNER, POOLS, TRANSITIONS, LevelActors, Pools, compare_histories,
-                                         compositions, real_history)
+from oil_nodes.sim.paper_corpora import (CORPORA, LEARNER, OTHER_EPISODES, POOLS, TRANSITIONS, LevelActors, Pools,
+                                         compare_histories, compositions, real_history)
 from oil_nodes.sim.tasks import make_task
 
 
@@ -144,10 +150,11 @@ class BagOut:
     def _event(self, kind: int, ep) -> None:
         self.bag.write(self.event_topic, ep.stamp_ns, serialize_message(event_message(kind, ep, self.task.spec.task)))
 
-    def close(self, name: str) -> dict:
+    def close(self, name: str, made_with: dict | None = None) -> dict:
         self.bag.close()
         manifest = {"task": self.task.name, "name": name, "bags": {self.bag.storage: self.path.name},
-                    "writer": "corpora (direct)", "episodes": self.rows}
+                    "writer": "corpora (direct)", **({"made_with": made_with} if made_with else {}),
+                    "episodes": self.rows}
         write_json(self.path.parent / f"{name}.json", manifest)
         return manifest
 
@@ -170,12 +177,12 @@ def write_bag(task_name: str, episodes: list[PlannedEpisode], out_dir: Path, nam
 
 
 def write_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots: Path, pools: Pools,
-                       transitions: int = TRANSITIONS, log=print) -> dict[str, dict]:
+                       transitions: int = TRANSITIONS, log=print, other_episodes: int = OTHER_EPISODES) -> dict[str, dict]:
     """Every corpus in ``names`` of one task, in one pass over ``pools``; returns
     {corpus: manifest}."""
     t0 = last_log = time.monotonic()
     task = make_task(task_name)
-    takes = {n: compositions(transitions)[n] for n in names}
+    takes = {n: compositions(transitions, other_episodes)[n] for n in names}
     out_dir.mkdir(parents=True, exist_ok=True)
     for n in names:
         for old in (out_dir / f"{task_name}_{n}_mcap", out_dir / f"{task_name}_{n}.oilds"):
@@ -208,7 +215,8 @@ def write_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshot
         for bag in bags.values():
             bag.bag.abort()
         raise
-    return {n: bags[n].close(f"{task_name}_{n}") for n in names}
+    made_with = {"transitions": transitions, "other_episodes": other_episodes}
+    return {n: bags[n].close(f"{task_name}_{n}", made_with) for n in names}
 
 
 def summarize(manifest: dict, dataset) -> dict:
@@ -227,11 +235,40 @@ def summarize(manifest: dict, dataset) -> dict:
     }
 
 
-def make_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots: Path, scores: dict,
-                      transitions: int, force: bool) -> dict:
-    """Write, ingest and summarise one task's corpora (one worker process)."""
+def resume_state(task_name: str, names: list[str], out_dir: Path, made_with: dict, force: bool) -> dict[str, str]:
+    """Each corpus's state on disk: "done" (bag, manifest, dataset), "ingest" (bag and manifest)
+    or "write"; what a killed run left of a corpus to write again is removed here."""
     import shutil
 
+    from oil_nodes.dataset import recover_interrupted_write
+
+    states = {}
+    for n in names:
+        bag, manifest, dataset = (out_dir / f"{task_name}_{n}_mcap", out_dir / f"{task_name}_{n}.json",
+                                  out_dir / f"{task_name}_{n}.oilds")
+        recover_interrupted_write(dataset)
+        finished = manifest.is_file() and bag.is_dir() and not force
+        if finished:
+            try:
+                made = json.loads(manifest.read_text()).get("made_with")
+            except ValueError:
+                made = None  # (written atomically: only a hand-edited one is unreadable)
+            if made != made_with:
+                raise FileExistsError(f"{manifest} was made with {made}, this run asks for {made_with}; "
+                                      f"remove it first (or pass --force)")
+            states[n] = "done" if dataset.is_dir() else "ingest"
+            continue
+        for old in (bag, dataset):
+            shutil.rmtree(old, ignore_errors=True)
+        manifest.unlink(missing_ok=True)
+        states[n] = "write"
+    return states
+
+
+def make_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots: Path, scores: dict,
+                      transitions: int, force: bool, other_episodes: int = OTHER_EPISODES) -> dict:
+    """Write, ingest and summarise one task's corpora (one worker process), skipping what an
+    earlier run of the same arguments finished."""
     from oil_nodes.dataset import Dataset
     from oil_nodes.ingest import ingest
     from oil_nodes.sim.tasks import config_path
@@ -240,19 +277,28 @@ def make_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots
     import torch
 
     torch.set_num_threads(1)
-    if force:
-        for n in names:
-            shutil.rmtree(out_dir / f"{task_name}_{n}_mcap", ignore_errors=True)
-            shutil.rmtree(out_dir / f"{task_name}_{n}.oilds", ignore_errors=True)
     t0 = time.monotonic()
     say = lambda line: print(line, flush=True)  # noqa: E731
+    states = resume_state(task_name, names, out_dir, {"transitions": transitions, "other_episodes": other_episodes},
+                          force)
+    for n, state in states.items():
+        if state != "write":
+            say(f"  {task_name}_{n}: " + ("written before; ingesting it" if state == "ingest"
+                                          else "written and ingested before: skipped"))
     pools = Pools(task_name, snapshots, scores)
-    manifests = write_task_corpora(task_name, names, out_dir, snapshots, pools, transitions, say)
+    to_write = [n for n in names if states[n] == "write"]
+    manifests = write_task_corpora(task_name, to_write, out_dir, snapshots, pools, transitions, say,
+                                   other_episodes) if to_write else {}
+    for n in names:
+        if n not in manifests:
+            manifests[n] = json.loads((out_dir / f"{task_name}_{n}.json").read_text())
+    manifests = {n: manifests[n] for n in names}
     written_s = time.monotonic() - t0
     rows = {}
     for n, manifest in manifests.items():
         dataset_path = out_dir / f"{task_name}_{n}.oilds"
-        ingest([out_dir / manifest["bags"]["mcap"]], config_path(task_name), dataset_path)
+        if states[n] != "done":
+            ingest([out_dir / manifest["bags"]["mcap"]], config_path(task_name), dataset_path)
         rows[n] = summarize(manifest, Dataset.load(dataset_path))
         say(f"  {task_name}_{n}: {rows[n]['transitions']} transitions, {rows[n]['episodes']} episodes, "
             f"mean return {rows[n]['behaviour_return']['mean']}")
@@ -260,7 +306,8 @@ def make_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots
         regenerated = [e["return"] for e in manifests["final"]["episodes"]]
         rows["final"]["history_comparison"] = compare_histories(real_history(pools.log)[:len(regenerated)], regenerated)
     return {"task": task_name, "learner": LEARNER[task_name], "snapshots_used": pools.chosen,
-            "write_s": round(written_s, 1), "total_s": round(time.monotonic() - t0, 1), "corpora": rows}
+            "write_s": round(written_s, 1), "total_s": round(time.monotonic() - t0, 1), "corpora": rows,
+            "resumed": [n for n in names if states[n] != "write"]}
 
 
 def main(argv=None) -> int:
@@ -275,8 +322,11 @@ def main(argv=None) -> int:
                         help="corpora.json to update (per task)")
     parser.add_argument("--transitions", type=int, default=TRANSITIONS,
                         help="transitions per pool of the D4RL-manner corpora (random, medium, medium_expert)")
+    parser.add_argument("--other-episodes", type=int, default=OTHER_EPISODES,
+                        help="random or medium episodes in each corpus's D_o (the papers' 1000; fewer for a quick run)")
     parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="tasks written in parallel")
-    parser.add_argument("--force", action="store_true", help="replace existing corpora")
+    parser.add_argument("--force", action="store_true",
+                        help="replace existing corpora (without: finished ones are kept, a cut run resumed)")
     args = parser.parse_args(argv)
     tasks, names = args.task or list(LEARNER), args.corpus or list(CORPORA)
     try:
@@ -290,7 +340,7 @@ def main(argv=None) -> int:
     try:
         with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
             futures = {t: pool.submit(make_task_corpora, t, names, args.out, args.snapshots, scores[t],
-                                      args.transitions, args.force) for t in tasks}
+                                      args.transitions, args.force, args.other_episodes) for t in tasks}
             results = {t: f.result() for t, f in futures.items()}
     except (FileExistsError, FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -298,7 +348,10 @@ def main(argv=None) -> int:
     doc = json.loads(args.results.read_text()) if args.results.exists() else {"benchmark": "corpora", "tasks": {}}
     for t, r in results.items():
         r["transitions_per_pool"] = args.transitions
-        if set(names) != set(CORPORA):  # a task's times are those of all its corpora; a part's are in last_run
+        if args.other_episodes != OTHER_EPISODES:
+            r["other_episodes"] = args.other_episodes
+        resumed = r.pop("resumed")
+        if set(names) != set(CORPORA) or resumed:  # a task's times: all its corpora in one run
             del r["write_s"], r["total_s"]
         doc["tasks"].setdefault(t, {"corpora": {}})
         doc["tasks"][t]["corpora"].update(r.pop("corpora"))

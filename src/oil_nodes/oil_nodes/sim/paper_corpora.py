@@ -80,15 +80,16 @@ class Take:
         return taken_episodes < self.episodes or taken_transitions < self.transitions
 
 
-def compositions(transitions: int = TRANSITIONS) -> dict[str, tuple[Take, ...]]:
-    """Corpus name -> what it takes from which pool."""
+def compositions(transitions: int = TRANSITIONS, other_episodes: int = OTHER_EPISODES) -> dict[str, tuple[Take, ...]]:
+    """Corpus name -> what it takes from which pool (``other_episodes``: the random or medium
+    episodes of D_o, the papers' 1000; fewer only for quick runs)."""
     out: dict[str, tuple[Take, ...]] = {"final": (Take("history", episodes=-1),)}
     for other in ("random", "medium"):
         for k in DE_SIZES:
-            out[f"expert_{other}_{k}"] = (Take("expert", EXPERT_EPISODES, labelled=k), Take(other, OTHER_EPISODES))
+            out[f"expert_{other}_{k}"] = (Take("expert", EXPERT_EPISODES, labelled=k), Take(other, other_episodes))
     for pool in ("random", "medium"):
-        out[pool] = (Take(pool, OTHER_EPISODES, transitions),)
-    out["medium_expert"] = (Take("medium", OTHER_EPISODES, transitions), Take("expert", 0, transitions))
+        out[pool] = (Take(pool, other_episodes, transitions),)
+    out["medium_expert"] = (Take("medium", other_episodes, transitions), Take("expert", 0, transitions))
     return out
 
 
