@@ -151,6 +151,7 @@ def candidates(tmp_path_factory, dataset):
     return judge, paths
 
 
+@pytest.mark.slow
 def test_rank_retries_or_reports_the_candidate_whose_sim_bridge_died(tmp_path, ros_domain, dataset, candidates):
     """sim_bridge SIGKILLed during the second candidate's evaluation and back a second later:
     the retry evaluates it. Killed again during the third's and back only once rank has
@@ -202,6 +203,7 @@ def test_rank_retries_or_reports_the_candidate_whose_sim_bridge_died(tmp_path, r
 
 # -- policy_server --------------------------------------------------------------
 
+@pytest.mark.slow
 def test_policy_server_killed_the_command_stream_stops_and_it_comes_back_inactive(tmp_path, ros_domain, dataset):
     """A robot streaming one observation at 50 Hz: every command it gets is the policy's answer
     to it; the SIGKILL stops the stream (no stray or safe command: nothing is sent); a restarted
@@ -304,6 +306,7 @@ def test_corpora_killed_between_two_corpora_resumes_with_the_second_only(tmp_pat
                                                      "hopper_random.json", "hopper_random.oilds", "hopper_random_mcap"]
 
 
+@pytest.mark.slow
 def test_paper_bench_killed_mid_run_redoes_only_the_parts_not_recorded(tmp_path):
     from oil_nodes.nodes.corpora import write_bag
     from oil_nodes.sim.corpora import PlannedEpisode

@@ -84,7 +84,7 @@ def save_checkpoint(path: str | Path, algorithm: Any, dataset: Any, metrics: dic
         save_file(tensors, str(tmp), metadata={"oil": json.dumps(meta)})
         os.replace(tmp, path)
     except (OSError, SafetensorError) as exc:  # a full disk, a read-only folder
-        raise CheckpointError(f"checkpoint {write_error(path, exc)}") from None
+        raise CheckpointError(write_error(path, exc, "checkpoint")) from None
     finally:
         with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)

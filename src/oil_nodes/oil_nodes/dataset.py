@@ -115,7 +115,7 @@ def write_dataset(path: str | Path, spec: TaskSpec, arrays: dict[str, np.ndarray
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
     except OSError as exc:
-        raise DatasetError(f"dataset {write_error(path, exc)}") from None
+        raise DatasetError(write_error(path, exc, "dataset")) from None
     try:
         digest = hashlib.sha256()
         for name, dtype in ARRAYS.items():
@@ -150,7 +150,7 @@ def write_dataset(path: str | Path, spec: TaskSpec, arrays: dict[str, np.ndarray
             os.replace(tmp, path)
     except OSError as exc:  # a full disk, a size limit: nothing under the final name
         shutil.rmtree(tmp, ignore_errors=True)
-        raise DatasetError(f"dataset {write_error(path, exc)}") from None
+        raise DatasetError(write_error(path, exc, "dataset")) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
