@@ -3,7 +3,7 @@
 SHELL := /bin/bash
 RUN := . scripts/env.sh &&
 
-.PHONY: setup test demo bench bags bags-large corpora freeze clean
+.PHONY: setup test demo bench soak bags bags-large corpora freeze clean
 
 setup:
 	@bash scripts/setup.sh
@@ -18,6 +18,12 @@ demo: setup
 bench: setup
 	@$(RUN) for b in benchmarks/*_bench.py; do echo "== $$b"; python $$b || exit 1; done
 	@$(RUN) echo "== benchmarks/policy_latency.py" && python benchmarks/policy_latency.py $(if $(SOAK),--soak-s $(SOAK))
+
+# An hour's soak (not in CI, which runs 2 minutes of it: tests/integration/test_soak.py): sim_bridge
+# realtime, policy_server and a recorder; memory, latency, drops and descriptors each minute into
+# benchmarks/results/soak.json. MINUTES=10 for a shorter one.
+soak: setup
+	@$(RUN) python benchmarks/soak.py --minutes $(or $(MINUTES),60) --sample-s 60
 
 # The demonstration bags committed in bags/ (deterministic), and larger ones in out/bags/.
 bags: setup
