@@ -341,3 +341,17 @@ def test_paper_bench_killed_mid_run_redoes_only_the_parts_not_recorded(tmp_path)
     assert set(after) == {"bc", "bc_topk"}
     assert all(after[algo] == before[algo] for algo in before)  # what was done stays as it was
     assert "hopper/final" in (tmp_path / "paper.md").read_text()
+
+
+def test_corpora_refuses_to_resume_a_corpus_made_with_other_options(tmp_path):
+    from oil_nodes.nodes.corpora import resume_state
+
+    (tmp_path / "hopper_random_mcap").mkdir()
+    (tmp_path / "hopper_random.json").write_text(json.dumps({"made_with": {"transitions": 100, "other_episodes": 10}}))
+    with pytest.raises(FileExistsError, match="hopper_random.json was made with"):
+        resume_state("hopper", ["random"], tmp_path, {"transitions": 200_000, "other_episodes": 1000}, force=False)
+    # A bag without its manifest (killed before the bag was closed): removed, to be written again.
+    (tmp_path / "hopper_medium_mcap").mkdir()
+    states = resume_state("hopper", ["random", "medium"], tmp_path, {"transitions": 100, "other_episodes": 10}, False)
+    assert states == {"random": "ingest", "medium": "write"} and not (tmp_path / "hopper_medium_mcap").exists()
+    assert resume_state("hopper", ["random"], tmp_path, {}, force=True) == {"random": "write"}
