@@ -1,7 +1,8 @@
 """A full disk and an output that cannot be written: ingest, record, the
 trainer and the benchmarks' result writer fail with one clear error naming the
 path, and leave nothing half-written (nothing under the final name, no
-temporary beside it).
+temporary beside it; record keeps what it had flushed in its hidden partial
+folder, which ingest --recover reads).
 
 Four ways to fail a write, each a real one in a real subprocess:
   * ``fsize``: RLIMIT_FSIZE (SIGXFSZ ignored, so write() returns EFBIG);
@@ -159,4 +160,6 @@ def test_record(tmp_path, ros_domain, mode):
     log = finish(proc, 30)
     assert proc.returncode == 1, log
     assert f"error: bag {bag}: cannot write it" in log and WHY[mode] in log.lower(), log
-    assert left_in(mode, folder, listing) == []
+    # No bag under its name; what was flushed before the disk filled is kept aside, for ingest --recover.
+    assert f"what was recorded until then is in {folder / '.run.partial'}" in log, log
+    assert left_in(mode, folder, listing) == [".run.partial"]

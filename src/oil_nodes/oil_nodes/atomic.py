@@ -1,7 +1,8 @@
 """Files written whole or not at all: under a temporary name beside the
 destination, then renamed over it (a kill mid-write leaves the old file).
 
-The temporary name is ``.<name>.partial-<pid>``. A writer killed outright
+The temporary name is ``.<stem>.partial-<pid><suffix>`` (``write_with``; datasets
+and checkpoints: ``.<name>.partial-<pid>``). A writer killed outright
 (SIGKILL, power loss) cannot remove its own; ``stale_siblings`` finds those
 whose process is gone, for the next writer to remove (``remove_stale``), so
 they neither accumulate nor get mistaken for the real thing (their names
@@ -16,7 +17,7 @@ import re
 import resource
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 
 def pid_alive(pid: int) -> bool:
@@ -30,15 +31,20 @@ def pid_alive(pid: int) -> bool:
 
 
 def stale_siblings(path: str | Path, kind: str = "partial") -> list[Path]:
-    """The ``.<name>.<kind>-<pid>`` entries beside ``path`` whose writer process is gone."""
+    """The ``.<name>.<kind>-<pid>`` (and ``write_with``'s ``.<stem>.<kind>-<pid><suffix>``)
+    entries beside ``path`` whose writer process is gone."""
     path = Path(path)
-    pattern = re.compile(rf"\.{re.escape(path.name)}\.{re.escape(kind)}-(\d+)")
+    name, stem, suffix, k = (re.escape(x) for x in (path.name, path.stem, path.suffix, kind))
+    pattern = re.compile(rf"\.(?:{name}\.{k}-(\d+)|{stem}\.{k}-(\d+){suffix})")
     try:
         entries = list(path.parent.iterdir())
     except OSError:  # no folder yet (or not one): nothing stale; the write itself says what is wrong
         return []
-    return [p for p in entries if (m := pattern.fullmatch(p.name)) and int(m[1]) != os.getpid()
-            and not pid_alive(int(m[1]))]
+    stale = []
+    for p in entries:
+        if (m := pattern.fullmatch(p.name)) and (pid := int(m[1] or m[2])) != os.getpid() and not pid_alive(pid):
+            stale.append(p)
+    return stale
 
 
 def remove_stale(path: str | Path, kind: str = "partial") -> list[Path]:
@@ -81,15 +87,17 @@ def write_error(path: str | Path, exc: BaseException, what: str = "") -> str:
     return f"{what} {path}: cannot write it ({why}); nothing was written under that name".lstrip()
 
 
-def write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` whole or not at all; an OSError (full disk,
-    read-only folder) propagates with ``path`` as its filename."""
+def write_with(path: str | Path, save: Callable[[Path], Any]) -> Path:
+    """``save(tmp)`` writes the file at ``tmp``; it is then renamed to ``path``. ``tmp``
+    keeps ``path``'s suffix, for writers that add theirs when it is missing (numpy,
+    stable-baselines3). An OSError (full disk, read-only folder) propagates, saying
+    ``write_error``'s words."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}{path.suffix}")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         remove_stale(path)
-        tmp.write_text(text)
+        save(tmp)
         os.replace(tmp, path)
     except OSError as exc:
         raise OSError(exc.errno, write_error(path, exc)) from None
@@ -99,6 +107,10 @@ def write_text(path: str | Path, text: str) -> Path:
         except OSError:  # no such folder: nothing was made there
             pass
     return path
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    return write_with(path, lambda tmp: tmp.write_text(text))
 
 
 def write_json(path: str | Path, doc: Any, indent: int | None = 1) -> Path:
