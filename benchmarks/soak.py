@@ -14,9 +14,9 @@ p50 and p99 latency, late and dropped cycles, and the bag's size.
 
 At the end, per process, the resident memory's slope (least squares over the
 samples after the first, which is start-up), in percent of its size per hour,
-its peak in each half of the run (the recorder's memory is a sawtooth: it
-fills a 1 MiB mcap chunk, rosbags' writer's, before writing it out), and the
-descriptors' growth; and the drift of p99 latency, the last third of
+the same over the second half of the run only (the recorder's memory settles
+more slowly: its mcap writer also keeps the summary, a chunk index per flush),
+and the descriptors' growth; and the drift of p99 latency, the last third of
 the windows against the first. Targets (issue 30): memory under 1 %/h, p99
 drift under 10 %, no descriptor growth. A short run (CI: 2 minutes, 10 s
 samples) sees the slope through more noise: tests/integration/test_soak.py
@@ -161,17 +161,15 @@ def summarize(samples: list[dict], codes: dict, bag: Path) -> dict:
     third = max(1, len(windows) // 3)
     first_p99 = float(np.median([s["p99_ms"] for s in windows[:third]])) if windows else float("nan")
     last_p99 = float(np.median([s["p99_ms"] for s in windows[-third:]])) if windows else float("nan")
-    half = len(later) // 2
-
-    def peak(part: list[dict], name: str) -> int:
-        return max((s["rss_kib"][name] for s in part), default=0)
+    half = later[len(later) // 2:]
 
     return {
         "processes": {name: {
             "rss_kib_first": samples[0]["rss_kib"][name], "rss_kib_last": samples[-1]["rss_kib"][name],
             "rss_slope_pct_per_h": round(slope_pct_per_h(t, [s["rss_kib"][name] for s in later]), 3),
-            # A sawtooth's (the recorder fills a 1 MiB mcap chunk in memory, then writes it): peak against peak.
-            "rss_kib_peak_first_half": peak(later[:half], name), "rss_kib_peak_second_half": peak(later[half:], name),
+            # After a longer warm-up (the recorder's write path settles over a minute or so):
+            "rss_slope_second_half_pct_per_h": round(slope_pct_per_h([s["t_s"] for s in half],
+                                                                     [s["rss_kib"][name] for s in half]), 3),
             "fds_first": samples[0]["fds"][name], "fds_last": samples[-1]["fds"][name],
             "fds_max_after_first": max(s["fds"][name] for s in later) if later else samples[0]["fds"][name],
             "exit_code": codes[name]} for name in names},

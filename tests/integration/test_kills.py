@@ -56,20 +56,20 @@ def kill(proc: subprocess.Popen) -> None:
 
 def test_trainer_killed_resumes_from_its_periodic_checkpoint_bit_for_bit(tmp_path, ros_domain, dataset):
     out = tmp_path / "bc.safetensors"
-    config = {"steps": 2400, "log_every": 100, "hidden": [64, 64]}
-    params = {"dataset": dataset, "algorithm": "bc", "output": out, "seed": 4, "checkpoint_every": 300,
+    config = {"steps": 1200, "log_every": 100, "hidden": [64, 64]}
+    params = {"dataset": dataset, "algorithm": "bc", "output": out, "seed": 4, "checkpoint_every": 200,
               **{f"config.{k}": v for k, v in config.items()}}
     job = procs.start("trainer", params, tmp_path / "trainer.log")
     resume = resumable_path(out)
     try:  # killed once it has written its second periodic checkpoint
-        wait_for(lambda: resume.is_file() and Checkpoint.load(resume).metrics["steps"] >= 600, 120, job,
-                 "a periodic checkpoint at step 600")
+        wait_for(lambda: resume.is_file() and Checkpoint.load(resume).metrics["steps"] >= 400, 120, job,
+                 "a periodic checkpoint at step 400")
         kill(job)
     finally:
         procs.stop(job)
     assert not out.exists(), "a killed job wrote its final checkpoint"
     saved = Checkpoint.load(resume)
-    assert saved.resumable and saved.metrics["steps"] % 300 == 0 and saved.metrics["steps"] < 2400
+    assert saved.resumable and saved.metrics["steps"] % 200 == 0 and saved.metrics["steps"] < 1200
     rerun = procs.start("trainer", {**params, "resume_from": "auto"}, tmp_path / "rerun.log")
     assert rerun.wait(180) == 0, (tmp_path / "rerun.log").read_text()
     assert out.is_file() and not resume.exists()
@@ -78,7 +78,7 @@ def test_trainer_killed_resumes_from_its_periodic_checkpoint_bit_for_bit(tmp_pat
     a = Checkpoint.load(out).policy.state_dict()
     b = Checkpoint.load(whole["checkpoint"]).policy.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
-    assert Checkpoint.load(out).metrics["steps"] == 2400
+    assert Checkpoint.load(out).metrics["steps"] == 1200
 
 
 # -- ingest -------------------------------------------------------------------

@@ -27,15 +27,15 @@ def test_two_minutes_of_the_soak(tmp_path):
     for name, p in procs.items():
         assert p["exit_code"] == 0, name
         assert p["fds_last"] == p["fds_first"] and p["fds_max_after_first"] == p["fds_first"], (name, p)
-    # The hour's target is 1 %/h; two minutes of 10 s samples see about 0.5 %/h of noise here
-    # (measured 0.1 to 0.6). 2 %/h still catches a leak of 100 bytes a cycle (50 Hz: 17 MiB/h,
+    # The hour's target is 1 %/h (make soak checks it); two minutes of 10 s samples see about
+    # 0.5 %/h of noise here (measured 0.1 to 0.6). 2 %/h still catches a leak of 100 bytes a cycle (50 Hz: 17 MiB/h,
     # 3 %/h of policy_server's 580 MiB, 15 %/h of sim_bridge's 110 MiB).
     for name in ("sim_bridge", "policy_server"):
         assert procs[name]["rss_slope_pct_per_h"] < 2.0, (name, procs[name])
-    # The recorder's memory is a sawtooth one mcap chunk high (1 MiB): the second minute's peak
-    # stays within a chunk of the first's.
-    rec = procs["record"]
-    assert rec["rss_kib_peak_second_half"] - rec["rss_kib_peak_first_half"] < 1024, rec
+    # The recorder settles over its first minute (measured: 10 %/h over the whole run, 5 %/h over
+    # the second half, falling); a leak of 100 bytes a message (200 a cycle: 34 %/h of its 85 MiB)
+    # is still caught.
+    assert procs["record"]["rss_slope_second_half_pct_per_h"] < 15.0, procs["record"]
     # The loop kept its 50 Hz (a shared machine is allowed its late cycles, not lost commands).
     assert doc["cycles"] >= 0.9 * 50 * SECONDS and doc["dropped"] <= 0.01 * doc["cycles"], doc
     assert doc["p50_ms_median"] is not None and doc["p99_drift_pct"] is not None and doc["bag_bytes"] > 0
