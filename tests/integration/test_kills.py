@@ -131,10 +131,12 @@ def test_a_live_writers_temporary_is_not_removed(tmp_path):
         dead.wait()
         gone = tmp_path / f".r.oilds.partial-{dead.pid}"
         gone.mkdir()
+        gone_too = tmp_path / f".r.partial-{dead.pid}.oilds"  # atomic.write_with's name for it
+        gone_too.write_text("half")
         other = tmp_path / ".other.oilds.partial-999999"
         other.mkdir()
-        assert remove_stale(out) == [gone]
-        assert live.is_dir() and other.is_dir() and not gone.exists()
+        assert sorted(remove_stale(out)) == sorted([gone, gone_too])
+        assert live.is_dir() and other.is_dir() and not gone.exists() and not gone_too.exists()
     finally:
         sleeper.kill()
         sleeper.wait()
