@@ -30,6 +30,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock
 
 from oil_nodes import msgtypes
+from oil_nodes.atomic import write_error
 from oil_nodes.bagio import BagWriter, SimTimeOrderer, header_stamp_ns, typestore_with
 from oil_nodes.nodes.rosmsg import message_class
 from oil_nodes.nodes.runner import run_node
@@ -167,14 +168,17 @@ class Recorder(Node):
                     self.bag.write(topic, log_ns, cdr)
             self.bag.close()
         except Exception as exc:  # reported by shutdown(); the bag keeps no final name
+            # What was flushed stays in the partial folder (a full disk must not delete an hour's
+            # recording): ingest --recover reads it, as after a kill.
             self.writer_error = exc
-            self.bag.abort()
+            self.finished = True  # stop now (a full disk), not at Ctrl-C with the queue grown meanwhile
 
     def shutdown(self) -> None:
         self.queue.put(None)
         self.writer.join()
         if self.writer_error is not None:
-            raise RuntimeError(f"bag {self.bag.path}: {self.writer_error}")
+            raise RuntimeError(f"{write_error(self.bag.path, self.writer_error, 'bag')}; what was recorded until "
+                               f"then is in {self.bag.partial} (ingest --recover reads it)")
         counts = ", ".join(f"{t} {n}" for t, n in self.bag.counts.items())
         self.get_logger().info(f"wrote {self.bag.path}: {counts}")
 
