@@ -258,6 +258,19 @@ def test_walkthrough(shell, workdir, ros_domain):
     assert compared and int(compared.group(1)) > 0, table
 
 
+def test_camera_lines(shell, workdir):
+    out = shell.run(readme_line("ros2 run oil_nodes spec_check src/oil_nodes/config/reacher_camera.yaml"))
+    assert "top: 84x84x3 uint8 rgb from /camera/top/image_raw/compressed" in out, out
+    out = shell.run(readme_line("ros2 run oil_nodes ingest bags/reacher_camera_mixed_mcap"))
+    ds = Dataset.load(workdir / "data" / "camera.oilds")
+    assert ds.frames("top").shape == (len(ds), 84, 84, 3) and "top" in out
+    shell.run(readme_line("ros2 run oil_nodes trainer --ros-args -p dataset:=data/camera.oilds"))
+    policy = Checkpoint.load(workdir / "policies" / "camera_bc.safetensors")
+    frame = np.asarray(ds.frames("top")[0])
+    action = policy.act(np.asarray(ds.observations[0]), {"top": frame})
+    assert action.shape == (2,) and np.all(np.isfinite(action))
+
+
 def test_simulator_demonstrator_and_recorder_lines(shell, workdir):
     assert "observation" in shell.run(readme_line("ros2 run oil_nodes spec_check src/oil_nodes/config/example_arm.yaml"))
     sim = shell.start(readme_line("ros2 run oil_nodes sim_bridge --ros-args -p task:=reacher -p mode:=lockstep"))
