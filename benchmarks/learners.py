@@ -272,6 +272,10 @@ class _History:
         if learner.record_history:
             from oil_nodes.sim.learning_history import chunk_files
 
+            if not state and chunk_files(snap_dir):
+                raise SystemExit(f"{learner.key}: {snap_dir}/history/ holds a history but there is no state to go on "
+                                 f"from ({self.state_path} or {self.resume_dir}/state.json): commit resume/ with "
+                                 f"the history, or remove the history to start over")
             for stale in chunk_files(snap_dir)[self.next_chunk:]:  # written after the saved state
                 stale.unlink()
         log = json.loads(self.log_path.read_text()) if self.log_path.exists() else None
