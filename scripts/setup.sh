@@ -63,4 +63,25 @@ elif ! grep -qsF "$ROOT/scripts" "$shim"; then
     "import sys" "sys.path.insert(0, '$ROOT/scripts')" "from ros2_shim.cli import main" "sys.exit(main())" > "$shim"
   chmod +x "$shim"
 fi
+# 4. On demand (scripts/setup.sh --interop, make setup-interop): .venv-lerobot, where
+# oil_nodes/interop's LeRobot and Minari scripts run. lerobot 0.4.x (the newest for
+# Python 3.11) pins NumPy, torch and OpenCV below the main venv's, and Minari's storage
+# needs pyarrow, so they get a venv of their own, pinned by constraints-lerobot.txt.
+if [ "${1:-}" = "--interop" ]; then
+  LVENV="$ROOT/.venv-lerobot"
+  if [ ! -x "$LVENV/bin/python" ]; then
+    step "creating $LVENV with $($PY --version)"
+    "$PY" -m venv "$LVENV"
+  fi
+  mkdir -p "$LVENV/.oil-stamps"
+  want=$(hash_of requirements-lerobot.txt constraints-lerobot.txt)
+  if [ "$(cat "$LVENV/.oil-stamps/venv" 2>/dev/null)" != "$want" ]; then
+    step "installing LeRobot and Minari into $LVENV (torch with CUDA: several GB on a cold cache)"
+    nice -n 10 "$LVENV/bin/python" -m pip install --disable-pip-version-check -q -c constraints-lerobot.txt 'pip' 'setuptools' 'wheel'
+    nice -n 10 "$LVENV/bin/python" -m pip install --disable-pip-version-check -q -c constraints-lerobot.txt -r requirements-lerobot.txt
+    echo "$want" > "$LVENV/.oil-stamps/venv"
+  else
+    step "interop venv up to date"
+  fi
+fi
 step "ready: . scripts/env.sh to use it from a shell"

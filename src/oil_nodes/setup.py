@@ -24,6 +24,8 @@ setup(
             "collect = oil_nodes.nodes.collect:main",
             "corpora = oil_nodes.nodes.corpora:main",
             "demonstrator = oil_nodes.nodes.demonstrator:main",
+            "export = oil_nodes.nodes.export:main",
+            "import = oil_nodes.nodes.dataset_import:main",
             "ingest = oil_nodes.nodes.ingest:main",
             "policy_server = oil_nodes.nodes.policy_server:main",
             "rank = oil_nodes.nodes.rank:main",
