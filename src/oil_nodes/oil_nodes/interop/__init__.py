@@ -49,14 +49,29 @@ def interop_python() -> Path:
     return python
 
 
+# The last script run's peak resident memory, bytes (benchmarks/export_bench.py reports it).
+last_peak_rss = 0
+
+
 def _run(script: str, what: str, job: dict, work: Path) -> None:
+    global last_peak_rss
     job_path = work / "job.json"
     job_path.write_text(json.dumps(job))
-    proc = subprocess.run([str(interop_python()), str(HERE / script), what, str(job_path)],
-                          capture_output=True, text=True, env={**os.environ, "PYTHONNOUSERSITE": "1"})
-    if proc.returncode != 0:
-        tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-15:])
-        raise InteropError(f"{script} {what} failed (exit {proc.returncode}):\n{tail}")
+    with open(work / "log", "w+") as log:
+        proc = subprocess.Popen([str(interop_python()), str(HERE / script), what, str(job_path)],
+                                stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONNOUSERSITE": "1"})
+        try:
+            _, status, usage = os.wait4(proc.pid, 0)  # wait4: the child's own peak memory
+        except BaseException:
+            proc.kill()
+            proc.wait()
+            raise
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        last_peak_rss = usage.ru_maxrss * 1024
+        if proc.returncode != 0:
+            log.seek(0)
+            tail = "\n".join(log.read().strip().splitlines()[-15:])
+            raise InteropError(f"{script} {what} failed (exit {proc.returncode}):\n{tail}")
 
 
 def observation_bounds(spec: TaskSpec) -> tuple[np.ndarray, np.ndarray]:
@@ -65,6 +80,23 @@ def observation_bounds(spec: TaskSpec) -> tuple[np.ndarray, np.ndarray]:
         return np.empty(0), np.empty(0)
     lo, hi = (np.concatenate(parts) for parts in zip(*(s.bounds() for s in spec.observation)))
     return (lo[list(spec.order)], hi[list(spec.order)]) if spec.order else (lo, hi)
+
+
+# SVT-AV1 (LeRobot's default video codec) dies of SIGFPE on frames narrower than this (PyAV 15.1,
+# measured); narrower cameras are encoded with H.264, which LeRobot also reads.
+SVTAV1_MIN_WIDTH = 32
+
+
+def video_codec(spec: TaskSpec) -> str:
+    """The codec LeRobot encodes the spec's cameras with: its default, libsvtav1, where every camera is wide
+    enough for it, else h264. Both need even sizes (yuv420p)."""
+    for cam in spec.cameras:
+        if cam.height % 2 or cam.width % 2:
+            raise InteropError(f"camera {cam.name}: {cam.height}x{cam.width} frames; LeRobot's video (yuv420p) "
+                               f"needs even sizes: export with images instead (--images)")
+        if cam.channels == "depth":
+            raise InteropError(f"camera {cam.name}: depth frames (uint16); LeRobot stores 8-bit images only")
+    return "libsvtav1" if all(c.width >= SVTAV1_MIN_WIDTH for c in spec.cameras) else "h264"
 
 
 def _partial(out: Path) -> Path:
@@ -105,7 +137,8 @@ def export_dataset(dataset: str | Path, fmt: str, out: str | Path, video: bool =
         "action_high": list(spec.action.high) or [np.inf] * spec.action_dim,
         "fps": int(spec.rate_hz), "task": spec.task,
         "description": (spec.description or spec.task).strip(), "spec_yaml": spec.to_yaml(),
-        "oil_dataset_id": ds.id, "video": bool(video),
+        "oil_dataset_id": ds.id, "video": bool(video and spec.cameras),
+        "vcodec": video_codec(spec) if video and fmt == "lerobot" else None,
         "dataset_id": dataset_id or f"{spec.task.replace('_', '-')}-v0",
     }
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -13,7 +13,8 @@ names), ``next.reward`` (float32), ``next.done`` (the task ended the episode
 at this step: oil's terminal; an episode cut by a time limit or the end of the
 log has no done step), ``observation.images.<camera>`` (video, AV1 as LeRobot
 encodes it by default, or PNG images). fps is the spec's rate, the task string
-its description. oil's per-episode label, return, outcome, source, seed and
+its description. Video codec: LeRobot's default, libsvtav1, or h264 for cameras
+narrower than SVT-AV1 takes (the job says which). oil's per-episode label, return, outcome, source, seed and
 bag become columns ``oil/...`` of LeRobot's episode table: they are added to
 the episode metadata LeRobot's ``save_episode`` writes.
 """
@@ -59,7 +60,8 @@ def export(job: dict) -> None:
     frames = {c["name"]: np.load(c["file"], mmap_mode="r", allow_pickle=False) for c in job["cameras"]}
     out = Path(job["out"])
     dataset = LeRobotDataset.create(repo_id=f"oil/{out.name.lstrip('.')}", fps=job["fps"], features=features(job),
-                                    root=out, robot_type=job["task"], use_videos=job["video"])
+                                    root=out, robot_type=job["task"], use_videos=job["video"],
+                                    vcodec=job["vcodec"] or "libsvtav1")
     # oil's episode fields go into the row LeRobot writes for each episode (meta/episodes/*.parquet).
     extra: dict = {}
     save_meta = dataset.meta.save_episode
@@ -105,8 +107,8 @@ def import_(job: dict) -> None:
                              f"(its cameras: {meta.camera_keys})")
         cameras[c["name"]] = (tuple(c["shape"]), c["dtype"])
     table = dataset.hf_dataset.with_format("numpy")
-    columns = {key: np.asarray(table[key]) for key in ("observation.state", "action")}
     n_all = len(table)
+    columns = {key: np.asarray(table[key]).reshape(n_all, -1) for key in ("observation.state", "action")}
     zeros = np.zeros(n_all)
     rewards = np.asarray(table["next.reward"]).reshape(-1) if "next.reward" in feats else zeros
     done = np.asarray(table["next.done"]).reshape(-1).astype(bool) if "next.done" in feats else zeros.astype(bool)
