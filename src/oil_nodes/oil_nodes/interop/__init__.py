@@ -23,7 +23,7 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -195,7 +195,8 @@ def import_dataset(source: str | Path, fmt: str, spec: TaskSpec | str | Path, ou
         work = Path(work)
         job = {"source": str(source), "out": str(work / "arrays"),
                "cameras": [{"name": c.name, "shape": list(c.shape), "dtype": c.dtype.name} for c in spec.cameras],
-               "observation_names": spec.observation_names(), "action_names": spec.action.names()}
+               "observation_names": spec.observation_names(), "action_names": spec.action.names(),
+               "label_field": label_field}
         _run(f"{fmt}_io.py", "import", job, work)
         return _write_import(work / "arrays", source, fmt, spec, out, expert_episodes, label_field)
 

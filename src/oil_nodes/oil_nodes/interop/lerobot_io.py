@@ -54,12 +54,19 @@ def features(job: dict) -> dict:
 
 
 def export(job: dict) -> None:
+    import lerobot.datasets.lerobot_dataset as lerobot_dataset
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     arrays = open_arrays(job)
     frames = {c["name"]: np.load(c["file"], mmap_mode="r", allow_pickle=False) for c in job["cameras"]}
     out = Path(job["out"])
-    dataset = LeRobotDataset.create(repo_id=f"oil/{out.name.lstrip('.')}", fps=job["fps"], features=features(job),
+    feats = features(job)
+    if not any(f["dtype"] == "image" for f in feats.values()):
+        # save_episode embeds image bytes row by row (datasets.map, batched=False) whatever the features:
+        # 2.7 ms a frame here, 45 minutes for a million. Without image features it changes nothing
+        # (embed_table_storage only touches Image and Audio columns), so it is skipped.
+        lerobot_dataset.embed_images = lambda ds: ds
+    dataset = LeRobotDataset.create(repo_id=f"oil/{out.name.lstrip('.')}", fps=job["fps"], features=feats,
                                     root=out, robot_type=job["task"], use_videos=job["video"],
                                     vcodec=job["vcodec"] or "libsvtav1")
     # oil's episode fields go into the row LeRobot writes for each episode (meta/episodes/*.parquet).
@@ -127,6 +134,8 @@ def import_(job: dict) -> None:
         vectors = {"observations": columns["observation.state"][a:b], "actions": columns["action"][a:b],
                    "rewards": rewards[a:b], "terminals": done[a:b], "timeouts": np.zeros(b - a, bool)}
         fields = {k[len("oil/"):]: row[k] for k in row if k.startswith("oil/")}
+        if job["label_field"] in row:  # a label column of a dataset oil did not write
+            fields[job["label_field"]] = row[job["label_field"]]
         writer.add(vectors, shots, {k: (v.item() if hasattr(v, "item") else v) for k, v in fields.items()})
     names = meta.names
     writer.close({"fps": meta.fps, "observation_names": list(names.get("observation.state") or []) or None,
