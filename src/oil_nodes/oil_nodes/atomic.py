@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any, Callable
 
@@ -30,3 +31,17 @@ def write_text(path: str | Path, text: str) -> Path:
 
 def write_json(path: str | Path, doc: Any, indent: int | None = 1) -> Path:
     return write_text(path, json.dumps(doc, indent=indent, allow_nan=True) + "\n")
+
+
+def replace_dir(tmp: str | Path, path: str | Path) -> Path:
+    """Put the finished directory ``tmp`` at ``path``, over an old one if any: the old one
+    is moved aside first and removed only once the new one is in place."""
+    tmp, path = Path(tmp), Path(path)
+    if path.exists():
+        old = path.with_name(f".{path.name}.old-{os.getpid()}")
+        os.replace(path, old)
+        os.replace(tmp, path)
+        shutil.rmtree(old)
+    else:
+        os.replace(tmp, path)
+    return path

@@ -27,6 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
+from oil_nodes.atomic import replace_dir
 from oil_nodes.dataset import Dataset, EpisodeInfo, write_dataset
 from oil_nodes.spec import TaskSpec
 
@@ -103,16 +104,6 @@ def _partial(out: Path) -> Path:
     return out.with_name(f".{out.name}.partial-{os.getpid()}")
 
 
-def _replace(tmp: Path, out: Path) -> None:
-    if out.exists():
-        old = out.with_name(f".{out.name}.old-{os.getpid()}")
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old)
-    else:
-        os.replace(tmp, out)
-
-
 def export_dataset(dataset: str | Path, fmt: str, out: str | Path, video: bool = True,
                    dataset_id: str | None = None) -> Path:
     """Write oil dataset ``dataset`` as a LeRobot v3 dataset (directory ``out``) or a Minari dataset
@@ -148,7 +139,7 @@ def export_dataset(dataset: str | Path, fmt: str, out: str | Path, video: bool =
         with tempfile.TemporaryDirectory(prefix="oil_export_") as work:
             job["out"] = str(tmp)
             _run(f"{fmt}_io.py", "export", job, Path(work))
-        _replace(tmp, out)
+        replace_dir(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return out
