@@ -10,7 +10,8 @@ import pytest
 from conftest import CONFIG
 from interop_helpers import python, reacher, read_back  # noqa: F401 (fixtures)
 from oil_nodes.dataset import Dataset
-from oil_nodes.interop import InteropError, export_dataset, import_dataset
+from oil_nodes.interop import InteropError, export_dataset, import_dataset, observation_bounds
+from oil_nodes.spec import TaskSpec
 
 
 def test_reacher_to_minari_and_back(python, reacher, tmp_path):
@@ -65,3 +66,13 @@ def test_bad_input_is_named_and_leaves_nothing(python, reacher, tmp_path, monkey
     with pytest.raises(InteropError, match=r"nowhere/python does not exist: build it with `make setup-interop`"):
         export_dataset(reacher.path, "lerobot", tmp_path / "z")
     assert not (tmp_path / "z").exists() and not list(tmp_path.glob(".z*"))
+
+
+def test_observation_bounds_are_the_specs_clip_limits():
+    spec = TaskSpec.load(CONFIG / "hopper.yaml")  # velocities clipped to +-10, positions free
+    lo, hi = observation_bounds(spec)
+    velocity = np.array(["/velocity/" in n for n in spec.observation_names()])
+    assert velocity.sum() == 6 and len(lo) == spec.obs_dim == 11
+    np.testing.assert_array_equal(lo[velocity], -10.0)
+    np.testing.assert_array_equal(hi[velocity], 10.0)
+    assert np.isinf(lo[~velocity]).all() and np.isinf(hi[~velocity]).all()
