@@ -4,7 +4,7 @@ written as LeRobot v3 and as Minari through their own writers (oil_nodes.interop
 
 Times each export end to end (the interop venv's interpreter starting and importing
 its library included: that start-up is also measured alone, as the baseline, in the
-same run) and reports the writer process's peak resident memory (wait4's ru_maxrss)
+same run) and reports the writer process's peak resident memory (its VmHWM)
 against the size of the dataset: a peak that stays flat as the corpus grows is the
 target (one episode in memory plus fixed buffers). ``--size N`` adds a vector corpus of
 N transitions shaped like HalfCheetah (17-dim observation, 6-dim action, 1000-step

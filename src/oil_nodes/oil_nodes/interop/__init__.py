@@ -28,6 +28,7 @@ from typing import Sequence
 import numpy as np
 
 from oil_nodes.atomic import replace_dir
+from oil_nodes.interop.arrays import PEAK_LINE
 from oil_nodes.dataset import Dataset, EpisodeInfo, write_dataset
 from oil_nodes.spec import TaskSpec
 
@@ -62,17 +63,18 @@ def _run(script: str, what: str, job: dict, work: Path) -> None:
         proc = subprocess.Popen([str(interop_python()), str(HERE / script), what, str(job_path)],
                                 stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONNOUSERSITE": "1"})
         try:
-            _, status, usage = os.wait4(proc.pid, 0)  # wait4: the child's own peak memory
+            proc.wait()
         except BaseException:
             proc.kill()
             proc.wait()
             raise
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        last_peak_rss = usage.ru_maxrss * 1024
+        log.seek(0)
+        lines = log.read().strip().splitlines()
         if proc.returncode != 0:
-            log.seek(0)
-            tail = "\n".join(log.read().strip().splitlines()[-15:])
+            tail = "\n".join(lines[-15:])
             raise InteropError(f"{script} {what} failed (exit {proc.returncode}):\n{tail}")
+        peaks = [int(line.split()[-1]) for line in lines if line.startswith(PEAK_LINE)]
+        last_peak_rss = peaks[-1] * 1024 if peaks else 0
 
 
 def observation_bounds(spec: TaskSpec) -> tuple[np.ndarray, np.ndarray]:

@@ -26,6 +26,17 @@ DTYPES = {"observations": np.float64, "actions": np.float64, "rewards": np.float
           "terminals": np.bool_, "timeouts": np.bool_}
 
 
+PEAK_LINE = "oil-interop peak resident kB:"
+
+
+def report_peak() -> None:
+    """Print this process's peak resident memory (VmHWM: this program's own, unlike ru_maxrss,
+    which keeps the forking parent's size from before the exec) for oil_nodes.interop to read."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            print(PEAK_LINE, line.split()[1], flush=True)
+
+
 def read_job(path: str | Path) -> dict:
     return json.loads(Path(path).read_text())
 

@@ -29,7 +29,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")  # local files only: never the Hub
 
 import numpy as np
 
-from arrays import ImportWriter, open_arrays, read_job
+from arrays import ImportWriter, open_arrays, read_job, report_peak
 
 EPISODE_FIELDS = ("label", "episode_return", "outcome", "source", "seed", "bag")
 VIDEO_BACKEND = "pyav"
@@ -145,3 +145,4 @@ def import_(job: dict) -> None:
 if __name__ == "__main__":
     what, job_path = sys.argv[1:3]
     {"export": export, "import": import_}[what](read_job(job_path))
+    report_peak()

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from arrays import ImportWriter, open_arrays, read_job
+from arrays import ImportWriter, open_arrays, read_job, report_peak
 
 FINAL_OBSERVATION = "repeated"  # dataset metadata key oil_final_observation: what the extra observation is
 
@@ -123,3 +123,4 @@ def import_(job: dict) -> None:
 if __name__ == "__main__":
     what, job_path = sys.argv[1:3]
     {"export": export, "import": import_}[what](read_job(job_path))
+    report_peak()
