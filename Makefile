@@ -19,7 +19,7 @@ demo: setup
 	@$(RUN) python scripts/demo.py
 
 # SOAK=600 adds policy_latency's 10-minute memory soak.
-bench: setup
+bench: setup setup-interop
 	@$(RUN) for b in benchmarks/*_bench.py; do echo "== $$b"; python $$b || exit 1; done
 	@$(RUN) echo "== benchmarks/policy_latency.py" && python benchmarks/policy_latency.py $(if $(SOAK),--soak-s $(SOAK))
 
