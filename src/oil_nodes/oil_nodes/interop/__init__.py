@@ -8,7 +8,7 @@ lerobot 0.4.x, the newest for this Python 3.11, pins NumPy, torch and OpenCV
 below the main venv's, and Minari's storage needs pyarrow, which the main venv
 lacks. So this module prepares plain arrays and a job (arrays.py) and runs
 lerobot_io.py or minari_io.py with that venv's Python; they read the dataset's
-own .npy files memory-mapped, one episode at a time, and write through
+own .npy files one episode at a time (plain reads), and write through
 ``LeRobotDataset.create/add_frame/save_episode/finalize`` and
 ``minari.create_dataset_from_buffers``. Output is written under a temporary
 name beside its destination and renamed into place; an import is checked

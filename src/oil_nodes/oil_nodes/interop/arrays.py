@@ -5,8 +5,8 @@ scripts that run in the interop venv (lerobot_io.py, minari_io.py) need only
 NumPy and their library, never oil (whose NumPy, torch and ROS wheels that
 venv does not have):
 
-  export: job.json names the oil dataset's own .npy files (read memory-mapped,
-          one episode at a time), the episode table, names, limits, fps, task.
+  export: job.json names the oil dataset's own .npy files (read one episode
+          at a time with plain reads), the episode table, names, limits, fps, task.
   import: the reader writes observations.npy, actions.npy, rewards.npy,
           terminals.npy, timeouts.npy, frames/<camera>.npy (written row by row
           into a preallocated map, one episode at a time) and episodes.json
@@ -41,9 +41,40 @@ def read_job(path: str | Path) -> dict:
     return json.loads(Path(path).read_text())
 
 
-def open_arrays(job: dict) -> dict[str, np.ndarray]:
-    """The export job's arrays (``job["arrays"]``: {name: .npy path}), memory-mapped."""
-    return {name: np.load(p, mmap_mode="r", allow_pickle=False) for name, p in job["arrays"].items()}
+class NpyRows:
+    """Row ranges of a .npy file, read with plain reads: pages read through a memory map
+    count as this process's memory until the kernel drops them, so an export of a large
+    dataset would hold all of it; read this way it holds one episode."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        with open(self.path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+                np.lib.format.read_array_header_2_0
+            shape, fortran, dtype = read_header(f)
+            self.offset = f.tell()
+        if fortran:
+            raise ValueError(f"{self.path}: Fortran-ordered array")
+        self.shape, self.dtype = shape, dtype
+        self.row_items = int(np.prod(shape[1:], dtype=np.int64))
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows: slice) -> np.ndarray:
+        start, stop, step = rows.indices(self.shape[0])
+        if step != 1:
+            raise IndexError("contiguous row ranges only")
+        count = max(stop - start, 0) * self.row_items
+        with open(self.path, "rb") as f:
+            data = np.fromfile(f, self.dtype, count, offset=self.offset + start * self.row_items * self.dtype.itemsize)
+        return data.reshape(-1, *self.shape[1:])
+
+
+def open_arrays(job: dict) -> dict[str, NpyRows]:
+    """The export job's arrays (``job["arrays"]``: {name: .npy path}), read an episode at a time."""
+    return {name: NpyRows(p) for name, p in job["arrays"].items()}
 
 
 class ImportWriter:

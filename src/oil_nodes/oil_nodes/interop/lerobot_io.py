@@ -29,7 +29,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")  # local files only: never the Hub
 
 import numpy as np
 
-from arrays import ImportWriter, open_arrays, read_job, report_peak
+from arrays import ImportWriter, NpyRows, open_arrays, read_job, report_peak
 
 EPISODE_FIELDS = ("label", "episode_return", "outcome", "source", "seed", "bag")
 VIDEO_BACKEND = "pyav"
@@ -58,7 +58,7 @@ def export(job: dict) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     arrays = open_arrays(job)
-    frames = {c["name"]: np.load(c["file"], mmap_mode="r", allow_pickle=False) for c in job["cameras"]}
+    frames = {c["name"]: NpyRows(c["file"]) for c in job["cameras"]}
     out = Path(job["out"])
     feats = features(job)
     if not any(f["dtype"] == "image" for f in feats.values()):

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from arrays import ImportWriter, open_arrays, read_job, report_peak
+from arrays import ImportWriter, NpyRows, open_arrays, read_job, report_peak
 
 FINAL_OBSERVATION = "repeated"  # dataset metadata key oil_final_observation: what the extra observation is
 
@@ -53,7 +53,7 @@ def export(job: dict) -> None:
 
     os.environ["MINARI_DATASETS_PATH"] = job["out"]  # read by Minari at each call: nothing under ~/.minari
     arrays = open_arrays(job)
-    frames = {c["name"]: np.load(c["file"], mmap_mode="r", allow_pickle=False) for c in job["cameras"]}
+    frames = {c["name"]: NpyRows(c["file"]) for c in job["cameras"]}
     observation_space, action_space = spaces(job)
     dataset = minari.create_dataset_from_buffers(
         job["dataset_id"], [], observation_space=observation_space, action_space=action_space,
