@@ -250,8 +250,9 @@ def _write_import(arrays_dir: Path, source: Path, fmt: str, spec: TaskSpec, out:
     return Dataset.load(out)
 
 
-def describe(fmt: str, out: Path, dataset_id: str | None = None) -> str:
+def describe(fmt: str, out: Path) -> str:
     """How to load what ``export_dataset`` wrote, for the command's last line."""
     if fmt == "lerobot":
         return f"LeRobotDataset(repo_id={out.name!r}, root={str(out)!r})"
+    dataset_id = next(Path(out).glob("**/data/metadata.json")).parent.parent.relative_to(out).as_posix()
     return f"MINARI_DATASETS_PATH={out} python -c \"import minari; minari.load_dataset({dataset_id!r})\""

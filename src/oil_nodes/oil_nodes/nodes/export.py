@@ -31,7 +31,7 @@ def main(argv=None) -> int:
     except (InteropError, DatasetError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    print(f"wrote {out}; load it with {describe(args.format, out, args.dataset_id)}")
+    print(f"wrote {out}; load it with {describe(args.format, out)}")
     return 0
 
 
