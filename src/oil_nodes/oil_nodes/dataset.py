@@ -48,7 +48,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from oil_nodes.atomic import remove_stale, stale_siblings, write_error
+from oil_nodes.atomic import remove_stale, replace_dir, stale_siblings, write_error
 from oil_nodes.spec import TaskSpec
 
 FORMAT = "oil-dataset"
@@ -188,13 +188,7 @@ def write_dataset(path: str | Path, spec: TaskSpec, arrays: dict[str, np.ndarray
         }
         # Compact: json's C encoder only runs without indent (5x faster on 800 episodes).
         (tmp / "meta.json").write_text(json.dumps(meta) + "\n")
-        if path.exists():
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, path)
+        replace_dir(tmp, path)
     except OSError as exc:  # a full disk, a size limit: nothing under the final name
         shutil.rmtree(tmp, ignore_errors=True)
         raise DatasetError(write_error(path, exc, "dataset")) from None
