@@ -69,6 +69,7 @@ class PolicyServer(LifecycleNode):
         super().__init__("policy_server")
         self.declare_parameter("checkpoint", "")
         self.declare_parameter("spec", "")  # the task spec this robot speaks; empty: the checkpoint's own
+        self.declare_parameter("allow_outside_types", False)  # the spec's .msg files from outside its folder
         self.declare_parameter("mode", "observation")  # or timer
         self.declare_parameter("trigger", "synchronized")  # how topics make one observation (observe.py)
         self.declare_parameter("safe_command", "hold")  # hold, zero or none
@@ -154,7 +155,8 @@ class PolicyServer(LifecycleNode):
                 raise ValueError(f"parameter safe_command: {self.param('safe_command')!r} is not one of "
                                  f"{', '.join(SAFE_COMMANDS)}")
             checkpoint = self.load_checkpoint(self.param("checkpoint"))
-            spec = TaskSpec.load(self.param("spec")) if self.param("spec") else checkpoint.spec
+            spec = (TaskSpec.load(self.param("spec"), allow_outside_types=self.param("allow_outside_types"))
+                    if self.param("spec") else checkpoint.spec)
             self.guard = CommandGuard(spec, checkpoint, self.param("safe_command"), float(self.param("stale_periods")))
             # A custom type needs its interface package built and sourced: say which is missing.
             self.command_class = message_class(spec.action.type)
