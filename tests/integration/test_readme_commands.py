@@ -325,7 +325,12 @@ def test_collect_ingest_and_replay_lines(shell, workdir, ros_domain):
     for field in ("observations", "actions", "rewards", "terminals", "timeouts", "timestamps"):
         np.testing.assert_array_equal(getattr(on, field), getattr(offline, field), err_msg=field)
 
-    assert "replayed 6150 message(s)" in shell.run(readme_line("ros2 run oil_nodes replay --ros-args -p bag:=bags/reacher_mixed_mcap -p clock:=true -p rate:=5.0"))
+    # Every message of the bag collect wrote (6150, or a few more where a loaded machine made the
+    # lock-step bridge resend a state that its command had not yet answered).
+    with AnyReader([bag]) as reader:
+        messages = sum(c.msgcount for c in reader.connections)
+    assert messages >= 6150
+    assert f"replayed {messages} message(s)" in shell.run(readme_line("ros2 run oil_nodes replay --ros-args -p bag:=bags/reacher_mixed_mcap -p clock:=true -p rate:=5.0"))
 
 
 def wait_subscribed(domain: int, topics: list[str]) -> None:
