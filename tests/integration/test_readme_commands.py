@@ -271,6 +271,24 @@ def test_camera_lines(shell, workdir):
     assert action.shape == (2,) and np.all(np.isfinite(action))
 
 
+def test_interoperability_lines(shell, workdir):
+    """Out to LeRobot and Minari and back in, through the libraries' own writers and readers."""
+    shell.run(readme_line("ros2 run oil_nodes ingest bags/reacher_mixed_mcap --task reacher -o data/reacher.oilds"))
+    source = Dataset.load(workdir / "data" / "reacher.oilds")
+    shell.run(readme_line("ros2 run oil_nodes export data/reacher.oilds --format lerobot"))
+    shell.run(readme_line("ros2 run oil_nodes export data/reacher.oilds --format minari"))
+    info = json.loads((workdir / "out" / "reacher_lerobot" / "meta" / "info.json").read_text())
+    assert (info["total_episodes"], info["total_frames"], info["fps"]) == (source.num_episodes, len(source), 50)
+    shell.run(readme_line("ros2 run oil_nodes import out/reacher_lerobot --format lerobot"))
+    shell.run(readme_line("ros2 run oil_nodes import out/minari --format minari"))
+    for name in ("back", "back_minari"):
+        back = Dataset.load(workdir / "data" / f"{name}.oilds")
+        assert [e.length for e in back.episodes] == [e.length for e in source.episodes], name
+        np.testing.assert_allclose(back.actions, source.actions, rtol=1e-6, atol=1e-6, err_msg=name)
+    assert [i for i, label in enumerate(Dataset.load(workdir / "data" / "back_minari.oilds").labels())
+            if label == "expert"] == [0, 3, 5]
+
+
 def test_simulator_demonstrator_and_recorder_lines(shell, workdir):
     assert "observation" in shell.run(readme_line("ros2 run oil_nodes spec_check src/oil_nodes/config/example_arm.yaml"))
     sim = shell.start(readme_line("ros2 run oil_nodes sim_bridge --ros-args -p task:=reacher -p mode:=lockstep"))

@@ -114,7 +114,7 @@ def export_dataset(dataset: str | Path, fmt: str, out: str | Path, video: bool =
     if fmt not in FORMATS:
         raise InteropError(f"format {fmt!r}: one of {', '.join(FORMATS)}")
     ds = Dataset.load(dataset)
-    spec, out = ds.spec, Path(out)
+    spec, out = ds.spec, Path(out).absolute()  # Minari joins a relative root onto itself when it sizes a dataset
     if float(spec.rate_hz) != int(spec.rate_hz):
         raise InteropError(f"dataset {ds.path}: rate_hz {spec.rate_hz} is not a whole number; "
                            f"LeRobot and oil's export need an integer fps")
@@ -179,7 +179,7 @@ def import_dataset(source: str | Path, fmt: str, spec: TaskSpec | str | Path, ou
     if fmt not in FORMATS:
         raise InteropError(f"format {fmt!r}: one of {', '.join(FORMATS)}")
     spec = spec if isinstance(spec, TaskSpec) else TaskSpec.load(spec)
-    source, out = Path(source), Path(out)
+    source, out = Path(source).absolute(), Path(out)
     if not source.exists():
         raise InteropError(f"{fmt} source {source} does not exist")
     out.parent.mkdir(parents=True, exist_ok=True)
