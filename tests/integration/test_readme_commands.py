@@ -273,7 +273,7 @@ def test_camera_lines(shell, workdir):
 
 def test_interoperability_lines(shell, workdir):
     """Out to LeRobot and Minari and back in, through the libraries' own writers and readers."""
-    shell.run(readme_line("ros2 run oil_nodes ingest bags/reacher_mixed_mcap --task reacher -o data/reacher.oilds"))
+    shell.run(readme_line("ros2 run oil_nodes ingest bags/reacher_mixed_db3 --task reacher -o data/reacher.oilds"))
     source = Dataset.load(workdir / "data" / "reacher.oilds")
     shell.run(readme_line("ros2 run oil_nodes export data/reacher.oilds --format lerobot"))
     shell.run(readme_line("ros2 run oil_nodes export data/reacher.oilds --format minari"))
