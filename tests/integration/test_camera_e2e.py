@@ -60,8 +60,10 @@ def test_record_ingest_train_serve_and_the_server_saw_what_ingest_wrote(tmp_path
     with sim_system(tmp_path, ros_domain, TASK, level=None) as (node, executor, client, running):
         running["record"] = procs.start("record", {"task": TASK, "output": str(served), "storage": "mcap",
                                                    "use_sim_time": True}, tmp_path / "record.log")
+        # Commanding starts once both the simulator and the recorder read the commands.
         running["policy_server"] = procs.start("policy_server", {"checkpoint": str(checkpoint_path),
-                                                                 "use_sim_time": True}, tmp_path / "policy_server.log")
+                                                                 "use_sim_time": True, "wait_for_subscribers": 2},
+                                               tmp_path / "policy_server.log")
         diagnostics = []
         node.create_subscription(PolicyDiagnostics, "/policy_server/diagnostics", diagnostics.append, DIAGNOSTICS)
         res = client.evaluate(2, first_seed=600, policy_id=checkpoint.policy_id, command_timeout_s=30.0)

@@ -51,7 +51,7 @@ from rclpy.duration import Duration
 from oil_msgs.msg import PolicyDiagnostics
 from oil_msgs.srv import LoadPolicy
 from oil_nodes.checkpoint import Checkpoint, CheckpointError, allowed_checkpoint
-from oil_nodes.nodes.rosmsg import STATUS_QOS, message_class, time_msg
+from oil_nodes.nodes.rosmsg import STATUS_QOS, message_class, readers_short, time_msg
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import TRIGGERS, ObservationAssembler
 from oil_nodes.serving import (INVALID, MISSING, OK, SAFE_COMMANDS, STALE, ActionComparison, CommandGuard,
@@ -82,6 +82,9 @@ class PolicyServer(LifecycleNode):
         self.declare_parameter("autostart", True)
         self.declare_parameter("command_reliable", True)  # ros2_control's forward controllers subscribe reliably
         self.declare_parameter("command_depth", 1)
+        # Activation first waits until the command writer has matched this many readers (the robot's
+        # controller and a recorder, say), so that no reader misses the first commands.
+        self.declare_parameter("wait_for_subscribers", 0)
         # Observations best effort (sensor data QoS: matches any publisher) or reliable, every one
         # kept until taken (a replayed bag, whose every message counts; matches reliable publishers only).
         self.declare_parameter("observation_reliable", False)
@@ -209,6 +212,10 @@ class PolicyServer(LifecycleNode):
         self.get_logger().warning("time went back (a restarted simulator?): earlier messages forgotten")
 
     def on_activate(self, state) -> TransitionCallbackReturn:
+        short = readers_short({self.command_pub: int(self.param("wait_for_subscribers"))}, 60.0)
+        if short:
+            self.get_logger().error(f"not activated: {short}")
+            return TransitionCallbackReturn.FAILURE
         self.assembler.reset()  # what came before activation may be long stale
         self.last_cycle_ns = self.now_ns()
         # Timer mode: the control loop. Observation mode: a watchdog for observations that stop.
