@@ -11,8 +11,10 @@ recording that dies leaves no bag under the final name.
 from __future__ import annotations
 
 import heapq
+import io
 import os
 import shutil
+from array import array
 from pathlib import Path
 
 from mcap.reader import make_reader
@@ -110,6 +112,7 @@ class BagWriter:
         self.topics: dict[str, str] = {}
         self.connections = {}
         self.counts: dict[str, int] = {}
+        self._chunk_indexes, self._chunk_index_ends = bytearray(), array("Q")  # see _compact_chunk_indexes
 
     def add_topic(self, topic: str, msgtype: str) -> bool:
         """Declare a topic (before ``open``); True when its type starts with a
@@ -145,12 +148,37 @@ class BagWriter:
         if self.storage == "mcap":
             if storage.chunk.bio.tell():
                 storage.close_chunk()
+            self._compact_chunk_indexes()
             storage.bio.flush()
         else:
             storage.conn.commit()
 
+    def _compact_chunk_indexes(self) -> None:
+        """rosbags keeps each chunk's index record (written into the summary at close) as
+        a BytesIO, about 250 bytes of memory each; a flush every 0.5 s makes 7200 an
+        hour, a recorder's memory growing 1.7 %/h in an hour's soak. Kept as bytes in one
+        buffer they take their ~120 bytes, and are handed back at close."""
+        storage = self.writer.storage
+        for record in storage.chunks:
+            self._chunk_indexes += record.getbuffer()
+            self._chunk_index_ends.append(len(self._chunk_indexes))
+        storage.chunks.clear()
+
+    def _restore_chunk_indexes(self) -> None:
+        storage = self.writer.storage
+        records, start = [], 0
+        for end in self._chunk_index_ends:
+            record = io.BytesIO()
+            record.write(self._chunk_indexes[start:end])  # write_record takes its length from tell()
+            records.append(record)
+            start = end
+        storage.chunks[:0] = records
+        self._chunk_indexes, self._chunk_index_ends = bytearray(), array("Q")
+
     def close(self) -> Path:
         """Finish the bag and give it its final name."""
+        if self.storage == "mcap":
+            self._restore_chunk_indexes()
         self.writer.close()
         if self.compression != "none":
             for path in (self.partial / self.path.name).glob("*.mcap"):
@@ -162,6 +190,8 @@ class BagWriter:
     def abort(self) -> None:
         try:
             if self.writer is not None:
+                if self.storage == "mcap":
+                    self._restore_chunk_indexes()
                 self.writer.close()
         finally:
             shutil.rmtree(self.partial, ignore_errors=True)
