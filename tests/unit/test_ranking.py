@@ -114,3 +114,26 @@ def test_fqe_values_follow_discounting_and_terminals(reacher):
     np.testing.assert_allclose(value(constant_reward(ds, True, False)), 1.0, rtol=0.1)  # every step ends it
     # Cut episodes bootstrap past the cut (their last transition has no next state and is left out).
     np.testing.assert_allclose(value(constant_reward(ds, False, True)), 1 / (1 - gamma), rtol=0.1)
+
+
+def test_rank_scores_camera_policies_on_their_frames(tmp_path):
+    path = tmp_path / "camera.oilds"
+    ingest([REPO / "bags" / "reacher_camera_mixed_mcap"], CONFIG / "reacher_camera.yaml", path)
+    ds = Dataset.load(path)
+    held = [[i for i, label in enumerate(ds.labels()) if label == "expert"][-1]]
+    short = {"steps": 2, "batch_size": 8}
+    judge = train(path, "dwbc", tmp_path / "judge.safetensors", short, holdout=held)["checkpoint"]
+    candidate = Checkpoint.load(train(path, "bc", tmp_path / "bc.safetensors", short, holdout=held)["checkpoint"])
+    scorer = OfflineScorer(Checkpoint.load(judge), ds)
+    scores = scorer.scores(candidate)
+    assert set(scores) == set(CRITERIA) and all(np.isfinite(v) for v in scores.values())
+    # The candidate acted on the held-out episode's own frames (not on the vector alone).
+    info = ds.episodes[held[0]]
+    episode = ds.episode(held[0])
+    frames = {"top": np.asarray(ds.frames("top")[info.start:info.stop])}
+    error = candidate.act_batch(episode.observations, frames) - episode.actions
+    assert scores["action_mse"] == pytest.approx(-float((error ** 2).sum(-1).mean()), rel=1e-5)
+    blind = candidate.act_batch(episode.observations, {"top": np.zeros_like(frames["top"])}) - episode.actions
+    assert scores["action_mse"] != pytest.approx(-float((blind ** 2).sum(-1).mean()), rel=1e-5)
+    with pytest.raises(ValueError, match=r"FQE scores vector observations only; dataset .*camera.oilds has cameras \(top\)"):
+        fqe(ds, [candidate], steps=1)

@@ -214,7 +214,8 @@ class Checkpoint:
         """The cameras the policy sees (their frames go beside the vector), in spec order."""
         return [c.name for c in self.spec.cameras]
 
-    def _normalized(self, obs: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> torch.Tensor:
+    def normalized(self, obs: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> torch.Tensor:
+        """What the policy takes: the normalised vector, with each camera's pixels after it."""
         x = torch.as_tensor(self.normalizer.normalize(np.asarray(obs, dtype=np.float64)),
                             dtype=torch.float32, device=self.device)
         encoder = getattr(self.policy, "encoder", None)
@@ -231,7 +232,7 @@ class Checkpoint:
         """[B, obs_dim] (and each camera's [B, H, W, C] frames) -> [B, action_dim]
         deterministic actions within the limits."""
         with torch.no_grad():
-            unit = self.policy.act(self._normalized(obs, frames)).double().cpu().numpy()
+            unit = self.policy.act(self.normalized(obs, frames)).double().cpu().numpy()
         return np.clip(self.scaler.from_unit(unit), self.low, self.high)
 
     def act(self, obs: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
@@ -243,4 +244,4 @@ class Checkpoint:
         with torch.no_grad():
             unit = torch.as_tensor(self.scaler.to_unit(np.asarray(actions, dtype=np.float64)),
                                    dtype=torch.float32, device=self.device)
-            return self.policy.log_prob(self._normalized(obs, frames), unit).double().cpu().numpy()
+            return self.policy.log_prob(self.normalized(obs, frames), unit).double().cpu().numpy()

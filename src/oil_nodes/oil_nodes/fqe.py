@@ -66,6 +66,10 @@ def fqe(dataset: Any, candidates: Sequence[Any], steps: int = 20_000, gamma: flo
         device: str = "cpu", progress: Callable[[int, int], None] | None = None) -> np.ndarray:
     """FQE estimates [K] of ``candidates`` (checkpoints: ``act_batch`` on raw observations)
     on ``dataset``: the mean of Q(s0, pi(s0)) over its episode starts."""
+    if dataset.spec.cameras:
+        # Its Q network reads the vector alone, and a camera task's vector leaves out what the camera shows.
+        raise ValueError(f"FQE scores vector observations only; dataset {dataset.path} has cameras "
+                         f"({', '.join(c.name for c in dataset.spec.cameras)}): rank it without FQE")
     dev = torch.device(device)
     normalizer = Normalizer.from_dataset(dataset)
     scaler = ActionScaler.from_spec(dataset.spec)

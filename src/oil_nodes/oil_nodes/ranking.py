@@ -46,6 +46,7 @@ from oil_nodes.checkpoint import Checkpoint, CheckpointError
 from oil_nodes.dataset import Dataset
 from oil_nodes.fqe import fqe
 from oil_nodes.learn.dwbc import Discriminator
+from oil_nodes.learn.vision import flat_observation
 from oil_nodes.train import resumable_path, seed_output, train
 
 # Every criterion is "higher is better". The seed's form first: mean clipped d on the held-out
@@ -56,6 +57,9 @@ FQE_CRITERION = "fqe"
 # experts) it predicted the closed loop best of the criteria, at no cost beyond the judge.
 DEFAULT_CRITERION = "dwbc_own_actions"
 OWN_ACTION_STATES = 20_000  # dataset states d judges a candidate's own actions in (an even subsample)
+# Camera tasks: fewer such states, and the networks run CAMERA_BATCH rows at a time (a conv encoder
+# over 20k frames at once would take gigabytes).
+CAMERA_OWN_ACTION_STATES, CAMERA_BATCH = 2_000, 256
 
 
 class RankingError(ValueError):
@@ -126,11 +130,27 @@ class OfflineScorer:
         rows = rows_of(dataset, self.episodes)
         self.obs = np.asarray(dataset.observations[rows], dtype=np.float64)
         self.act = np.asarray(dataset.actions[rows], dtype=np.float64)
-        self._judge_obs = self._tensor(judge.normalizer.normalize(self.obs))
-        self._judge_act = self._tensor(judge.scaler.to_unit(self.act))
-        every = np.linspace(0, len(dataset) - 1, min(len(dataset), OWN_ACTION_STATES)).astype(np.int64)
+        cameras = dataset.spec.cameras
+        n_states = min(len(dataset), CAMERA_OWN_ACTION_STATES if cameras else OWN_ACTION_STATES)
+        every = np.linspace(0, len(dataset) - 1, n_states).astype(np.int64)
         self.states = np.asarray(dataset.observations[every], dtype=np.float64)
-        self._judge_states = self._tensor(judge.normalizer.normalize(self.states))
+        # Camera tasks: the frames of those rows, read from the memory-mapped store once.
+        self.obs_frames = {c.name: np.asarray(dataset.frames(c.name)[rows]) for c in cameras}
+        self.state_frames = {c.name: np.asarray(dataset.frames(c.name)[every]) for c in cameras}
+        self._judge_act = self._tensor(judge.scaler.to_unit(self.act))
+
+    def _batches(self, obs: np.ndarray, frames: dict[str, np.ndarray]):
+        """(rows, {camera: their frames}): all rows at once, or CAMERA_BATCH at a time with cameras."""
+        size = CAMERA_BATCH if frames else max(len(obs), 1)
+        for i in range(0, len(obs), size):
+            rows = slice(i, i + size)
+            yield rows, {name: f[rows] for name, f in frames.items()}
+
+    def _judge_input(self, obs: np.ndarray, frames: dict[str, np.ndarray]) -> torch.Tensor:
+        """d's observation input: the judge's normalised vector, and the pixels its own encoder reads."""
+        vector = self._tensor(self.judge.normalizer.normalize(obs))
+        encoder = self.discriminator.encoder
+        return flat_observation(vector, frames, encoder.config) if encoder is not None else vector
 
     def _check_unseen(self, what: str, checkpoint: Checkpoint) -> None:
         seen = sorted(set(self.holdout) - set(checkpoint.holdout_episodes))
@@ -146,20 +166,27 @@ class OfflineScorer:
     def scores(self, candidate: Checkpoint) -> dict[str, float]:
         _check_spec("candidate", candidate, self.dataset)
         self._check_unseen("candidate", candidate)
-        policy = candidate.policy.cpu()
-        obs_n = self._tensor(candidate.normalizer.normalize(self.obs))
-        act_unit = self._tensor(candidate.scaler.to_unit(self.act))
-        log_pi = policy.log_prob_per_dim(obs_n, act_unit)
-        d_args = (self._judge_obs, self._judge_act, log_pi)
-        own_action = candidate.act_batch(self.states)  # spec units
-        own_log_pi = policy.log_prob_per_dim(self._tensor(candidate.normalizer.normalize(self.states)),
-                                             self._tensor(candidate.scaler.to_unit(own_action)))
-        own_d = self.discriminator.logit(self._judge_states, self._tensor(self.judge.scaler.to_unit(own_action)),
-                                         own_log_pi)
-        error = candidate.act_batch(self.obs) - self.act
-        return {"dwbc_discriminator": float(self.discriminator(*d_args).mean()),
-                "dwbc_logit": float(self.discriminator.logit(*d_args).mean()),
-                "dwbc_own_actions": float(own_d.mean()),
+        policy = candidate.policy
+        unit = lambda scaler, action: self._tensor(scaler.to_unit(action))  # noqa: E731
+        log_pi, d, d_logit, error, own_d = [], [], [], [], []
+        for rows, frames in self._batches(self.obs, self.obs_frames):
+            lp = policy.log_prob_per_dim(candidate.normalized(self.obs[rows], frames),
+                                         unit(candidate.scaler, self.act[rows]).to(candidate.device)).cpu()
+            d_args = (self._judge_input(self.obs[rows], frames), self._judge_act[rows], lp)
+            log_pi.append(lp)
+            d.append(self.discriminator(*d_args))
+            d_logit.append(self.discriminator.logit(*d_args))
+            error.append(candidate.act_batch(self.obs[rows], frames) - self.act[rows])
+        for rows, frames in self._batches(self.states, self.state_frames):
+            own_action = candidate.act_batch(self.states[rows], frames)  # spec units
+            own_log_pi = policy.log_prob_per_dim(candidate.normalized(self.states[rows], frames),
+                                                 unit(candidate.scaler, own_action).to(candidate.device)).cpu()
+            own_d.append(self.discriminator.logit(self._judge_input(self.states[rows], frames),
+                                                  unit(self.judge.scaler, own_action), own_log_pi))
+        log_pi, error = torch.cat(log_pi), np.concatenate(error)
+        return {"dwbc_discriminator": float(torch.cat(d).mean()),
+                "dwbc_logit": float(torch.cat(d_logit).mean()),
+                "dwbc_own_actions": float(torch.cat(own_d).mean()),
                 "expert_nll": float(log_pi.sum(-1).mean()),  # mean log-likelihood, i.e. -NLL
                 "action_mse": -float((error ** 2).sum(-1).mean())}
 
