@@ -14,7 +14,7 @@ import heapq
 import io
 import os
 import shutil
-from array import array
+import zlib
 from pathlib import Path
 
 from mcap.reader import make_reader
@@ -112,7 +112,7 @@ class BagWriter:
         self.topics: dict[str, str] = {}
         self.connections = {}
         self.counts: dict[str, int] = {}
-        self._chunk_indexes, self._chunk_index_ends = bytearray(), array("Q")  # see _compact_chunk_indexes
+        self._chunk_indexes, self._chunk_index_blocks = bytearray(), []  # see _compact_chunk_indexes
 
     def add_topic(self, topic: str, msgtype: str) -> bool:
         """Declare a topic (before ``open``); True when its type starts with a
@@ -156,24 +156,28 @@ class BagWriter:
     def _compact_chunk_indexes(self) -> None:
         """rosbags keeps each chunk's index record (written into the summary at close) as
         a BytesIO, about 250 bytes of memory each; a flush every 0.5 s makes 7200 an
-        hour, a recorder's memory growing 1.7 %/h in an hour's soak. Kept as bytes in one
-        buffer they take their ~120 bytes, and are handed back at close."""
+        hour, and a recorder's memory grew 1.7 %/h in an hour's soak. Here they wait as
+        length-prefixed bytes, zlib-compressed 64 KiB at a time (alike records: about a
+        fifth), and go back to rosbags at close."""
         storage = self.writer.storage
         for record in storage.chunks:
-            self._chunk_indexes += record.getbuffer()
-            self._chunk_index_ends.append(len(self._chunk_indexes))
+            self._chunk_indexes += len(record.getbuffer()).to_bytes(4, "little") + record.getbuffer()
         storage.chunks.clear()
+        if len(self._chunk_indexes) >= 1 << 16:
+            self._chunk_index_blocks.append(zlib.compress(self._chunk_indexes))
+            self._chunk_indexes = bytearray()
 
     def _restore_chunk_indexes(self) -> None:
-        storage = self.writer.storage
-        records, start = [], 0
-        for end in self._chunk_index_ends:
+        data = b"".join(zlib.decompress(block) for block in self._chunk_index_blocks) + self._chunk_indexes
+        records, at = [], 0
+        while at < len(data):
+            size = int.from_bytes(data[at:at + 4], "little")
             record = io.BytesIO()
-            record.write(self._chunk_indexes[start:end])  # write_record takes its length from tell()
+            record.write(data[at + 4:at + 4 + size])  # write_record takes its length from tell()
             records.append(record)
-            start = end
-        storage.chunks[:0] = records
-        self._chunk_indexes, self._chunk_index_ends = bytearray(), array("Q")
+            at += 4 + size
+        self.writer.storage.chunks[:0] = records
+        self._chunk_indexes, self._chunk_index_blocks = bytearray(), []
 
     def close(self) -> Path:
         """Finish the bag and give it its final name."""
