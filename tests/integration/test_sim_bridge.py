@@ -47,7 +47,12 @@ def test_same_seed_same_episode_and_clock_never_runs_backwards(tmp_path, ros_dom
         clock, events = [], []
         node.create_subscription(Clock, "/clock", lambda m: clock.append(m.clock.sec * 10**9 + m.clock.nanosec), 100)
         node.create_subscription(EpisodeEvent, "/episode", events.append, 100)
-        first = client.evaluate(3, first_seed=7, command_timeout_s=30.0)
+        # Two goals at once: the second is refused while the first runs (they would end each other's episodes).
+        goal = Evaluate.Goal(num_episodes=3, first_seed=7, command_timeout_s=30.0)
+        futures = [client.evaluate_client.send_goal_async(goal) for _ in range(2)]
+        handles = [wait_future(executor, f, 30.0, "evaluate goal") for f in futures]
+        assert [h.accepted for h in handles] == [True, False]
+        first = wait_future(executor, handles[0].get_result_async(), 120.0, "evaluate").result
         second = client.evaluate(3, first_seed=7, command_timeout_s=30.0)
         spin_until(executor, lambda: len(events) >= 12, 30.0)
     assert list(first.result.returns) == list(second.result.returns)

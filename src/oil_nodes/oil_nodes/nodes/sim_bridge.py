@@ -45,7 +45,7 @@ import threading
 import time
 
 import numpy as np
-from rclpy.action import ActionServer, CancelResponse
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
 import rclpy
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
@@ -130,8 +130,11 @@ class SimBridge(Node):
         # The evaluate action waits for whole episodes: it lives on a side node
         # with an executor of its own (see nodes/runner.py).
         self.side_node = rclpy.create_node("sim_bridge_evaluate", context=self.context)
+        # One evaluation at a time: two would start and end each other's episodes.
+        self.evaluation_claimed = threading.Lock()
         ActionServer(self.side_node, Evaluate, f"{self.get_fully_qualified_name()}/evaluate", self.execute_evaluate,
-                     cancel_callback=lambda _: CancelResponse.ACCEPT, callback_group=ReentrantCallbackGroup())
+                     goal_callback=self.on_evaluate_goal, cancel_callback=lambda _: CancelResponse.ACCEPT,
+                     callback_group=ReentrantCallbackGroup())
         if self.mode == "realtime":
             self.create_timer(self.spec.period_s, self.on_tick)
         else:
@@ -267,7 +270,19 @@ class SimBridge(Node):
             response.control_step = self.session.task.steps
         return response
 
+    def on_evaluate_goal(self, goal) -> GoalResponse:
+        if not self.evaluation_claimed.acquire(blocking=False):  # released when that evaluation ends
+            self.get_logger().warning(f"evaluate goal for policy {goal.policy_id!r} refused: an evaluation is running")
+            return GoalResponse.REJECT
+        return GoalResponse.ACCEPT
+
     def execute_evaluate(self, goal_handle):
+        try:
+            return self._evaluate(goal_handle)
+        finally:
+            self.evaluation_claimed.release()
+
+    def _evaluate(self, goal_handle):
         goal = goal_handle.request
         task = self.session.task
         n = goal.num_episodes or 10
