@@ -6,7 +6,8 @@ import os
 import time
 from pathlib import Path
 
-from ros2_shim.cli import absolute_name, add_verbs, executable_path, graph_node, run_executable, wait_for
+from ros2_shim.common import absolute_name, add_verbs, graph_node, wait_for
+from ros2_shim.run import executable_path, run_executable
 
 
 def add_commands(commands) -> None:

@@ -7,7 +7,7 @@ import time
 
 import yaml
 
-from ros2_shim.cli import absolute_name, add_verbs, graph_node, wait_for
+from ros2_shim.common import absolute_name, add_verbs, graph_node, wait_for
 from ros2_shim.msgyaml import fill, to_yaml
 
 SETTLE_S = 0.5  # see service_call

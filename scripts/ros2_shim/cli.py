@@ -6,10 +6,7 @@ import argparse
 import os
 import shutil
 import signal
-import subprocess
 import sys
-import time
-from contextlib import contextmanager
 
 
 def real_ros2() -> str | None:
@@ -37,14 +34,13 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.exceptions import NameValidationException
     from yaml import YAMLError
 
-    from ros2_shim import bag, calls, topic
+    from ros2_shim import bag, calls, run, topic
 
     parser = argparse.ArgumentParser(prog="ros2", description="ros2 is an extensible command-line tool for ROS 2 "
                                      "(here: the verbs the oil suite uses, without ros2cli installed).")
     commands = parser.add_subparsers(dest="command", metavar="Call `ros2 <command> -h` for more detailed usage.")
     commands.required = True
-    add_run(commands)
-    for module in (topic, bag, calls):
+    for module in (run, topic, bag, calls):
         module.add_commands(commands)
     args = parser.parse_args(argv)
     try:
@@ -58,93 +54,6 @@ def main(argv: list[str] | None = None) -> int:
             YAMLError) as exc:
         print(exc, file=sys.stderr)
         return 1
-
-
-def add_verbs(commands, name: str, help_text: str):
-    parser = commands.add_parser(name, help=help_text)
-    verbs = parser.add_subparsers(dest="verb", metavar="Call `ros2 %s <command> -h` for more detailed usage." % name)
-    verbs.required = True
-    return verbs
-
-
-# --------------------------------------------------------------------------
-# Shared by the verbs.
-
-@contextmanager
-def graph_node(what: str):
-    """A hidden node of its own context, as ros2cli's: (node, executor)."""
-    from rclpy.executors import ExternalShutdownException
-
-    from oil_nodes.nodes.clients import client_node
-
-    try:
-        with client_node(f"_ros2cli_{what}_{os.getpid()}") as pair:
-            yield pair
-    except ExternalShutdownException:  # Ctrl-C arrived while spinning
-        raise KeyboardInterrupt from None
-
-
-def wait_for(executor, ready, timeout_s: float | None, waiting_message: str = "", after_s: float = 1.0):
-    """Spin until ``ready()`` gives a value (returned) or ``timeout_s`` passes (None).
-
-    No daemon keeps the graph here, so a fresh node discovers it first; the
-    message prints once if that takes longer than ``after_s``."""
-    start = time.monotonic()
-    told = not waiting_message
-    while (value := ready()) is None or value is False:
-        waited = time.monotonic() - start
-        if timeout_s is not None and waited > timeout_s:
-            return None
-        if not told and waited > after_s:
-            print(waiting_message, flush=True)
-            told = True
-        executor.spin_once(timeout_sec=0.05)
-    return value
-
-
-def absolute_name(name: str) -> str:
-    return name if name.startswith("/") else "/" + name
-
-
-# --------------------------------------------------------------------------
-# ros2 run
-
-def executable_path(package: str, executable: str) -> str:
-    """As ros2run: <package prefix from the ament index>/lib/<package>/<executable>."""
-    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
-
-    try:
-        prefix = get_package_prefix(package)
-    except PackageNotFoundError:
-        raise LookupError(f"Package '{package}' not found") from None
-    path = os.path.join(prefix, "lib", package, executable)
-    if not (os.path.isfile(path) and os.access(path, os.X_OK)):
-        raise LookupError("No executable found")
-    return path
-
-
-def run_executable(path: str, argv: list[str]) -> int:
-    """Run it in the foreground; Ctrl-C reaches it through the terminal, and we wait for it to end."""
-    process = subprocess.Popen([path, *argv])
-    while process.returncode is None:
-        try:
-            process.communicate()
-        except KeyboardInterrupt:
-            pass
-    if process.returncode != 0:
-        if process.returncode < 0:
-            print("[ros2run]:", signal.strsignal(-process.returncode))
-        else:
-            print("[ros2run]:", "Process exited with failure %d" % process.returncode)
-    return process.returncode
-
-
-def add_run(commands) -> None:
-    parser = commands.add_parser("run", help="Run a package specific executable")
-    parser.add_argument("package_name", help="Name of the ROS package")
-    parser.add_argument("executable_name", help="Name of the executable")
-    parser.add_argument("argv", nargs=argparse.REMAINDER, help="Pass arbitrary arguments to the executable")
-    parser.set_defaults(main=lambda a: run_executable(executable_path(a.package_name, a.executable_name), a.argv))
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import time
 
-from ros2_shim.cli import absolute_name, add_verbs, graph_node, wait_for
+from ros2_shim.common import absolute_name, add_verbs, graph_node, wait_for
 from ros2_shim.msgyaml import to_yaml
 
 DEFAULT_TRUNCATE_LENGTH = 128
