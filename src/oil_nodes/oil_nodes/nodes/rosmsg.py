@@ -1,7 +1,7 @@
 """Message classes by type name, for the ROS side only (imports ROS packages lazily).
 
 The core describes types by name ("sensor_msgs/msg/JointState"); the nodes
-need the generated Python classes. Kept out of spec.py so the core has no
+need the generated Python classes. Kept out of oil_nodes.spec so the core has no
 ROS import.
 """
 
