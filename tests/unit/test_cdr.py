@@ -64,7 +64,7 @@ def check(ts, msgtype, raws, fields=None, expect_ragged=()):
     """Decode every (or the given) leaf field and compare with rosbags. Returns the decoder."""
     probe = BatchDecoder(ts, msgtype, [])
     fields = list(probe.valid_fields if fields is None else fields)
-    bases = {p: probe._leaves[p][0] for p in probe._leaves}
+    bases = {p: base for p, (base, _, _) in probe.plan.leaves.items()}  # the plan's catalogue of leaves
     good, ragged = [], []
     for f in fields:
         if f in bases and bases[f] != "string":
