@@ -3,7 +3,7 @@
 SHELL := /bin/bash
 RUN := . scripts/env.sh &&
 
-.PHONY: setup setup-interop freeze-interop test demo bench soak bags bags-large corpora freeze clean
+.PHONY: setup setup-interop freeze-interop lint test demo bench soak bags bags-large corpora freeze clean
 
 setup:
 	@bash scripts/setup.sh
@@ -11,6 +11,12 @@ setup:
 # .venv-lerobot: LeRobot and Minari for export/import (oil_nodes/interop), a venv of their own.
 setup-interop:
 	@bash scripts/setup.sh --interop
+
+# Lint: ruff (ruff.toml; the version pinned in constraints.txt) and no import cycle among the
+# project's modules. `.venv/bin/ruff check --fix .` applies the fixes ruff can make itself.
+lint: setup
+	@.venv/bin/ruff check .
+	@.venv/bin/python scripts/import_cycles.py
 
 test: setup setup-interop
 	@$(RUN) python -m pytest tests
