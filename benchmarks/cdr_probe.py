@@ -26,7 +26,8 @@ JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 
 
 def header(i, frame="base_link"):
-    return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=i // 100, nanosec=(i % 100) * 10_000_000), frame_id=frame)
+    stamp = T["builtin_interfaces/msg/Time"](sec=i // 100, nanosec=(i % 100) * 10_000_000)
+    return T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)
 
 
 def make(msgtype, i, rng):

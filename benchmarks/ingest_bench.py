@@ -83,7 +83,8 @@ def write_bag(path: Path, storage: str, steps: int) -> int:
                     label="expert", source="bench", seed=ep, outcome="", steps=0, episode_return=0.0))
         if k:
             put("/reward", t, T["std_msgs/msg/Float64"](data=float(-rng.random())))
-        put("/target", t, T["geometry_msgs/msg/PointStamped"](header=header(t), point=T["geometry_msgs/msg/Point"](x=0.1, y=-0.1, z=0.0)))
+        put("/target", t, T["geometry_msgs/msg/PointStamped"](header=header(t),
+                                                              point=T["geometry_msgs/msg/Point"](x=0.1, y=-0.1, z=0.0)))
         put("/joint_states", t, T["sensor_msgs/msg/JointState"](header=header(t), name=["joint0", "joint1"],
             position=rng.standard_normal(2), velocity=rng.standard_normal(2), effort=np.zeros(2)))
         put("/reacher/commands", t, T["std_msgs/msg/Float64MultiArray"](layout=layout, data=rng.uniform(-1, 1, 2)))
@@ -128,7 +129,8 @@ def write_camera_bag(path: Path, gigabytes: float) -> int:
         if k:
             bag.write("/reward", t, store.serialize_cdr(T["std_msgs/msg/Float64"](data=-0.5), topics["/reward"]))
         for topic, msg in (
-                ("/target", T["geometry_msgs/msg/PointStamped"](header=header(t), point=T["geometry_msgs/msg/Point"](x=0.1, y=0.1, z=0.0))),
+                ("/target", T["geometry_msgs/msg/PointStamped"](header=header(t),
+                                                                point=T["geometry_msgs/msg/Point"](x=0.1, y=0.1, z=0.0))),
                 ("/joint_states", T["sensor_msgs/msg/JointState"](header=header(t), name=["joint0", "joint1"],
                                                                   position=rng.standard_normal(2),
                                                                   velocity=rng.standard_normal(2), effort=np.zeros(2))),
@@ -387,7 +389,8 @@ def main() -> int:
             ingest([big], spec, work / f"big_{storage}.oilds")
             _, big_peak = tracemalloc.get_traced_memory()
             tracemalloc.stop()
-            results[storage].update({"big_bag_bytes": dir_bytes(big), "big_dataset_bytes": dir_bytes(work / f"big_{storage}.oilds"),
+            results[storage].update({"big_bag_bytes": dir_bytes(big),
+                                     "big_dataset_bytes": dir_bytes(work / f"big_{storage}.oilds"),
                                      "big_ingest_peak_python_bytes": big_peak,
                                      "big_peak_over_bag": round(big_peak / dir_bytes(big), 2)})
     record = {"benchmark": "ingest", "quick": args.quick, "storage": results}

@@ -192,10 +192,10 @@ def service_call(args) -> int:
         client = node.create_client(srv_type, name)
         wait_for(executor, client.service_is_ready, None, "waiting for service to become available...")
         settle(executor)
-        print("requester: making request: %r\n" % request)
+        print(f"requester: making request: {request!r}\n")
         future = client.call_async(request)
         wait_for(executor, lambda: future.done() or None, None)
-        print("response:\n%r\n" % future.result())
+        print(f"response:\n{future.result()!r}\n")
     return 0
 
 

@@ -12,7 +12,7 @@ from contextlib import contextmanager
 
 def add_verbs(commands, name: str, help_text: str):
     parser = commands.add_parser(name, help=help_text)
-    verbs = parser.add_subparsers(dest="verb", metavar="Call `ros2 %s <command> -h` for more detailed usage." % name)
+    verbs = parser.add_subparsers(dest="verb", metavar=f"Call `ros2 {name} <command> -h` for more detailed usage.")
     verbs.required = True
     return verbs
 

@@ -34,7 +34,7 @@ def run_executable(path: str, argv: list[str]) -> int:
         if process.returncode < 0:
             print("[ros2run]:", signal.strsignal(-process.returncode))
         else:
-            print("[ros2run]:", "Process exited with failure %d" % process.returncode)
+            print("[ros2run]:", f"Process exited with failure {process.returncode}")
     return process.returncode
 
 

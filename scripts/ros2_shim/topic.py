@@ -29,7 +29,7 @@ def add_commands(commands) -> None:
     p.add_argument("--field", help="Echo a selected field of a message; '.' selects sub-fields (e.g. 'pose.position')")
     p.add_argument("--full-length", "-f", action="store_true", help="Output all elements of arrays and strings")
     p.add_argument("--truncate-length", "-l", type=int, default=DEFAULT_TRUNCATE_LENGTH,
-                   help="The length to truncate arrays, bytes, and strings to (default: %d)" % DEFAULT_TRUNCATE_LENGTH)
+                   help=f"The length to truncate arrays, bytes, and strings to (default: {DEFAULT_TRUNCATE_LENGTH})")
     p.add_argument("--no-arr", action="store_true", help="Don't print array fields of messages")
     p.add_argument("--no-str", action="store_true", help="Don't print string fields of messages")
     p.add_argument("--flow-style", action="store_true", help="Print collections in the flow style")
@@ -203,8 +203,9 @@ def hz(args) -> int:
             gaps = [(b - a) / 1e9 for a, b in zip(arrivals, arrivals[1:])]
             mean = sum(gaps) / len(gaps)
             std_dev = math.sqrt(sum((g - mean) ** 2 for g in gaps) / len(gaps))
-            print("average rate: %.3f\n\tmin: %.3fs max: %.3fs std dev: %.5fs window: %s"
-                  % (1.0 / mean if mean > 0 else 0.0, min(gaps), max(gaps), std_dev, len(gaps)), flush=True)
+            rate = 1.0 / mean if mean > 0 else 0.0
+            print(f"average rate: {rate:.3f}\n\tmin: {min(gaps):.3f}s max: {max(gaps):.3f}s std dev: {std_dev:.5f}s "
+                  f"window: {len(gaps)}", flush=True)
 
 
 def info(args) -> int:
@@ -215,11 +216,11 @@ def info(args) -> int:
         if types is None:
             raise LookupError(f"Unknown topic '{topic}'")
         end = "\n\n" if args.verbose else "\n"
-        print("Type: %s" % (types[0] if len(types) == 1 else types), end=end)
-        print("Publisher count: %d" % node.count_publishers(topic), end=end)
+        print(f"Type: {types[0] if len(types) == 1 else types}", end=end)
+        print(f"Publisher count: {node.count_publishers(topic)}", end=end)
         for endpoint in node.get_publishers_info_by_topic(topic) if args.verbose else []:
             print(endpoint, end=end)
-        print("Subscription count: %d" % node.count_subscribers(topic), end=end)
+        print(f"Subscription count: {node.count_subscribers(topic)}", end=end)
         for endpoint in node.get_subscriptions_info_by_topic(topic) if args.verbose else []:
             print(endpoint, end=end)
     return 0

@@ -65,7 +65,8 @@ def test_a_corpus_written_directly_ingests_like_one_recorded_over_dds(task, tmp_
 def test_corpora_command_is_deterministic_and_reports(tmp_path):
     """Two runs of a small hopper corpus give the same datasets; corpora.json has its figures."""
     scores = tmp_path / "learners.json"
-    scores.write_text(json.dumps({"hopper_sac": json.loads((REPO / "benchmarks/results/learners.json").read_text())["hopper_sac"]}))
+    learners = json.loads((REPO / "benchmarks/results/learners.json").read_text())
+    scores.write_text(json.dumps({"hopper_sac": learners["hopper_sac"]}))
     figures = []
     for run in ("one", "two"):
         results = tmp_path / f"{run}.json"

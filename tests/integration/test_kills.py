@@ -282,7 +282,8 @@ def killpg_when(proc: subprocess.Popen, predicate, timeout_s: float, what: str) 
 
 def test_corpora_killed_between_two_corpora_resumes_with_the_second_only(tmp_path):
     scores = tmp_path / "learners.json"
-    scores.write_text(json.dumps({"hopper_sac": json.loads((REPO / "benchmarks/results/learners.json").read_text())["hopper_sac"]}))
+    learners = json.loads((REPO / "benchmarks/results/learners.json").read_text())
+    scores.write_text(json.dumps({"hopper_sac": learners["hopper_sac"]}))
     out, results = tmp_path / "corpora", tmp_path / "corpora.json"
     command = [sys.executable, "-m", "oil_nodes.nodes.corpora", "--task", "hopper", "--corpus", "random", "--corpus",
                "medium", "--transitions", "100", "--other-episodes", "10", "--out", out, "--snapshots", REPO / "learners",

@@ -3,7 +3,6 @@ real DDS: the bag it leaves in .<output>.partial/ is read by `ingest --recover`,
 recorded up to its last flush."""
 
 import signal
-import time
 
 import pytest
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy

@@ -101,7 +101,8 @@ def ser(msg, msgtype, ts=TS, little=True):
 
 
 def header(i, frame="base_link"):
-    return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=1_700_000_000 + i, nanosec=(i * 7919) % 10**9), frame_id=frame)
+    stamp = T["builtin_interfaces/msg/Time"](sec=1_700_000_000 + i, nanosec=(i * 7919) % 10**9)
+    return T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)
 
 
 def joint_state(i, names, rng):
@@ -236,10 +237,12 @@ def test_point_stamped(frames):
 
 def test_pose_twist_family():
     rng = np.random.default_rng(5)
-    raws = [ser(T["geometry_msgs/msg/PoseStamped"](header=header(i), pose=pose(rng)), "geometry_msgs/msg/PoseStamped") for i in range(20)]
+    raws = [ser(T["geometry_msgs/msg/PoseStamped"](header=header(i), pose=pose(rng)), "geometry_msgs/msg/PoseStamped")
+            for i in range(20)]
     out = check(TS, "geometry_msgs/msg/PoseStamped", raws).decode(raws)
     assert out["pose.orientation.w"].shape == (20,)
-    raws = [ser(T["geometry_msgs/msg/TwistStamped"](header=header(i), twist=twist(rng)), "geometry_msgs/msg/TwistStamped") for i in range(20)]
+    raws = [ser(T["geometry_msgs/msg/TwistStamped"](header=header(i), twist=twist(rng)), "geometry_msgs/msg/TwistStamped")
+            for i in range(20)]
     check(TS, "geometry_msgs/msg/TwistStamped", raws)
     raws = [ser(twist(rng), "geometry_msgs/msg/Twist") for _ in range(20)]
     dec = check(TS, "geometry_msgs/msg/Twist", raws, fields=["linear.x", "angular.z"])

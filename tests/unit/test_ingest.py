@@ -175,7 +175,7 @@ def test_omit_clip_and_order_read_the_same_from_a_bag_as_live(tmp_path):
     """Ingest's batch decoder applies a spec's omit, clip and observation_order
     exactly as the live path (TaskSpec.observation_vector) does."""
     messages = synthetic_messages(steps=10)
-    for k, (topic, mtype, t, msg) in enumerate(messages):
+    for k, (topic, _mtype, _t, msg) in enumerate(messages):
         if topic == "/joint_states":
             msg.velocity = np.array([-40.0 + 8 * k, 0.3 * k])
     obs0 = yaml.safe_load((CONFIG / "reacher.yaml").read_text())["observation"]
@@ -276,7 +276,8 @@ def test_missing_topic_and_wrong_type(tmp_path):
     d["observation"].append({"topic": "/imu", "type": "sensor_msgs/msg/Imu", "fields": ["angular_velocity.z"]})
     spec = tmp_path / "imu.yaml"
     spec.write_text(yaml.safe_dump(d))
-    assert_fails(tmp_path, [bag], spec, "topic /imu (observation[2]) is not in the bag", "/joint_states (sensor_msgs/msg/JointState)")
+    assert_fails(tmp_path, [bag], spec, "topic /imu (observation[2]) is not in the bag",
+                 "/joint_states (sensor_msgs/msg/JointState)")
     d["observation"][2] = {"topic": "/target", "type": "geometry_msgs/msg/PoseStamped", "fields": ["pose.position.x"]}
     d["observation"].pop(1)
     spec.write_text(yaml.safe_dump(d))

@@ -10,7 +10,6 @@ import pytest
 
 from oil_nodes.sim import (
     LEVELS,
-    TASKS,
     evaluate,
     make_demonstrator,
     make_flawed_demonstrator,

@@ -2,10 +2,8 @@
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from oil_nodes import msgtypes
-from oil_nodes.bagio import BagWriter
 from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import IngestError, ingest
 from oil_nodes.observe import ObservationAssembler

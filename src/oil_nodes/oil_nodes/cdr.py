@@ -336,9 +336,7 @@ def _rows_equal(M, ranges, row):
     for a, b in ranges:
         p = a
         while p < b:
-            for w, dt in _WORDS:
-                if b - p >= w:
-                    break
+            w, dt = next((w, dt) for w, dt in _WORDS if b - p >= w)  # the widest word that fits
             ok &= M[:, p : p + w].view(dt)[:, 0] == row[p : p + w].view(dt)[0]
             p += w
     return ok

@@ -44,12 +44,15 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
 from oil_nodes.atomic import remove_stale, replace_dir, stale_siblings, write_error
 from oil_nodes.spec import TaskSpec
+
+if TYPE_CHECKING:  # for the annotation only: write_dataset imports it when it runs
+    from oil_nodes.frames import NpyAppender
 
 FORMAT = "oil-dataset"
 VERSION = 2
@@ -120,7 +123,7 @@ def write_dataset(path: str | Path, spec: TaskSpec, arrays: dict[str, np.ndarray
     path = Path(path)
     frames = dict(frames or {})
     n = len(arrays["observations"])
-    for name, dtype in ARRAYS.items():
+    for name in ARRAYS:
         if name not in arrays:
             raise DatasetError(f"dataset {path}: array {name} missing")
         if len(arrays[name]) != n:

@@ -45,8 +45,8 @@ _NPY_HEADER = 128  # bytes reserved for the .npy header of a file whose length i
 def npy_header(shape: tuple[int, ...], dtype: np.dtype) -> bytes:
     """A .npy version 1.0 header of exactly ``_NPY_HEADER`` bytes (NumPy's format:
     magic, version, header length, the dict padded with spaces and a newline)."""
-    text = "{'descr': %r, 'fortran_order': False, 'shape': %r, }" % (np.lib.format.dtype_to_descr(np.dtype(dtype)),
-                                                                       tuple(int(s) for s in shape))
+    descr, shape_ = np.lib.format.dtype_to_descr(np.dtype(dtype)), tuple(int(s) for s in shape)
+    text = f"{{'descr': {descr!r}, 'fortran_order': False, 'shape': {shape_!r}, }}"
     room = _NPY_HEADER - 10
     if len(text) + 1 > room:
         raise ValueError(f"shape {shape} does not fit a {_NPY_HEADER}-byte .npy header")

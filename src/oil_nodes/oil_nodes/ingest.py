@@ -664,8 +664,8 @@ def _ingest(bags: list[Path], expert_bags: list[Path], spec: TaskSpec, output: P
     gatherer = frames.FrameGatherer(spec.cameras, decoding[2]) if decoding else None
     camera_stats: dict[str, list[dict]] = {c.name: [] for c in spec.cameras}
     sources: dict[str, tuple[tuple[int, int], Path]] = {}
-    columns: dict[str, list[np.ndarray]] = {k: [] for k in
-                                            ("observations", "actions", "rewards", "terminals", "timeouts", "stale", "timestamps")}
+    columns: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("observations", "actions", "rewards", "terminals", "timeouts", "stale", "timestamps")}
     episodes, provenance, counts, recovered = [], [], Counts(), []
     rates: dict[str, list[float]] = {}
     start = 0
@@ -687,8 +687,8 @@ def _ingest(bags: list[Path], expert_bags: list[Path], spec: TaskSpec, output: P
         for src, stream in zip(spec.observation, bag.observations):
             rates.setdefault(src.topic, []).append(stream.rate_hz)
         rates.setdefault(spec.action.topic, []).append(bag.action.rate_hz)
-        provenance.append({"bag": str(path), "reader": bag.reader_used, "files": [{"name": f.name, "sha256": sha256_file(f), "bytes": f.stat().st_size}
-                                                       for f in storage_files(path)],
+        files = [{"name": f.name, "sha256": sha256_file(f), "bytes": f.stat().st_size} for f in storage_files(path)]
+        provenance.append({"bag": str(path), "reader": bag.reader_used, "files": files,
                            "message_counts": bag.message_counts})
         n_before = len(episodes)
         for span in episode_spans(bag, spec, counts):

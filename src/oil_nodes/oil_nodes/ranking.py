@@ -76,7 +76,7 @@ def expert_episodes(dataset: Dataset, holdout: Sequence[int] = ()) -> list[int]:
         if bad:
             raise RankingError(f"dataset {dataset.path}: held-out episodes {bad} are not expert-labelled episodes "
                                f"of it; hold out expert episodes (those labelled expert: "
-                               f"{[i for i, l in enumerate(labels) if l == 'expert']})")
+                               f"{[i for i, label in enumerate(labels) if label == 'expert']})")
         return sorted(int(i) for i in holdout)
     chosen = [i for i, label in enumerate(labels) if label == "expert"]
     if not chosen:

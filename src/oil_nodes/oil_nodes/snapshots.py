@@ -39,9 +39,11 @@ from safetensors.numpy import load_file
 
 from oil_nodes.learn import ActionScaler, Normalizer, TanhGaussianPolicy
 from oil_nodes.learn.gaussian import GaussianPolicy
-
-SAC_LOG_STD_BOUNDS = (-20.0, 2.0)  # stable-baselines3's SAC actor clamps its log-std head so
 from oil_nodes.spec import TaskSpec
+
+# stable-baselines3's SAC actor clamps its log-std head to these (LOG_STD_MIN, LOG_STD_MAX);
+# its snapshots' actors are rebuilt with the same bounds.
+SAC_LOG_STD_BOUNDS = (-20.0, 2.0)
 
 FORMAT = "oil-learner-snapshot/1"
 

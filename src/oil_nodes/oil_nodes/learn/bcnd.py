@@ -122,7 +122,7 @@ class BCND(AlgorithmBase):
         self.all_index = d.index(ids)
         # Each seed splits D into M disjoint sets (from (seed, 7), on the CPU for the same split everywhere);
         # the table has one row per member of every seed, [K x M, width], padded with each row's first entry.
-        subsets, sizes = [], []
+        subsets = []
         for seed in self.seeds:
             g = torch.Generator().manual_seed(seed * 1000 + 7)
             if c.split == "episodes":

@@ -45,7 +45,8 @@ from oil_nodes.checkpoint import CheckpointError
 from oil_nodes.dataset import DatasetError
 from oil_nodes.nodes.clients import SimClient
 from oil_nodes.nodes.runner import run_node
-from oil_nodes.ranking import DEFAULT_CRITERION, EvaluationFailed, RankingError, criteria_of, criteria_table, rank, rank_order, table
+from oil_nodes.ranking import (DEFAULT_CRITERION, EvaluationFailed, RankingError, criteria_of, criteria_table, rank,
+                               rank_order, table)
 
 
 class Ranker(Node):

@@ -218,7 +218,8 @@ class Trainer(Node):
         reply = Train.Result(success=result["finished"], checkpoint_path=result["checkpoint"],
                              checkpoint_paths=list(result["checkpoints"]),
                              metric_names=list(metrics), metric_values=list(metrics.values()),
-                             message="finished" if result["finished"] else f"stopped; resumable checkpoint {result['checkpoint']}")
+                             message="finished" if result["finished"]
+                             else f"stopped; resumable checkpoint {result['checkpoint']}")
         if goal_handle.is_cancel_requested:
             goal_handle.canceled()
         else:
