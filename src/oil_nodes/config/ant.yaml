@@ -3,7 +3,7 @@
 # task ant. One of the locomotion benchmarks: the observation is exactly
 # gymnasium's observation vector (27 numbers, without the 78 contact forces
 # that v5 appends by default).
-# Every key is documented in README.md, "The task spec".
+# Every key is documented in docs/spec.md.
 version: 1
 task: ant
 description: >-

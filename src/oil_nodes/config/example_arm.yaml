@@ -1,5 +1,5 @@
 # Example task spec: a two-joint arm reaching a target in the plane.
-# Every key is documented in README.md, "The task spec".
+# Every key is documented in docs/spec.md.
 version: 1
 task: arm_reach
 description: Two-joint arm, joint positions and velocities plus the target point.

@@ -1,7 +1,7 @@
 # HalfCheetah: gymnasium HalfCheetah-v5 (MuJoCo), a planar two-legged runner.
 # Served by `sim_bridge` with task halfcheetah. One of the locomotion
 # benchmarks: the observation is exactly gymnasium's observation vector.
-# Every key is documented in README.md, "The task spec".
+# Every key is documented in docs/spec.md.
 version: 1
 task: halfcheetah
 description: >-

@@ -1,7 +1,7 @@
 # Hopper: gymnasium Hopper-v5 (MuJoCo), a planar one-legged robot hopping
 # forward. Served by `sim_bridge` with task hopper. One of the locomotion
 # benchmarks: the observation is exactly gymnasium's observation vector.
-# Every key is documented in README.md, "The task spec".
+# Every key is documented in docs/spec.md.
 version: 1
 task: hopper
 description: >-

@@ -1,7 +1,7 @@
 # Inverted double pendulum: gymnasium InvertedDoublePendulum-v5 (MuJoCo), a
 # cart on a rail with two hinged poles to balance upright, one actuated joint.
 # Served by `sim_bridge` with task inverted_double_pendulum.
-# Every key is documented in README.md, "The task spec".
+# Every key is documented in docs/spec.md.
 version: 1
 task: inverted_double_pendulum
 description: >-

@@ -1,6 +1,6 @@
 # Reacher: gymnasium Reacher-v5 (MuJoCo), a two-joint planar arm reaching a
 # target that moves every episode. Served by `sim_bridge` with task reacher.
-# Every key is documented in README.md, "The task spec".
+# Every key is documented in docs/spec.md.
 version: 1
 task: reacher
 description: >-

@@ -1,7 +1,7 @@
 # Walker2d: gymnasium Walker2d-v5 (MuJoCo), a planar biped walking forward.
 # Served by `sim_bridge` with task walker2d. One of the locomotion benchmarks:
 # the observation is exactly gymnasium's observation vector.
-# Every key is documented in README.md, "The task spec".
+# Every key is documented in docs/spec.md.
 version: 1
 task: walker2d
 description: >-
