@@ -1,6 +1,6 @@
 """Offline ingest: rosbag2 bags (.mcap, .db3) through a task spec into a dataset.
 
-Alignment (README, "Ingest: how bags become transitions"):
+Alignment (docs/executables.md, "How bags become transitions"):
   * Time of a message: its header stamp where the type has a std_msgs/Header
     (and the stamp is not zero: a JointTrajectory stamped 0 starts "now"),
     else its log (receive) time. Commands and rewards are usually unstamped,

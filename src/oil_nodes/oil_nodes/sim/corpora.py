@@ -1,6 +1,6 @@
 """The demonstration corpora recorded into bags/: which episode, seed, level and label.
 
-Two kinds per task (see README, "Bundled bags"):
+Two kinds per task (see docs/datasets-and-checkpoints.md, "Bundled bags"):
   * ``mixed`` (the DWBC setting): a few expert episodes labelled expert, the
     rest unlabelled: some more expert ones and many systematically worse.
   * ``history`` (the COIL "final dataset" setting): unlabelled episodes of

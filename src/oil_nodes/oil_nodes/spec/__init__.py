@@ -3,8 +3,7 @@
 Ingest reads bags through it, datasets and checkpoints store it, the policy
 server builds observations and publishes actions through it, and the sim
 bridge speaks its topics. So one observation vector means the same thing from
-a bag, a live robot and the simulator. The format is documented in README.md
-("The task spec").
+a bag, a live robot and the simulator. The format is documented in docs/spec.md.
 
 The spec is validated once, here, into frozen dataclasses; the rest of the
 code trusts it. Every error names the file and the key that is wrong.

@@ -148,7 +148,7 @@ class SpecParser(MessageChecks):
     CAMERA_KEYS = {"name", "topic", "type", "height", "width", "channels", "crop", "max_age_s", "rate_hz"}
 
     def camera(self, value: Any, key: str, task_rate: float) -> CameraSpec:
-        """An ``image:`` observation entry (README, "Cameras")."""
+        """An ``image:`` observation entry (docs/cameras.md)."""
         c = self.mapping(value, key, self.CAMERA_KEYS, ["name", "topic", "type", "height", "width", "channels"])
         name = self.string(c["name"], f"{key}.name")
         if not NAME_PATTERN.fullmatch(name) or name == "state":
