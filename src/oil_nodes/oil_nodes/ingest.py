@@ -622,8 +622,13 @@ def _gc_paused():
 
 def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: str | Path,
            progress: Callable[[str], None] | None = None, expert: Iterable[str | Path] = (),
-           recover: bool = False, allow_outside_types: bool = False) -> dict:
+           recover: bool = False, allow_outside_types: bool = False, backend=None) -> dict:
     """Bags -> dataset at ``output`` (written atomically). Returns the report.
+
+    ``backend`` (``oil_nodes.compute``: a process pool or a Ray cluster) reads and samples
+    the bags one task per bag, and this process merges them in the bags' order: the dataset
+    is the one a local ingest writes. Specs with cameras are ingested here (their frames go
+    through a scratch folder beside the output).
 
     A recording that did not finish (an mcap file without its footer, a rosbag2
     folder without metadata.yaml) is refused unless ``recover``: then every intact
@@ -652,15 +657,64 @@ def ingest(inputs: Iterable[str | Path], spec: TaskSpec | str | Path, output: st
             scratch.mkdir(parents=True)
             pool, workers = frames.decode_pool()
             decoding = (pool, workers, scratch)
-        return _ingest(bags, expert_bags, spec, output, say, recover, decoding)
+        distributed = backend if backend is not None and not spec.cameras and len(bags) > 1 else None
+        return _ingest(bags, expert_bags, spec, output, say, recover, decoding, distributed)
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
         shutil.rmtree(scratch, ignore_errors=True)
 
 
+@dataclass
+class BagPart:
+    """What one bag gives the dataset, before the merge numbers its episodes: the
+    sampled episodes (arrays and their span), its counts, rates and provenance.
+    ``bag`` (its streams) is kept only where its cameras are gathered in this process."""
+
+    path: Path
+    episodes: list[tuple[dict[str, np.ndarray], EpisodeSpan]]
+    counts: Counts
+    rates: list[tuple[str, float]]  # (topic, rate), as the spec lists them
+    provenance: dict
+    recovered: dict | None
+    bag: BagData | None = None
+
+
+def ingest_bag(path: Path, spec: TaskSpec, recover: bool = False, decoding: tuple | None = None,
+               keep_bag: bool = False) -> BagPart:
+    """Read and sample one bag (an ingest of many bags runs one of these per bag, anywhere,
+    and ``merge_parts`` puts them together in the bags' order)."""
+    # Bags without embedded definitions (older sqlite3) fall back to Jazzy's, pinned.
+    with _gc_paused():
+        bag = BagReader(path, spec, msgtypes.store_with(spec.custom_types()), recover, decoding).read()
+    counts = Counts()
+    counts.add(bag.counts)
+    recovered = None
+    if bag.recovered is not None:
+        recovered = {"bag": str(path), **bag.recovered, "messages_read": sum(bag.message_counts.values()),
+                     "read_ns": [bag.start_ns, bag.end_ns]}
+    rates = [(src.topic, stream.rate_hz) for src, stream in zip(spec.observation, bag.observations)]
+    rates.append((spec.action.topic, bag.action.rate_hz))
+    provenance = {"bag": str(path), "reader": bag.reader_used,
+                  "files": [{"name": f.name, "sha256": sha256_file(f), "bytes": f.stat().st_size}
+                            for f in storage_files(path)],
+                  "message_counts": bag.message_counts}
+    episodes = []
+    for span in episode_spans(bag, spec, counts):
+        ep = sample_episode(bag, span, spec, counts)
+        if ep is not None:
+            episodes.append((ep, span))
+    return BagPart(path, episodes, counts, rates, provenance, recovered, bag if keep_bag else None)
+
+
+def _ingest_part(job: tuple) -> BagPart:
+    """One bag of a distributed ingest (oil_nodes.compute): no cameras, nothing kept but the part."""
+    path, spec, recover = job
+    return ingest_bag(path, spec, recover)
+
+
 def _ingest(bags: list[Path], expert_bags: list[Path], spec: TaskSpec, output: Path, say: Callable[[str], None],
-            recover: bool, decoding: tuple | None) -> dict:
+            recover: bool, decoding: tuple | None, backend=None) -> dict:
     gatherer = frames.FrameGatherer(spec.cameras, decoding[2]) if decoding else None
     camera_stats: dict[str, list[dict]] = {c.name: [] for c in spec.cameras}
     sources: dict[str, tuple[tuple[int, int], Path]] = {}
@@ -669,42 +723,38 @@ def _ingest(bags: list[Path], expert_bags: list[Path], spec: TaskSpec, output: P
     episodes, provenance, counts, recovered = [], [], Counts(), []
     rates: dict[str, list[float]] = {}
     start = 0
-    for b, path in enumerate(bags):
-        # Bags without embedded definitions (older sqlite3) fall back to Jazzy's, pinned.
-        with _gc_paused():
-            bag = BagReader(path, spec, msgtypes.store_with(spec.custom_types()), recover, decoding).read()
-        for stream in bag.cameras:
+    if backend is not None:  # one task per bag, anywhere; merged below in the bags' order
+        parts: Iterable[BagPart] = backend.map(_ingest_part, [(path, spec, recover) for path in bags])
+    else:
+        parts = (ingest_bag(path, spec, recover, decoding, keep_bag=True) for path in bags)
+    for b, part in enumerate(parts):
+        path, bag = part.path, part.bag
+        cameras = bag.cameras if bag is not None else []
+        for stream in cameras:
             first = sources.setdefault(stream.cam.name, (stream.source, path))
             if first[0] != stream.source:
                 raise IngestError(f"bag {path}: camera {stream.cam.name}: topic {stream.cam.topic} images are "
                                   f"{stream.source[0]}x{stream.source[1]}, bag {first[1]}'s "
                                   f"{first[0][0]}x{first[0][1]}; one camera must keep its size across the bags")
-        readers = {s.cam.name: frames.RowReader(s.path) for s in bag.cameras}
-        counts.add(bag.counts)
-        if bag.recovered is not None:
-            recovered.append({"bag": str(path), **bag.recovered, "messages_read": sum(bag.message_counts.values()),
-                              "read_ns": [bag.start_ns, bag.end_ns]})
-        for src, stream in zip(spec.observation, bag.observations):
-            rates.setdefault(src.topic, []).append(stream.rate_hz)
-        rates.setdefault(spec.action.topic, []).append(bag.action.rate_hz)
-        provenance.append({"bag": str(path), "reader": bag.reader_used, "files": [{"name": f.name, "sha256": sha256_file(f), "bytes": f.stat().st_size}
-                                                       for f in storage_files(path)],
-                           "message_counts": bag.message_counts})
+        readers = {s.cam.name: frames.RowReader(s.path) for s in cameras}
+        counts.add(part.counts)
+        if part.recovered is not None:
+            recovered.append(part.recovered)
+        for topic, rate in part.rates:
+            rates.setdefault(topic, []).append(rate)
+        provenance.append(part.provenance)
         n_before = len(episodes)
-        for span in episode_spans(bag, spec, counts):
-            ep = sample_episode(bag, span, spec, counts)
-            if ep is None:
-                continue
+        for ep, span in part.episodes:
             for k in columns:
                 columns[k].append(ep[k])
-            for stream in bag.cameras:
+            for stream in cameras:
                 gatherer.add(stream, readers[stream.cam.name], ep["camera_rows"][stream.cam.name])
             n = len(ep["rewards"])
             label = "expert" if path in expert_bags else span.label
             episodes.append(EpisodeInfo(len(episodes), start, n, label, float(ep["rewards"].sum()), span.outcome,
                                         span.source, span.seed, str(path)))
             start += n
-        for stream in bag.cameras:
+        for stream in cameras:
             readers[stream.cam.name].close()
             stream.path.unlink()
             camera_stats[stream.cam.name].append(stream.stats)

@@ -25,6 +25,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from oil_nodes.compute import CLUSTER_HELP, ComputeError, connect
 from oil_nodes.dataset import DatasetError
 from oil_nodes.ingest import IngestError, format_report, ingest
 from oil_nodes.nodes.record import Recorder
@@ -89,6 +90,7 @@ def main(argv=None) -> int:
                         help="read recordings that did not finish (a killed recorder): every intact record")
     parser.add_argument("--allow-outside-types", action="store_true",
                         help="read .msg files under the spec's 'types' from outside its folder too")
+    parser.add_argument("--cluster", help="bags: one task per bag there, merged here; " + CLUSTER_HELP)
     argv = list(sys.argv[1:] if argv is None else argv)
     cut = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
     args, ros_args = parser.parse_args(argv[:cut]), ["ingest"] + argv[cut:]
@@ -99,9 +101,11 @@ def main(argv=None) -> int:
         if args.live:
             TaskSpec.load(spec, allow_outside_types=args.allow_outside_types)  # a bad spec fails before any ROS set-up
             return live(spec, args.output, args.episodes, args.keep_bag, ros_args, args.allow_outside_types)
-        report = ingest(args.bags, spec, args.output, progress=lambda line: print(line, flush=True),
-                        expert=args.expert, recover=args.recover, allow_outside_types=args.allow_outside_types)
-    except (IngestError, SpecError, MessageError, DatasetError, FileNotFoundError) as exc:
+        with connect(args.cluster) as backend:
+            report = ingest(args.bags, spec, args.output, progress=lambda line: print(line, flush=True),
+                            expert=args.expert, recover=args.recover, allow_outside_types=args.allow_outside_types,
+                            backend=backend if backend.name == "ray" else None)
+    except (IngestError, SpecError, MessageError, DatasetError, FileNotFoundError, ComputeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(format_report(report))

@@ -1,0 +1,305 @@
+"""Where independent work runs: a local process pool (the default) or a Ray cluster.
+
+The parts of a benchmark, the runs of a candidate set, the closed-loop
+evaluations of a ranking and the bags of an ingest are independent tasks.
+``connect(cluster)`` picks the engine that runs them:
+
+* ``local`` (the default): ``concurrent.futures.ProcessPoolExecutor`` with
+  spawned workers, as before this module (with one worker: in this process);
+* ``auto``: Ray, if it is importable: the cluster ``RAY_ADDRESS`` names, else
+  one started with ``ray start`` on this machine, else a private one started
+  here (on 127.0.0.1, dashboard and usage statistics off); without Ray, local;
+* an address (``10.0.0.5:6379``, ``ray://head:10001``): that Ray cluster.
+
+With no ``--cluster`` given, ``RAY_ADDRESS`` (Ray's own convention) chooses Ray
+at that address; without it, local. Nothing changes for a user who never
+sets either.
+
+Both backends give the same results for the same inputs: a task's result
+depends on its arguments only (seeds travel with the task, never with the
+worker), and ``map`` returns results in the order of its items. On Ray a task
+whose worker process dies is run again (``max_retries``; Ray's own retry), and
+callers that record each finished part at once (``paper_bench``'s
+``paper.json``) never run a finished part again.
+
+Functions sent to Ray must be importable on the cluster's nodes (oil_nodes is,
+where the repository's environment is active), or go by value: ``ship`` names
+folders whose loaded modules Ray pickles by value (benchmarks/ for the
+benchmark scripts' own helpers).
+
+This module does not import rclpy, and imports Ray only when Ray is chosen.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import multiprocessing
+import os
+import secrets
+import sys
+import tempfile
+import threading
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+CLUSTER_HELP = ("where tasks run: local (a process pool on this machine, the default), auto (Ray: RAY_ADDRESS's "
+                "cluster, one started on this machine, or a private one; local without Ray) or a Ray cluster's "
+                "address (host:6379); default: RAY_ADDRESS's cluster if set, else local")
+RETRIES = 3  # runs of a task whose worker died, after the first
+
+
+class ComputeError(RuntimeError):
+    """The cluster asked for cannot be reached or used; the message says which and why."""
+
+
+def gpus_for(device: str) -> float:
+    """A task's GPU request for a training device: one GPU for cuda, none for cpu (auto: none, so
+    that it runs anywhere, and takes a GPU where its node has one and Ray gives it one)."""
+    return 1.0 if str(device).startswith("cuda") else 0.0
+
+
+# --------------------------------------------------------------------------
+# Local: the process pool.
+
+_STATE: dict = {}  # per worker process: the state map_with made there
+
+
+def _make_state(make: Callable, args: tuple) -> None:
+    _STATE["state"] = make(*args)
+
+
+def _with_state(fn: Callable, item: Any) -> Any:
+    return fn(_STATE["state"], item)
+
+
+class LocalBackend:
+    """A process pool of ``workers`` spawned processes (1: everything runs in this process)."""
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None, initializer: Callable[[], None] | None = None):
+        self.workers = max(1, int(workers if workers is not None else os.cpu_count() or 1))
+        self.initializer = initializer
+        self._pool: ProcessPoolExecutor | None = None
+
+    def _executor(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=self.initializer)
+        return self._pool
+
+    def submit(self, fn: Callable, *args: Any, gpus: float = 0.0) -> Future:
+        if self.workers == 1:  # in this process, as the callers did without a pool
+            future: Future = Future()
+            try:
+                future.set_result(fn(*args))
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller through the future
+                future.set_exception(exc)
+            return future
+        return self._executor().submit(fn, *args)
+
+    def as_completed(self, tasks: Iterable[Future]) -> Iterator[Future]:
+        pending = set(tasks)
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            yield from done
+
+    @staticmethod
+    def result(task: Future) -> Any:
+        return task.result()
+
+    def map(self, fn: Callable, items: Sequence, gpus: float = 0.0) -> list:
+        return [self.result(t) for t in [self.submit(fn, item, gpus=gpus) for item in items]]
+
+    def map_with(self, make_state: Callable, state_args: tuple, fn: Callable, items: Sequence) -> list:
+        """``fn(state, item)`` for each item, in order, where each worker builds ``state =
+        make_state(*state_args)`` once (a simulator, a scorer) and keeps it for its items."""
+        items = list(items)
+        if self.workers == 1 or len(items) <= 1:
+            state = make_state(*state_args)
+            return [fn(state, item) for item in items]
+        with ProcessPoolExecutor(min(self.workers, len(items)), mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_make_state, initargs=(make_state, state_args)) as pool:
+            return list(pool.map(_with_state, [fn] * len(items), items))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def describe(self) -> dict:
+        return {"backend": "local", "workers": self.workers}
+
+
+# --------------------------------------------------------------------------
+# Ray.
+
+
+def hollow_namespace(name: str) -> bool:
+    """Whether ``name`` imports as an empty namespace package (a folder a package's uninstall left)."""
+    spec = importlib.util.find_spec(name)
+    return spec is not None and spec.origin in (None, "namespace") and not any(
+        any(Path(p).glob("*.py")) or any(q.is_dir() and any(q.rglob("*.py")) for q in Path(p).iterdir())
+        for p in spec.submodule_search_locations or ())
+
+
+def ray_process_env(scratch: str | Path) -> dict[str, str]:
+    """Environment variables for this machine's Ray processes (``ray start``, ``ray.init``):
+    usage statistics off, and where ``opentelemetry`` is an empty folder in site-packages (an
+    uninstall's leftover: Ray's agent then fails with ImportError rather than running in its
+    minimal form, and the node never starts), a stand-in that makes it import as absent."""
+    env = {"RAY_USAGE_STATS_ENABLED": "0"}
+    if hollow_namespace("opentelemetry"):
+        shim = Path(scratch) / "import-shim" / "opentelemetry"
+        shim.mkdir(parents=True, exist_ok=True)
+        (shim / "__init__.py").write_text(
+            "# oil_nodes.compute: site-packages holds an empty opentelemetry folder; import it as absent\n"
+            "raise ModuleNotFoundError(\"No module named 'opentelemetry'\", name='opentelemetry')\n")
+        env["PYTHONPATH"] = os.pathsep.join([str(shim.parent)] + [p for p in [os.environ.get("PYTHONPATH")] if p])
+    return env
+
+
+class _StateActor:
+    """A Ray actor holding map_with's state (a simulator with its task, a scorer) between items."""
+
+    def __init__(self, make_state: Callable, args: tuple):
+        self.state = make_state(*args)
+
+    def call(self, fn: Callable, item: Any) -> Any:
+        return fn(self.state, item)
+
+
+class RayBackend:
+    """Tasks on a Ray cluster (one CPU each, a GPU where asked), retried when their worker dies."""
+
+    name = "ray"
+
+    def __init__(self, address: str | None, ship: Sequence[str | Path] = (), retries: int = RETRIES):
+        import ray
+        from ray import cloudpickle
+
+        self.ray, self.retries, self.started_here = ray, int(retries), False
+        self._scratch = None
+        for folder in ship:  # the callers' own modules (benchmarks/) go by value
+            folder = Path(folder).resolve()
+            for module in list(sys.modules.values()):
+                file = getattr(module, "__file__", None)
+                if file and module.__name__ != "__main__" and Path(file).resolve().parent == folder:
+                    cloudpickle.register_pickle_by_value(module)
+        if not ray.is_initialized():
+            if address is None:  # a private cluster on this machine
+                self._scratch = tempfile.mkdtemp(prefix="oil-ray-")
+                os.environ.update(ray_process_env(self._scratch))
+                # Its own token (Ray's token authentication), not one written to ~/.ray.
+                token = Path(self._scratch) / "auth_token"
+                token.write_text(secrets.token_hex(32))
+                os.environ.setdefault("RAY_AUTH_TOKEN_PATH", str(token))
+                ray.init(include_dashboard=False, _node_ip_address="127.0.0.1", _temp_dir=self._scratch,
+                         object_store_memory=200 * 1024 ** 2, log_to_driver=False)
+                self.started_here = True
+            else:
+                os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+                try:
+                    ray.init(address=address, log_to_driver=False)
+                except (ConnectionError, RuntimeError, ValueError) as exc:
+                    raise ComputeError(f"cluster {address}: cannot connect to Ray there: {exc}") from None
+        self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        self._remote: dict[tuple, Any] = {}
+
+    def _fn(self, fn: Callable, gpus: float):
+        key = (fn, gpus)
+        if key not in self._remote:
+            self._remote[key] = self.ray.remote(fn).options(num_cpus=1, num_gpus=gpus, max_retries=self.retries)
+        return self._remote[key]
+
+    def submit(self, fn: Callable, *args: Any, gpus: float = 0.0):
+        return self._fn(fn, gpus).remote(*args)
+
+    def as_completed(self, tasks: Iterable) -> Iterator:
+        pending = list(tasks)
+        while pending:
+            done, pending = self.ray.wait(pending, num_returns=1)
+            yield from done
+
+    def result(self, task) -> Any:
+        try:
+            return self.ray.get(task)
+        except self.ray.exceptions.RayTaskError as exc:  # the task's own exception, as the pool raises it
+            raise exc.as_instanceof_cause() from None
+
+    def map(self, fn: Callable, items: Sequence, gpus: float = 0.0) -> list:
+        return [self.result(t) for t in [self.submit(fn, item, gpus=gpus) for item in items]]
+
+    def map_with(self, make_state: Callable, state_args: tuple, fn: Callable, items: Sequence) -> list:
+        from ray.util import ActorPool
+
+        items = list(items)
+        if not items:
+            return []
+        actor = self.ray.remote(num_cpus=1, max_restarts=self.retries, max_task_retries=self.retries)(_StateActor)
+        actors = [actor.remote(make_state, state_args) for _ in range(min(self.workers, len(items)))]
+        try:
+            return list(ActorPool(actors).map(lambda a, item: a.call.remote(fn, item), items))
+        finally:
+            for a in actors:
+                self.ray.kill(a)
+
+    def close(self) -> None:
+        if self.started_here:
+            self.ray.shutdown()
+            self.started_here = False
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def describe(self) -> dict:
+        return {"backend": "ray", "workers": self.workers,
+                "nodes": len([n for n in self.ray.nodes() if n.get("Alive")])}
+
+
+_lock = threading.Lock()
+
+
+def ray_available() -> bool:
+    return importlib.util.find_spec("ray") is not None
+
+
+def connect(cluster: str | None = None, workers: int | None = None, initializer: Callable[[], None] | None = None,
+            ship: Sequence[str | Path] = ()) -> LocalBackend | RayBackend:
+    """The backend ``cluster`` names (see the module's docstring); ``workers`` and
+    ``initializer`` are the local pool's."""
+    cluster = (cluster or "").strip()
+    if not cluster:
+        cluster = os.environ.get("RAY_ADDRESS", "").strip() or "local"
+    if cluster == "local":
+        return LocalBackend(workers, initializer)
+    if not ray_available():
+        if cluster == "auto":
+            return LocalBackend(workers, initializer)
+        raise ComputeError(f"cluster {cluster}: Ray is not installed here (pip install ray), or use --cluster local")
+    with _lock:
+        if cluster == "auto":
+            address = os.environ.get("RAY_ADDRESS", "").strip() or _running_cluster()
+            return RayBackend(address, ship)
+        return RayBackend(cluster, ship)
+
+
+def _running_cluster() -> str | None:
+    """The address of a cluster ``ray start`` started on this machine, if one is running."""
+    try:
+        from ray._private.services import find_gcs_addresses
+
+        found = find_gcs_addresses()
+    except Exception:  # noqa: BLE001 - Ray's private helper moved: start a private cluster instead
+        return None
+    return sorted(found)[0] if found else None
