@@ -25,12 +25,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing
 import os
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from itertools import groupby
 from pathlib import Path
 
@@ -38,6 +36,7 @@ import numpy as np
 
 from common import RESULTS, emit
 from oil_nodes.checkpoint import Checkpoint
+from oil_nodes.compute import CLUSTER_HELP, connect
 from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import ingest
 from oil_nodes.sim import evaluate, make_task
@@ -123,8 +122,9 @@ def run(args) -> dict:
                                  out=str(work / f"{name}_{key}_{{seed}}.safetensors")))
     done: list[dict] = []
     # One torch thread per worker (oil_nodes.learn's default): runs in parallel scale, one run's threads do not.
-    with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        for i, records in enumerate(pool.map(train_and_score, jobs), start=1):
+    with connect(args.cluster, args.jobs, ship=[Path(__file__).parent], inline=False) as backend:
+        results["cluster"] = backend.describe()
+        for i, records in enumerate(backend.map(train_and_score, jobs), start=1):
             done += records
             r = records[0]
             print(f"  [{i}/{len(jobs)}] {r['corpus']:<30} {r['key']:<10} seeds {r['seeds']}: "
@@ -217,6 +217,7 @@ def main() -> int:
                     help="rerun just these (after changing their defaults); the other rows stay as in --out. "
                          "Name bc with dwbc to remeasure their time ratio")
     ap.add_argument("--out", type=Path, default=RESULTS / "algos.json")
+    ap.add_argument("--cluster", help=CLUSTER_HELP)
     args = ap.parse_args()
     rerun = set(args.only) != set(ALGOS) | {"figure1"}
     results = run(args)

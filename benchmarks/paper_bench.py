@@ -38,11 +38,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +49,7 @@ from common import RESULTS, update_results
 from dwbc_weights import weights_by_source
 from oil_nodes.atomic import write_text
 from oil_nodes.checkpoint import Checkpoint
+from oil_nodes.compute import CLUSTER_HELP, connect, gpus_for
 from oil_nodes.dataset import Dataset
 from oil_nodes.sim import TASKS as TASK_DEFS, evaluate, make_task
 from oil_nodes.train import train
@@ -154,7 +153,8 @@ def run_part(part: dict) -> dict:
         for curve, losses in zip(curves, p.get("member_losses", [p["losses"]])):
             curve.append({"step": p["step"], **{k: round(v, 5) for k, v in losses.items()}})
 
-    out = train(part["dataset"], part["algo"], part["out"], part["config"], seeds=part["seeds"], progress=progress)
+    out = train(part["dataset"], part["algo"], part["out"], part["config"], seeds=part["seeds"], progress=progress,
+                device=part.get("device", "cpu"))
     train_s = time.perf_counter() - t0
     task = make_task(part["task"])
     seeds = range(EVAL_SEED0, EVAL_SEED0 + part["episodes"])
@@ -250,6 +250,8 @@ def main(argv=None) -> int:
     ap.add_argument("--force", action="store_true", help="rerun parts that are done")
     ap.add_argument("--variant", help="record the run apart under this name (with --config)")
     ap.add_argument("--config", type=json.loads, default={}, help="JSON options over every algorithm's budget")
+    ap.add_argument("--device", default="cpu", help="training device (cuda: each part asks its cluster for a GPU)")
+    ap.add_argument("--cluster", help=CLUSTER_HELP)
     args = ap.parse_args(argv)
     if bool(args.variant) != bool(args.config):
         ap.error("--variant and --config go together: a run with other options is recorded apart, by name")
@@ -280,15 +282,16 @@ def main(argv=None) -> int:
                     continue
                 parts.append({**about, "key": name, "task": task_name, "algo": algo, "seeds": seeds, "episodes": episodes,
                               "config": {**budget(task_name, corpus, algo, args.dwbc_steps, args.quick), **args.config},
-                              "options": args.config,
+                              "options": args.config, "device": args.device,
                               "dataset": str(path), "out": str(work / f"{task_name}_{corpus}_{algo}_{{seed}}.safetensors")})
     print(f"paper_bench: {len(parts)} part(s) to run, {skipped} done before", file=sys.stderr, flush=True)
     t0 = time.monotonic()
-    with ProcessPoolExecutor(max(1, args.jobs), mp_context=multiprocessing.get_context("spawn"),
-                             initializer=die_with_parent) as pool:
-        futures = {pool.submit(run_part, p): p for p in parts}
-        for i, future in enumerate(as_completed(futures), start=1):
-            p, r = futures[future], future.result()
+    # --jobs 1 trains in a worker process too (it dies with this run: die_with_parent).
+    with connect(args.cluster, max(1, args.jobs), initializer=die_with_parent, ship=[Path(__file__).parent],
+                 inline=False) as backend:
+        futures = {backend.submit(run_part, p, gpus=gpus_for(args.device)): p for p in parts}
+        for i, future in enumerate(backend.as_completed(futures), start=1):
+            p, r = futures[future], backend.result(future)
             # every finished part at once: a stopped run loses at most the parts running
             record_part(args.out, p["key"], p["behaviour"], p["dataset_sha256"], p["algo"], r,
                         {"quick": args.quick, "eval_seeds": [EVAL_SEED0, EVAL_SEED0 + episodes - 1], "paper": PAPER},

@@ -45,6 +45,7 @@ from scipy import stats
 
 from common import RESULTS, update_results
 from oil_nodes.checkpoint import Checkpoint
+from oil_nodes.compute import CLUSTER_HELP, LocalBackend, connect
 from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import ingest
 from oil_nodes.ranking import FULL_BUDGET, QUICK_BUDGET, criteria_table, rank, table, train_candidates
@@ -65,18 +66,32 @@ LOCOMOTION_BUDGET = {"bc_steps": 20_000, "dwbc_steps": 30_000, "seeds": [0, 1, 2
                      "coil_snapshot_every": 10, "bcnd": {"members": 5, "iterations": 2, "steps_per_iteration": 5_000}}
 
 
-def score(task_name: str, dataset_path: Path, candidates: list, judge: str, episodes: int, fqe_steps: int,
-          log) -> dict:
-    """Every criterion (FQE beside) and the closed loop for each candidate (``ranking.rank``, on
-    the judge's held-out experts if any); the figures."""
-    task = make_task(task_name)
-    seeds = range(EVAL_SEED0, EVAL_SEED0 + episodes)
-    t0, offline_s = time.perf_counter(), []
+def closed_loop_score(simulator: tuple, checkpoint: str) -> float:
+    """One candidate in closed loop on the held-out seeds (the same seeds for every candidate,
+    wherever it runs), in a simulator worker that keeps its task between candidates."""
+    task, episodes = simulator
+    return evaluate(task, Checkpoint.load(checkpoint).act, range(EVAL_SEED0, EVAL_SEED0 + episodes)).normalized_score
 
-    def closed_loop(c) -> float:  # in-process MuJoCo; rank() calls it once every offline score is in
+
+def evaluation_task(task_name: str, episodes: int) -> tuple:
+    return make_task(task_name), episodes
+
+
+def score(task_name: str, dataset_path: Path, candidates: list, judge: str, episodes: int, fqe_steps: int,
+          log, backend=None) -> dict:
+    """Every criterion (FQE beside) and the closed loop for each candidate (``ranking.rank``, on
+    the judge's held-out experts if any); the figures. A Ray ``backend`` runs the closed-loop
+    evaluations on simulator actors (locally: one after the other, in this process)."""
+    evaluator = backend if backend is not None and backend.name != "local" else LocalBackend(1)
+    t0, offline_s, closed = time.perf_counter(), [], {}
+
+    def closed_loop(c) -> float:  # rank() calls it once every offline score is in
         if not offline_s:
             offline_s.append(time.perf_counter() - t0)
-        return evaluate(task, Checkpoint.load(c.checkpoint).act, seeds).normalized_score
+            paths = [x.checkpoint for x in candidates]
+            closed.update(zip(paths, evaluator.map_with(evaluation_task, (task_name, episodes), closed_loop_score,
+                                                        paths)))
+        return closed[c.checkpoint]
 
     candidates, criteria, scored_on = rank(
         dataset_path, judge, [c.checkpoint for c in candidates], closed_loop,
@@ -93,20 +108,20 @@ def score(task_name: str, dataset_path: Path, candidates: list, judge: str, epis
             "table": table(candidates)}
 
 
-def rank_task(task_name: str, quick: bool, work: Path, workers: int) -> dict:
+def rank_task(task_name: str, quick: bool, work: Path, workers: int, backend=None) -> dict:
     """A bundled corpus: every expert episode trained on and scored on, as in the seed."""
     t0 = time.perf_counter()
     dataset_path = work / f"{task_name}_mixed.oilds"
     ingest([REPO / "bags" / f"{task_name}_mixed_mcap"], config_path(task_name), dataset_path)
     log = lambda text: print(f"  {task_name}: {text}", file=sys.stderr, flush=True)  # noqa: E731
     candidates, judge = train_candidates(dataset_path, work / task_name, QUICK_BUDGET if quick else FULL_BUDGET, log,
-                                         workers=workers)
+                                         workers=workers, backend=backend)
     figures = score(task_name, dataset_path, candidates, judge, 3 if quick else EVAL_EPISODES[task_name],
-                    200 if quick else FQE_STEPS, log)
+                    200 if quick else FQE_STEPS, log, backend)
     return {"corpus": "mixed", **figures, "seconds": round(time.perf_counter() - t0, 1)}
 
 
-def rank_locomotion(task_name: str, corpora: Path, work: Path, workers: int) -> dict:
+def rank_locomotion(task_name: str, corpora: Path, work: Path, workers: int, backend=None) -> dict:
     """A locomotion task: candidates and judge trained with the last HELD_OUT labelled experts
     held out, and ranked on those."""
     t0 = time.perf_counter()
@@ -117,8 +132,8 @@ def rank_locomotion(task_name: str, corpora: Path, work: Path, workers: int) -> 
     log = lambda text: print(f"  {task_name}: {text}", file=sys.stderr, flush=True)  # noqa: E731
     log(f"{len(experts)} labelled experts, {holdout} held out; training the candidates")
     candidates, judge = train_candidates(dataset_path, work / task_name, LOCOMOTION_BUDGET, log, workers=workers,
-                                         holdout=holdout)
-    figures = score(task_name, dataset_path, candidates, judge, LOCOMOTION_EPISODES, FQE_STEPS, log)
+                                         holdout=holdout, backend=backend)
+    figures = score(task_name, dataset_path, candidates, judge, LOCOMOTION_EPISODES, FQE_STEPS, log, backend)
     return {"corpus": LOCOMOTION_CORPUS, "budget": LOCOMOTION_BUDGET, "holdout_episodes": holdout, **figures,
             "seconds": round(time.perf_counter() - t0, 1)}
 
@@ -141,14 +156,16 @@ def main() -> int:
     ap.add_argument("--force", action="store_true", help="rerun locomotion tasks already in the results")
     ap.add_argument("--corpora-dir", type=Path, default=REPO / "out" / "corpora")
     ap.add_argument("--out", type=Path, default=RESULTS / "ranking.json")
+    ap.add_argument("--cluster", help=CLUSTER_HELP)
     args = ap.parse_args()
+    backend = connect(args.cluster, args.workers, ship=[Path(__file__).parent])
     work = Path(tempfile.mkdtemp(prefix="oil_rank_bench_"))
     done = json.loads(args.out.read_text())["tasks"] if args.out.is_file() else {}
     if args.locomotion:
-        jobs = [(t, lambda t=t: rank_locomotion(t, args.corpora_dir, work, args.workers)) for t in args.tasks
+        jobs = [(t, lambda t=t: rank_locomotion(t, args.corpora_dir, work, args.workers, backend)) for t in args.tasks
                 if args.force or t not in done]
     else:
-        jobs = [(t, lambda t=t: rank_task(t, args.quick, work, args.workers))
+        jobs = [(t, lambda t=t: rank_task(t, args.quick, work, args.workers, backend))
                 for t in (["reacher"] if args.quick else ["reacher", "inverted_double_pendulum"])]
     doc = {"benchmark": "ranking", "quick": args.quick, "tasks": done}
     for task_name, run in jobs:
@@ -160,6 +177,8 @@ def main() -> int:
             write_tables(d, args.out.with_suffix(".md"))
 
         doc = update_results(args.out, change, {"benchmark": "ranking", "quick": args.quick, "tasks": {}})
+    doc["cluster"] = backend.describe()
+    backend.close()
     print(json.dumps(doc))
     return 0
 

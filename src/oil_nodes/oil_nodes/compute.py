@@ -74,13 +74,15 @@ def _with_state(fn: Callable, item: Any) -> Any:
 
 
 class LocalBackend:
-    """A process pool of ``workers`` spawned processes (1: everything runs in this process)."""
+    """A process pool of ``workers`` spawned processes (1 and ``inline``: everything runs in this process)."""
 
     name = "local"
 
-    def __init__(self, workers: int | None = None, initializer: Callable[[], None] | None = None):
+    def __init__(self, workers: int | None = None, initializer: Callable[[], None] | None = None,
+                 inline: bool = True):
         self.workers = max(1, int(workers if workers is not None else os.cpu_count() or 1))
         self.initializer = initializer
+        self.inline = inline and self.workers == 1
         self._pool: ProcessPoolExecutor | None = None
 
     def _executor(self) -> ProcessPoolExecutor:
@@ -90,7 +92,7 @@ class LocalBackend:
         return self._pool
 
     def submit(self, fn: Callable, *args: Any, gpus: float = 0.0) -> Future:
-        if self.workers == 1:  # in this process, as the callers did without a pool
+        if self.inline:  # in this process, as the callers did without a pool
             future: Future = Future()
             try:
                 future.set_result(fn(*args))
@@ -116,7 +118,7 @@ class LocalBackend:
         """``fn(state, item)`` for each item, in order, where each worker builds ``state =
         make_state(*state_args)`` once (a simulator, a scorer) and keeps it for its items."""
         items = list(items)
-        if self.workers == 1 or len(items) <= 1:
+        if self.inline or len(items) <= 1:
             state = make_state(*state_args)
             return [fn(state, item) for item in items]
         with ProcessPoolExecutor(min(self.workers, len(items)), mp_context=multiprocessing.get_context("spawn"),
@@ -174,6 +176,27 @@ class _StateActor:
 
     def call(self, fn: Callable, item: Any) -> Any:
         return fn(self.state, item)
+
+
+class _Channel:
+    """A Ray actor between a task and the process that started it: progress one way, a stop
+    request the other (a trainer node's ~/progress and its Ctrl-C, for a job on the cluster)."""
+
+    def __init__(self):
+        self.items, self.stop_requested = [], False
+
+    def put(self, item: Any) -> None:
+        self.items.append(item)
+
+    def drain(self) -> list:
+        items, self.items = self.items, []
+        return items
+
+    def stop(self) -> None:
+        self.stop_requested = True
+
+    def stopped(self) -> bool:
+        return self.stop_requested
 
 
 class RayBackend:
@@ -251,6 +274,10 @@ class RayBackend:
             for a in actors:
                 self.ray.kill(a)
 
+    def channel(self):
+        """A channel actor (``_Channel``) for one task's progress and stop request."""
+        return self.ray.remote(num_cpus=0)(_Channel).remote()
+
     def close(self) -> None:
         if self.started_here:
             self.ray.shutdown()
@@ -275,17 +302,17 @@ def ray_available() -> bool:
 
 
 def connect(cluster: str | None = None, workers: int | None = None, initializer: Callable[[], None] | None = None,
-            ship: Sequence[str | Path] = ()) -> LocalBackend | RayBackend:
-    """The backend ``cluster`` names (see the module's docstring); ``workers`` and
-    ``initializer`` are the local pool's."""
+            ship: Sequence[str | Path] = (), inline: bool = True) -> LocalBackend | RayBackend:
+    """The backend ``cluster`` names (see the module's docstring); ``workers``, ``initializer``
+    and ``inline`` (one worker: run in this process) are the local pool's."""
     cluster = (cluster or "").strip()
     if not cluster:
         cluster = os.environ.get("RAY_ADDRESS", "").strip() or "local"
     if cluster == "local":
-        return LocalBackend(workers, initializer)
+        return LocalBackend(workers, initializer, inline)
     if not ray_available():
         if cluster == "auto":
-            return LocalBackend(workers, initializer)
+            return LocalBackend(workers, initializer, inline)
         raise ComputeError(f"cluster {cluster}: Ray is not installed here (pip install ray), or use --cluster local")
     with _lock:
         if cluster == "auto":

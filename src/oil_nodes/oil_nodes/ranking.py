@@ -242,15 +242,22 @@ def rank(dataset: str | Path, judge: str | Path, checkpoints: Sequence[str | Pat
          closed_loop: Callable[[Candidate], float] | None = None,
          progress: Callable[[int, Candidate], None] | None = None, holdout: Sequence[int] | None = None,
          fqe_steps: int = 0, names: Sequence[str] | None = None,
-         fqe_progress: Callable[[int, int], None] | None = None) -> tuple[list[Candidate], dict | None, list[int]]:
+         fqe_progress: Callable[[int, int], None] | None = None,
+         backend=None) -> tuple[list[Candidate], dict | None, list[int]]:
     """Score each checkpoint offline (on the held-out expert episodes: ``holdout``, default the
     judge's; with ``fqe_steps``, by FQE too), and with ``closed_loop`` in closed loop; returns the
     candidates (named ``names``, default the files' stems), ``compare``'s figures where
-    evaluated, and the episodes it scored on."""
+    evaluated, and the episodes it scored on. ``backend`` (``oil_nodes.compute``) scores the
+    candidates offline there, one scorer per worker (the judge and the dataset loaded once each)."""
     scorer = OfflineScorer(Checkpoint.load(judge), Dataset.load(dataset), holdout)
     loaded = [Checkpoint.load(path) for path in checkpoints]
     names = [Path(path).stem for path in checkpoints] if names is None else list(names)
-    candidates = [Candidate(name, str(path), scorer.scores(ck)) for name, path, ck in zip(names, checkpoints, loaded)]
+    if backend is None:
+        offline = [scorer.scores(ck) for ck in loaded]
+    else:
+        offline = backend.map_with(_scorer, (str(judge), str(dataset), holdout), _offline_scores,
+                                   [str(path) for path in checkpoints])
+    candidates = [Candidate(name, str(path), scores) for name, path, scores in zip(names, checkpoints, offline)]
     if fqe_steps > 0:
         for c, value in zip(candidates, fqe(scorer.dataset, loaded, steps=fqe_steps, progress=fqe_progress)):
             c.offline[FQE_CRITERION] = float(value)
@@ -264,6 +271,14 @@ def rank(dataset: str | Path, judge: str | Path, checkpoints: Sequence[str | Pat
             progress(i, c)
     evaluated = sum(not c.closed_loop_error for c in candidates)
     return candidates, compare(candidates) if closed_loop is not None and evaluated > 1 else None, scorer.episodes
+
+
+def _scorer(judge: str, dataset: str, holdout: Sequence[int] | None) -> OfflineScorer:
+    return OfflineScorer(Checkpoint.load(judge), Dataset.load(dataset), holdout)
+
+
+def _offline_scores(scorer: OfflineScorer, checkpoint: str) -> dict[str, float]:
+    return scorer.scores(Checkpoint.load(checkpoint))
 
 
 def train_snapshots(dataset: str | Path, algorithm: str, output: str | Path, config: dict, seeds: int | Sequence[int],
@@ -403,19 +418,32 @@ def _train_run(run: TrainingRun, dataset: str, work: str, messages: Any = None) 
 def train_candidates(dataset: str | Path, work: str | Path, budget: dict = FULL_BUDGET,
                      report: Callable[[str], None] = print,
                      curves: dict[str, list[dict]] | None = None,
-                     workers: int | None = None, holdout: Sequence[int] = ()) -> tuple[list[Candidate], str]:
+                     workers: int | None = None, holdout: Sequence[int] = (),
+                     backend=None) -> tuple[list[Candidate], str]:
     """Train the candidate set on ``dataset``; returns (candidates, the judge: DWBC seed 0's final checkpoint).
     ``curves`` (if given) collects each final run's progress, by candidate name (the first seed of a
     batched run). The runs (seeds of one algorithm batched together) go to ``workers`` processes (default:
     one per core, at most 2; 1: in this process), and the candidates come out in the same order whatever
-    finishes first. No run trains on the episodes ``holdout`` (kept back to rank on)."""
+    finishes first. No run trains on the episodes ``holdout`` (kept back to rank on). A Ray
+    ``backend`` (``oil_nodes.compute``) runs them on its cluster instead (each run reported as it
+    ends)."""
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
     runs = candidate_runs(budget)
     for r in runs:
         r.holdout = [int(i) for i in holdout]
     workers = min(2, os.cpu_count() or 1) if workers is None else int(workers)
-    if workers <= 1:
+    if backend is not None and backend.name != "local":
+        order = sorted(range(len(runs)), key=lambda i: -_cost(runs[i]))  # longest first, as below
+        tasks = {backend.submit(_train_run, runs[i], str(dataset), str(work)): i for i in order}
+        by_run = {}
+        for task in backend.as_completed(list(tasks)):
+            i = tasks[task]
+            by_run[i] = backend.result(task)
+            report(f"  {runs[i].name.format(seed=','.join(map(str, runs[i].seeds)))}: {len(by_run[i][0])} "
+                   f"checkpoint(s) ({len(by_run)}/{len(runs)} runs)")
+        results = [by_run[i] for i in range(len(runs))]
+    elif workers <= 1:
         class Direct:
             @staticmethod
             def put(text: str) -> None:

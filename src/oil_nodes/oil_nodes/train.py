@@ -194,3 +194,23 @@ def train(dataset_path: str | Path, algorithm: str, output: str | Path, config: 
     paths = save(per_seed, finished)
     return {"finished": finished, "checkpoint": paths[0], "metrics": per_seed[0], "seeds": seeds,
             "checkpoints": paths, "member_metrics": per_seed}
+
+
+def train_remotely(job: dict, channel) -> dict[str, Any]:
+    """``train(**job)`` as a task on a cluster (``oil_nodes.compute``): progress goes to
+    ``channel`` (a compute channel actor) and its stop request stops the run, which then writes
+    its resumable checkpoint as a stopped local job does. Paths are the cluster's: on a shared
+    file system, or on the node that runs it."""
+    import time
+
+    import ray
+
+    last = {"at": 0.0, "stop": False}
+
+    def should_stop() -> bool:  # asked every step: the channel only every half second
+        if not last["stop"] and time.monotonic() - last["at"] > 0.5:
+            last["at"] = time.monotonic()
+            last["stop"] = bool(ray.get(channel.stopped.remote()))
+        return last["stop"]
+
+    return train(**job, progress=lambda p: channel.put.remote(p), should_stop=should_stop)

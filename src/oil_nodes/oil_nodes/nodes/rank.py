@@ -22,7 +22,10 @@ as soon as a sim_bridge answers again (waiting up to ``bridge_wait_s``); failed
 twice, that candidate is reported as failed, by name, with its offline scores,
 and the others are evaluated as usual. As a job it prints the table,
 writes ``output`` (JSON) and exits; with ``serve:=true`` it serves the
-``~/rank`` action (oil_msgs/Rank) instead.
+``~/rank`` action (oil_msgs/Rank) instead. ``cluster`` (default empty:
+RAY_ADDRESS's Ray cluster if set, else here; ``local``; ``auto``; a Ray address)
+scores the candidates offline on a Ray cluster, one scorer per worker
+(docs/clusters.md); the closed loop stays with the running sim_bridge.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from oil_msgs.action import Rank
 from oil_msgs.msg import PolicyScore
 from oil_nodes.atomic import write_json
 from oil_nodes.checkpoint import CheckpointError
+from oil_nodes.compute import ComputeError, connect
 from oil_nodes.dataset import DatasetError
 from oil_nodes.nodes.clients import SimClient
 from oil_nodes.nodes.runner import run_node
@@ -64,10 +68,12 @@ class Ranker(Node):
         self.declare_parameter("serve", False)
         self.declare_parameter("evaluation_stall_s", 120.0)  # no episode ended for this long: the evaluation failed
         self.declare_parameter("bridge_wait_s", 30.0)  # how long a retry waits for sim_bridge to answer again
+        self.declare_parameter("cluster", "")  # offline scores: here (local, empty without RAY_ADDRESS) or on Ray
         p = lambda name: self.get_parameter(name).value  # noqa: E731
         self.finished, self.exit_status = False, 0
         self.policy_server = p("policy_server")
         self.stall_s, self.bridge_wait_s = float(p("evaluation_stall_s")), float(p("bridge_wait_s"))
+        self.cluster = str(p("cluster"))
         self.sim = SimClient(self, None, p("sim_bridge"))  # called from the worker; this node's executor spins
         if p("serve"):
             self.side_node = rclpy.create_node("rank_action", context=self.context)
@@ -113,9 +119,11 @@ class Ranker(Node):
                 log.info(f"[{i}/{len(job['checkpoints'])}] {c.name}: {DEFAULT_CRITERION} "
                          f"{c.offline[DEFAULT_CRITERION]:.4f}{closed}")
 
-            candidates, criteria, scored_on = rank(job["dataset"], job["judge"], job["checkpoints"],
-                                        self.closed_loop(job["episodes"], job["first_seed"]), progress,
-                                        job["holdout"], job["fqe_steps"])
+            with connect(self.cluster, 1) as backend:
+                candidates, criteria, scored_on = rank(job["dataset"], job["judge"], job["checkpoints"],
+                                                       self.closed_loop(job["episodes"], job["first_seed"]), progress,
+                                                       job["holdout"], job["fqe_steps"],
+                                                       backend=backend if backend.name != "local" else None)
             print(table(candidates), flush=True)
             if criteria:
                 print("\n" + criteria_table(criteria), flush=True)
@@ -126,7 +134,7 @@ class Ranker(Node):
                                       **c.offline} for c in candidates]}
             write_json(output, record)
             log.info(f"wrote {output}")
-        except (RankingError, CheckpointError, DatasetError, RuntimeError, TimeoutError) as exc:
+        except (RankingError, CheckpointError, DatasetError, RuntimeError, TimeoutError, ComputeError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             self.exit_status = 1
         except Exception:  # a bug: say so loudly, and fail

@@ -25,7 +25,10 @@ The train action's goal has the same ``seeds`` and ``holdout_episodes``.
 every that many steps, so a job killed outright loses at most that much:
 ``resume_from:=auto`` resumes from it if there is one (else starts afresh),
 so rerunning a killed job's command with it continues the job, ending as an
-undisturbed run would.
+undisturbed run would. ``cluster`` (default empty: RAY_ADDRESS's Ray cluster if
+set, else here; ``local``; ``auto``; a Ray address) runs a job as one task on a
+Ray cluster (with a GPU request for device cuda), progress and Ctrl-C passed
+through (docs/clusters.md); paths are then the cluster's.
 """
 
 from __future__ import annotations
@@ -48,7 +51,8 @@ from rclpy.node import Node
 from oil_msgs.action import Train
 from oil_msgs.msg import TrainingProgress
 from oil_nodes.nodes.runner import run_node
-from oil_nodes.train import TrainError, resumable_path, train
+from oil_nodes.compute import ComputeError, connect, gpus_for
+from oil_nodes.train import TrainError, resumable_path, train, train_remotely
 
 
 def progress_msg(p: dict, run_id: str, algorithm: str, stamp) -> TrainingProgress:
@@ -114,6 +118,7 @@ class Trainer(Node):
         declare("device", "cpu")  # cpu, cuda or auto
         declare("serve", False)  # action server instead of one job
         declare("wait_for_subscribers", False)  # a job first waits until ~/progress has a subscriber
+        declare("cluster", "")  # a job runs here (local, or empty without RAY_ADDRESS) or as a task on Ray
         p = lambda name: self.get_parameter(name).value  # noqa: E731
 
         self.stop = threading.Event()
@@ -135,6 +140,7 @@ class Trainer(Node):
                    seeds=[int(s) for s in (p("seeds") or [])] or None, device=p("device"),
                    resume=p("resume_from") or None, holdout=[int(i) for i in (p("holdout_episodes") or [])],
                    checkpoint_every=int(p("checkpoint_every")))
+        self.cluster = str(p("cluster"))
         self.wait_for_subscribers = bool(p("wait_for_subscribers"))
         self.worker = threading.Thread(target=self.run_job, args=(job,), daemon=True)
         self.worker.start()
@@ -161,8 +167,7 @@ class Trainer(Node):
             seeds = job["seeds"] or [job["seed"]]
             log.info(f"training {job['algorithm']} on {job['dataset_path']} "
                      f"(seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}, {job['device']})")
-            result = train(**job, progress=lambda p: self.on_progress(p, run_id, job["algorithm"], bar),
-                           should_stop=self.stop.is_set)
+            result = self.train(job, lambda p: self.on_progress(p, run_id, job["algorithm"], bar))
             bar.close()
             if result["finished"]:
                 log.info(f"wrote {', '.join(result['checkpoints'])} ({result['metrics']['steps']} steps, "
@@ -170,7 +175,7 @@ class Trainer(Node):
             else:
                 log.info(f"stopped: resumable checkpoint(s) {', '.join(result['checkpoints'])} "
                          f"(continue with -p resume_from:= set to them, {{seed}} for the seed)")
-        except (TrainError, ValueError) as exc:
+        except (TrainError, ValueError, ComputeError) as exc:
             bar.close()
             print(f"error: {exc}", file=sys.stderr)
             self.exit_status = 1
@@ -182,6 +187,27 @@ class Trainer(Node):
             # A job that ends at once must not take its last progress messages with it.
             self.progress_pub.wait_for_all_acked(Duration(seconds=2))
             self.finished = True
+
+    def train(self, job: dict, progress) -> dict:
+        """The job here (in this thread), or with ``cluster`` naming Ray, as one task there (a GPU
+        asked for with device cuda), its progress and Ctrl-C passed through a channel."""
+        with connect(self.cluster, 1) as backend:
+            if backend.name == "local":
+                return train(**job, progress=progress, should_stop=self.stop.is_set)
+            self.get_logger().info(f"training on the Ray cluster ({backend.describe()['nodes']} node(s))")
+            channel = backend.channel()
+            task = backend.submit(train_remotely, job, channel, gpus=gpus_for(job["device"]))
+            stop_sent = False
+            while not backend.ray.wait([task], timeout=0.2)[0]:
+                for p in backend.ray.get(channel.drain.remote()):
+                    progress(p)
+                if self.stop.is_set() and not stop_sent:
+                    channel.stop.remote()
+                    stop_sent = True
+            result = backend.result(task)
+            for p in backend.ray.get(channel.drain.remote()):
+                progress(p)
+            return result
 
     def execute(self, goal_handle):
         goal = goal_handle.request
