@@ -47,6 +47,7 @@ CLUSTER_HELP = ("where tasks run: local (a process pool on this machine, the def
                 "cluster, one started on this machine, or a private one; local without Ray) or a Ray cluster's "
                 "address (host:6379); default: RAY_ADDRESS's cluster if set, else local")
 RETRIES = 3  # runs of a task whose worker died, after the first
+LOOPBACK_ONLY = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"  # 0: Ray on this machine only, on 127.0.0.1
 
 
 class ComputeError(RuntimeError):
@@ -208,7 +209,7 @@ class RayBackend:
         import ray
         from ray import cloudpickle
 
-        self.ray, self.retries, self.started_here = ray, int(retries), False
+        self.ray, self.retries, self.started_here, self.connected_here = ray, int(retries), False, False
         self._scratch = None
         for folder in ship:  # the callers' own modules (benchmarks/) go by value
             folder = Path(folder).resolve()
@@ -220,6 +221,7 @@ class RayBackend:
             if address is None:  # a private cluster on this machine
                 self._scratch = tempfile.mkdtemp(prefix="oil-ray-")
                 os.environ.update(ray_process_env(self._scratch))
+                os.environ[LOOPBACK_ONLY] = "0"  # Ray's one-machine mode: every address it hands out is 127.0.0.1
                 # Its own token (Ray's token authentication), not one written to ~/.ray.
                 token = Path(self._scratch) / "auth_token"
                 token.write_text(secrets.token_hex(32))
@@ -229,10 +231,14 @@ class RayBackend:
                 self.started_here = True
             else:
                 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+                host = address.rpartition("://")[2].rsplit(":", 1)[0]
+                # A driver on a loopback cluster's machine is that address's (Ray would take 127.0.0.1).
+                here = {"_node_ip_address": host} if host.startswith("127.") and host != "127.0.0.1" else {}
                 try:
-                    ray.init(address=address, log_to_driver=False)
+                    ray.init(address=address, log_to_driver=False, **here)
                 except (ConnectionError, RuntimeError, ValueError) as exc:
                     raise ComputeError(f"cluster {address}: cannot connect to Ray there: {exc}") from None
+                self.connected_here = True
         self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
         self._remote: dict[tuple, Any] = {}
 
@@ -279,9 +285,11 @@ class RayBackend:
         return self.ray.remote(num_cpus=0)(_Channel).remote()
 
     def close(self) -> None:
-        if self.started_here:
+        """Disconnect (and end the private cluster) where this backend connected; a Ray the caller
+        had connected to stays connected."""
+        if self.started_here or self.connected_here:
             self.ray.shutdown()
-            self.started_here = False
+            self.started_here = self.connected_here = False
 
     def __enter__(self):
         return self
@@ -330,3 +338,118 @@ def _running_cluster() -> str | None:
     except Exception:  # noqa: BLE001 - Ray's private helper moved: start a private cluster instead
         return None
     return sorted(found)[0] if found else None
+
+
+# --------------------------------------------------------------------------
+# A cluster of Ray nodes on this machine (the tests' and cluster_bench's), each its own processes.
+
+
+def loopback(node: int) -> str:
+    """Node ``node``'s address in a LocalCluster: 127.0.0.2, 127.0.0.3, ... (see LocalCluster)."""
+    return f"127.0.0.{node + 2}"
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+def _processes_naming(text: str) -> list[int]:
+    """Ids of the processes whose command line holds ``text``, and of all their descendants
+    (Linux's /proc; Ray's workers rename themselves, ray::IDLE, but stay their raylet's children)."""
+    parents: dict[int, int] = {}
+    roots = set()
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            if text.encode() in (entry / "cmdline").read_bytes():
+                roots.add(int(entry.name))
+        except (OSError, IndexError, ValueError):
+            continue
+    found, grew = set(roots) - {os.getpid()}, True
+    while grew:
+        more = {pid for pid, parent in parents.items() if parent in found} - found - {os.getpid()}
+        found |= more
+        grew = bool(more)
+    return sorted(found)
+
+
+class LocalCluster:
+    """A Ray head and ``nodes - 1`` worker nodes started with ``ray start`` as separate processes,
+    all on 127.0.0.1 (``--node-ip-address``), dashboard and usage statistics off, a small object
+    store, ``cpus`` CPUs each, their ports their own (free ones, or the OS's choice) and their
+    files under ``scratch``; the cluster's own token (Ray's token authentication) is there too.
+
+    ``stop()`` ends the processes this cluster started, by id (those naming ``scratch`` and their
+    children): ``ray stop`` would stop every Ray on the machine, another's too."""
+
+    def __init__(self, scratch: str | Path, nodes: int = 2, cpus: int = 1, object_store_mb: int = 80):
+        import subprocess
+
+        self.scratch = Path(scratch)
+        self.scratch.mkdir(parents=True, exist_ok=True)
+        token = self.scratch / "auth_token"
+        token.write_text(secrets.token_hex(32))
+        self.env = {**os.environ, **ray_process_env(self.scratch), "RAY_AUTH_TOKEN_PATH": str(token)}
+        self.env.pop("RAY_ADDRESS", None)
+        # Ray replaces 127.0.0.1 (and localhost) in --node-ip-address and --address by the
+        # machine's routable address; other loopback addresses it keeps. So node i is 127.0.0.<i+2>:
+        # every address Ray hands out is loopback, and each node's is its own.
+        self.address = f"{loopback(0)}:{_free_port()}"
+        ray_cli = str(Path(sys.executable).with_name("ray"))
+        common = [f"--num-cpus={cpus}",
+                  f"--object-store-memory={object_store_mb * 1024 ** 2}", "--disable-usage-stats",
+                  "--min-worker-port=0", "--max-worker-port=0"]
+        try:
+            for i in range(nodes):
+                where = ([f"--node-ip-address={loopback(i)}"]
+                         + (["--head", f"--port={self.address.rsplit(':', 1)[1]}", "--include-dashboard=false",
+                             f"--temp-dir={self.scratch / 'ray'}"] if i == 0 else [f"--address={self.address}"]))
+                ports = [f"--dashboard-agent-listen-port={_free_port()}", f"--metrics-export-port={_free_port()}",
+                         f"--runtime-env-agent-port={_free_port()}", f"--dashboard-agent-grpc-port={_free_port()}"]
+                proc = subprocess.run([ray_cli, "start", *where, *common, *ports], env=self.env,
+                                      capture_output=True, text=True, timeout=120)
+                if proc.returncode != 0:
+                    raise ComputeError(f"ray start ({'head' if i == 0 else f'node {i}'}) failed: "
+                                       f"{proc.stdout[-2000:]}{proc.stderr[-2000:]}")
+        except BaseException:
+            self.stop()
+            raise
+
+    def processes(self) -> list[int]:
+        """This cluster's processes (ids): those naming its scratch folder, and their children."""
+        return _processes_naming(str(self.scratch))
+
+    def stop(self) -> None:
+        import signal
+        import time
+
+        pids = self.processes()
+        for sig, wait_s in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 5.0)):
+            for pid in pids:
+                try:
+                    os.kill(pid, sig)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + wait_s
+            while pids and time.monotonic() < deadline:
+                pids = [pid for pid in pids if Path(f"/proc/{pid}").exists() and not _zombie(pid)]
+                time.sleep(0.1)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
