@@ -287,8 +287,8 @@ def main(argv=None) -> int:
     print(f"paper_bench: {len(parts)} part(s) to run, {skipped} done before", file=sys.stderr, flush=True)
     t0 = time.monotonic()
     # --jobs 1 trains in a worker process too (it dies with this run: die_with_parent).
-    with connect(args.cluster, max(1, args.jobs), initializer=die_with_parent, ship=[Path(__file__).parent],
-                 inline=False) as backend:
+    with connect(args.cluster if parts else "local", max(1, args.jobs), initializer=die_with_parent,
+                 ship=[Path(__file__).parent], inline=False) as backend:  # nothing to run: no cluster to reach
         futures = {backend.submit(run_part, p, gpus=gpus_for(args.device)): p for p in parts}
         for i, future in enumerate(backend.as_completed(futures), start=1):
             p, r = futures[future], backend.result(future)

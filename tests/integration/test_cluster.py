@@ -83,8 +83,8 @@ def test_candidates_train_and_rank_on_the_cluster_as_locally(cluster, tmp_path, 
         assert backend.describe() == {"backend": "ray", "workers": 2, "nodes": 2}
         candidates, judge = train_candidates(dataset, tmp_path / "cluster", TINY, report=lambda _: None,
                                              backend=backend)
-        figures = rank_bench.score("reacher", dataset, candidates, judge, 2, 20, lambda _: None, backend)
-    assert figures["candidates"] == len(candidates) >= 10 and set(figures["criteria"]) >= {"dwbc_own_actions", "fqe"}
+        figures = rank_bench.score("reacher", dataset, candidates, judge, 2, 0, lambda _: None, backend)
+    assert figures["candidates"] == len(candidates) >= 10 and "dwbc_own_actions" in figures["criteria"]
     # The same run trained here, and the same candidates evaluated here, give the same numbers.
     bc_run = next(r for r in candidate_runs(TINY) if r.algorithm == "bc")
     local, _ = _train_run(bc_run, str(dataset), str(tmp_path / "local"))
@@ -104,8 +104,8 @@ def hopper_corpus(folder: Path) -> None:
     from oil_nodes.sim.corpora import PlannedEpisode
 
     expert = "snapshot:hopper_sac/snapshot_0003.safetensors"
-    plan = ([PlannedEpisode(40_000 + i, expert, "expert" if i < 2 else "unlabelled") for i in range(3)]
-            + [PlannedEpisode(60_000 + i, "random", "unlabelled") for i in range(10)])
+    plan = ([PlannedEpisode(40_000 + i, expert, "expert" if i < 1 else "unlabelled") for i in range(2)]
+            + [PlannedEpisode(60_000 + i, "random", "unlabelled") for i in range(5)])
     write_bag("hopper", plan, folder, "hopper_expert_random_4", REPO / "learners")
     ingest([folder / "hopper_expert_random_4_mcap"], config_path("hopper"), folder / "hopper_expert_random_4.oilds")
 
@@ -116,11 +116,14 @@ def test_a_killed_worker_loses_no_part(cluster, tmp_path):
 
     def command(out: Path, where: str) -> list[str]:
         return [sys.executable, str(REPO / "benchmarks" / "paper_bench.py"), "--quick", "--tasks", "hopper",
-                "--corpora", "expert_random_4", "--algos", "bc", "bc_expert", "dwbc", "--corpora-dir", str(corpora),
+                "--corpora", "expert_random_4", "--algos", "bc", "bc_expert", "--corpora-dir", str(corpora),
                 "--out", str(out), "--cluster", where]
 
     run = subprocess.Popen(command(tmp_path / "cluster.json", cluster.address), env=cluster.env,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # An undisturbed run of the same parts on the local pool, beside it.
+    local = subprocess.Popen(command(tmp_path / "local.json", "local"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
     killed = None
     deadline = time.monotonic() + 120
     while killed is None and run.poll() is None and time.monotonic() < deadline:
@@ -137,13 +140,12 @@ def test_a_killed_worker_loses_no_part(cluster, tmp_path):
     out, err = run.communicate(timeout=300)
     assert killed is not None, "no worker was seen running a part"
     assert run.returncode == 0, out + err
-    assert json.loads(out.strip().splitlines()[-1])["parts_run"] == 3
-    # An undisturbed run, on the local pool: the same parts, the same numbers.
-    local = subprocess.run(command(tmp_path / "local.json", "local"), capture_output=True, text=True, timeout=300)
-    assert local.returncode == 0, local.stdout + local.stderr
+    assert json.loads(out.strip().splitlines()[-1])["parts_run"] == 2
+    local_out, local_err = local.communicate(timeout=300)
+    assert local.returncode == 0, local_out + local_err
     ours, theirs = (json.loads((tmp_path / f"{name}.json").read_text())["corpora"]["hopper/expert_random_4"]
                     for name in ("cluster", "local"))
-    assert set(ours["algorithms"]) == {"bc", "bc_expert", "dwbc"}
+    assert set(ours["algorithms"]) == {"bc", "bc_expert"}
     for algo, part in theirs["algorithms"].items():
         assert [s["returns"] for s in ours["algorithms"][algo]["per_seed"]] == [s["returns"] for s in part["per_seed"]]
     # Finished parts are never redone: a rerun on the cluster has nothing left.

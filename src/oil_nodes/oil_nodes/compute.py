@@ -395,13 +395,16 @@ class LocalCluster:
     ``stop()`` ends the processes this cluster started, by id (those naming ``scratch`` and their
     children): ``ray stop`` would stop every Ray on the machine, another's too."""
 
-    def __init__(self, scratch: str | Path, nodes: int = 2, cpus: int = 1, object_store_mb: int = 80):
+    def __init__(self, scratch: str | Path, nodes: int = 2, cpus: int = 1, object_store_mb: int = 80,
+                 token: str | Path | None = None):
         import subprocess
 
         self.scratch = Path(scratch)
         self.scratch.mkdir(parents=True, exist_ok=True)
-        token = self.scratch / "auth_token"
-        token.write_text(secrets.token_hex(32))
+        # A driver process reads its token once: clusters one process drives one after another share one.
+        token = Path(token) if token else self.scratch / "auth_token"
+        if not token.is_file():
+            token.write_text(secrets.token_hex(32))
         self.env = {**os.environ, **ray_process_env(self.scratch), "RAY_AUTH_TOKEN_PATH": str(token)}
         self.env.pop("RAY_ADDRESS", None)
         # Ray replaces 127.0.0.1 (and localhost) in --node-ip-address and --address by the
