@@ -169,13 +169,26 @@ def run_part(part: dict) -> dict:
             per_seed[-1]["weights_by_source"] = weights_by_source(dataset, checkpoint)
         if part["algo"] == "coil":
             per_seed[-1]["curriculum"] = curriculum(checkpoint.metrics)
+    return summary(part, per_seed, train_s)
+
+
+def summary(part: dict, per_seed: list[dict], train_s: float) -> dict:
+    """A part's record from its seeds' scores (all of them: a part split over tasks is merged first)."""
     returns = [p["return"] for p in per_seed]
     normalized = [p["normalized"] for p in per_seed]
-    return {"key": part["key"], "config": part["config"], "options": part["options"], "seeds": part["seeds"],
-            "per_seed": per_seed,
+    return {"key": part["key"], "config": part["config"], "options": part["options"],
+            "seeds": [p["seed"] for p in per_seed], "per_seed": per_seed,
             "return_mean": round(float(np.mean(returns)), 2), "return_std": round(float(np.std(returns)), 2),
             "normalized_mean": round(float(np.mean(normalized)), 2), "normalized_std": round(float(np.std(normalized)), 2),
             "train_s": round(train_s, 1), "eval_episodes": part["episodes"]}
+
+
+def split(part: dict, seeds_per_task: int) -> list[dict]:
+    """A part as tasks of at most ``seeds_per_task`` seeds each (0: one task); each seed trains as
+    it would in the whole batch (oil_nodes.train), so the merged part is the batched one's."""
+    seeds = part["seeds"]
+    size = seeds_per_task if seeds_per_task > 0 else len(seeds)
+    return [{**part, "seeds": seeds[i:i + size]} for i in range(0, len(seeds), size)]
 
 
 def curriculum(metrics: dict, points: int = 100) -> dict:
@@ -252,6 +265,9 @@ def main(argv=None) -> int:
     ap.add_argument("--config", type=json.loads, default={}, help="JSON options over every algorithm's budget")
     ap.add_argument("--device", default="cpu", help="training device (cuda: each part asks its cluster for a GPU)")
     ap.add_argument("--cluster", help=CLUSTER_HELP)
+    ap.add_argument("--seeds-per-task", type=int, default=0,
+                    help="split each part's seeds into tasks of this many (0: one batched task per part); on a "
+                         "cluster, 1 lets one part's seeds train on as many nodes")
     args = ap.parse_args(argv)
     if bool(args.variant) != bool(args.config):
         ap.error("--variant and --config go together: a run with other options is recorded apart, by name")
@@ -289,9 +305,19 @@ def main(argv=None) -> int:
     # --jobs 1 trains in a worker process too (it dies with this run: die_with_parent).
     with connect(args.cluster if parts else "local", max(1, args.jobs), initializer=die_with_parent,
                  ship=[Path(__file__).parent], inline=False) as backend:  # nothing to run: no cluster to reach
-        futures = {backend.submit(run_part, p, gpus=gpus_for(args.device)): p for p in parts}
-        for i, future in enumerate(backend.as_completed(futures), start=1):
-            p, r = futures[future], backend.result(future)
+        futures = {backend.submit(run_part, chunk, gpus=gpus_for(args.device)): (k, chunk)
+                   for k, p in enumerate(parts) for chunk in split(p, args.seeds_per_task)}
+        chunks: dict[int, list[dict]] = {}
+        i = 0
+        for future in backend.as_completed(futures):
+            k, chunk = futures[future]
+            chunks.setdefault(k, []).append(backend.result(future))
+            p = parts[k]
+            if sum(len(c["seeds"]) for c in chunks[k]) < len(p["seeds"]):
+                continue  # the part's other seeds are still training
+            done = sorted(chunks.pop(k), key=lambda c: p["seeds"].index(c["seeds"][0]))
+            r = summary(p, [s for c in done for s in c["per_seed"]], sum(c["train_s"] for c in done))
+            i += 1
             # every finished part at once: a stopped run loses at most the parts running
             record_part(args.out, p["key"], p["behaviour"], p["dataset_sha256"], p["algo"], r,
                         {"quick": args.quick, "eval_seeds": [EVAL_SEED0, EVAL_SEED0 + episodes - 1], "paper": PAPER},

@@ -153,3 +153,27 @@ def test_a_killed_worker_loses_no_part(cluster, tmp_path):
                            text=True, timeout=120)
     assert again.returncode == 0, again.stdout + again.stderr
     assert json.loads(again.stdout.strip().splitlines()[-1])["parts_run"] == 0
+
+
+def test_corpora_rollouts_on_the_cluster_make_the_local_corpus(cluster, tmp_path):
+    """The corpora command with --cluster rolls episodes out on the cluster's simulator actors, a
+    chunk at a time, and writes the corpus a local run writes: the same episodes, the same dataset.
+    (The bags' own bytes differ between any two runs, local ones too: rclpy's serializer leaves
+    CDR alignment padding uninitialised.)"""
+    from oil_nodes.nodes.corpora import make_task_corpora
+    from oil_nodes.sim.paper_corpora import LEARNER
+
+    scores = json.loads((REPO / "benchmarks/results/learners.json").read_text())[LEARNER["hopper"]]
+    (tmp_path / "learners.json").write_text(json.dumps({LEARNER["hopper"]: scores}))
+    done = subprocess.run([sys.executable, "-m", "oil_nodes.nodes.corpora", "--task", "hopper", "--corpus", "random",
+                           "--transitions", "300", "--other-episodes", "20", "--out", str(tmp_path / "cluster"),
+                           "--snapshots", str(REPO / "learners"), "--scores", str(tmp_path / "learners.json"),
+                           "--results", str(tmp_path / "cluster.json"), "--cluster", cluster.address],
+                          env=cluster.env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    local = make_task_corpora("hopper", ["random"], tmp_path / "local", REPO / "learners", scores, 300, False, 20)
+    ours = json.loads((tmp_path / "cluster.json").read_text())["tasks"]["hopper"]["corpora"]["random"]
+    assert ours == local["corpora"]["random"]  # the dataset's sha256 among them
+    assert ours["episodes"] >= 20
+    manifests = [json.loads((tmp_path / where / "hopper_random.json").read_text()) for where in ("cluster", "local")]
+    assert manifests[0]["episodes"] == manifests[1]["episodes"]

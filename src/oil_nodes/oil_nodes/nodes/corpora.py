@@ -42,7 +42,6 @@ import os
 import struct
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -53,6 +52,7 @@ from std_msgs.msg import Float64MultiArray
 from oil_msgs.msg import EpisodeEvent
 from oil_nodes.atomic import write_json
 from oil_nodes.bagio import BagWriter, typestore_with
+from oil_nodes.compute import CLUSTER_HELP, ComputeError, connect
 from oil_nodes.nodes.collect import episode_row
 from oil_nodes.nodes.record import oil_msg_files, spec_topics
 from oil_nodes.nodes.simmsgs import event_message, state_messages
@@ -176,10 +176,45 @@ def write_bag(task_name: str, episodes: list[PlannedEpisode], out_dir: Path, nam
     return bag.close(name)
 
 
+def _roller(task_name: str, snapshots: Path) -> Roller:
+    return Roller(make_task(task_name), snapshots)
+
+
+def _roll(roller: Roller, ep: PlannedEpisode) -> RolledEpisode:
+    return roller.roll(ep)
+
+
+class Rollouts:
+    """A pool's episodes in order, rolled out here one by one, or with a cluster backend
+    (``oil_nodes.compute``) ``chunk`` at a time on simulator actors. An episode's messages depend
+    on its seed and level only (stamps are relative to its START), so a chunk rolled anywhere
+    gives the bytes a rollout here gives; at most ``chunk - 1`` episodes past a pool's need are
+    rolled for nothing."""
+
+    def __init__(self, task_name: str, snapshots: Path, pools: Pools, backend=None, chunk: int = 64):
+        self.task_name, self.snapshots, self.pools, self.backend, self.chunk = task_name, snapshots, pools, backend, chunk
+        self.roller = Roller(make_task(task_name), snapshots) if backend is None else None
+        self.buffer: dict[tuple[str, int], RolledEpisode] = {}
+
+    def get(self, pool: str, i: int) -> RolledEpisode:
+        if self.backend is None:
+            return self.roller.roll(self.pools.episode(pool, i))
+        if (pool, i) not in self.buffer:
+            self.buffer.clear()
+            size = self.pools.size(pool)
+            stop = i + self.chunk if size is None else min(size, i + self.chunk)
+            planned = [self.pools.episode(pool, k) for k in range(i, stop)]
+            rolled = self.backend.map_with(_roller, (self.task_name, self.snapshots), _roll, planned)
+            self.buffer = {(pool, k): r for k, r in zip(range(i, stop), rolled)}
+        return self.buffer.pop((pool, i))
+
+
 def write_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots: Path, pools: Pools,
-                       transitions: int = TRANSITIONS, log=print, other_episodes: int = OTHER_EPISODES) -> dict[str, dict]:
+                       transitions: int = TRANSITIONS, log=print, other_episodes: int = OTHER_EPISODES,
+                       backend=None) -> dict[str, dict]:
     """Every corpus in ``names`` of one task, in one pass over ``pools``; returns
-    {corpus: manifest}."""
+    {corpus: manifest}. ``backend`` (a Ray one, ``oil_nodes.compute``) rolls the episodes out
+    there, a chunk at a time; the bags are written here, the same bytes."""
     t0 = last_log = time.monotonic()
     task = make_task(task_name)
     takes = {n: compositions(transitions, other_episodes)[n] for n in names}
@@ -189,7 +224,7 @@ def write_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshot
             if old.exists():
                 raise FileExistsError(f"{old} exists; remove it first (or pass --force)")
     bags = {n: BagOut(out_dir / f"{task_name}_{n}_mcap", task) for n in names}
-    roller = Roller(task, snapshots)
+    rollouts = Rollouts(task_name, snapshots, pools, backend)
     try:
         for pool in POOLS:
             users = [(n, t) for n in names for t in takes[n] if t.pool == pool]
@@ -201,7 +236,7 @@ def write_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshot
                 wanting = [(n, t) for n, t in users if t.wants(*taken[n], pools.size(pool))]
                 if not wanting:
                     break
-                rolled = roller.roll(pools.episode(pool, i))
+                rolled = rollouts.get(pool, i)
                 for n, t in wanting:
                     bags[n].add(rolled, "expert" if taken[n][0] < t.labelled else "unlabelled")
                     taken[n][0] += 1
@@ -286,9 +321,9 @@ def resume_state(task_name: str, names: list[str], out_dir: Path, made_with: dic
 
 
 def make_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots: Path, scores: dict,
-                      transitions: int, force: bool, other_episodes: int = OTHER_EPISODES) -> dict:
-    """Write, ingest and summarise one task's corpora (one worker process), skipping what an
-    earlier run of the same arguments finished."""
+                      transitions: int, force: bool, other_episodes: int = OTHER_EPISODES, backend=None) -> dict:
+    """Write, ingest and summarise one task's corpora (one worker process; with a Ray ``backend``
+    in this process, the rollouts there), skipping what an earlier run of the same arguments finished."""
     from oil_nodes.dataset import Dataset
     from oil_nodes.ingest import ingest
     from oil_nodes.sim.tasks import config_path
@@ -308,7 +343,7 @@ def make_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots
     pools = Pools(task_name, snapshots, scores)
     to_write = [n for n in names if states[n] == "write"]
     manifests = write_task_corpora(task_name, to_write, out_dir, snapshots, pools, transitions, say,
-                                   other_episodes) if to_write else {}
+                                   other_episodes, backend) if to_write else {}
     for n in names:
         if n not in manifests:
             manifests[n] = json.loads((out_dir / f"{task_name}_{n}.json").read_text())
@@ -351,6 +386,8 @@ def main(argv=None) -> int:
     parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="tasks written in parallel")
     parser.add_argument("--force", action="store_true",
                         help="replace existing corpora (without: finished ones are kept, a cut run resumed)")
+    parser.add_argument("--cluster", help="rollouts in chunks of episodes on a Ray cluster's simulator actors, the "
+                                          "bags written here; " + CLUSTER_HELP)
     args = parser.parse_args(argv)
     tasks, names = args.task or list(LEARNER), args.corpus or list(CORPORA)
     try:
@@ -371,11 +408,15 @@ def main(argv=None) -> int:
     t0 = time.monotonic()
     print(f"corpora {', '.join(names)} of {', '.join(tasks)} into {args.out}/ ({args.jobs} job(s))", flush=True)
     try:
-        with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-            futures = {t: pool.submit(make_task_corpora, t, per_task[t], args.out, args.snapshots, scores[t],
-                                      args.transitions, args.force, args.other_episodes) for t in tasks}
-            results = {t: f.result() for t, f in futures.items()}
-    except (FileExistsError, FileNotFoundError, ValueError) as exc:
+        with connect(args.cluster, max(1, args.jobs), inline=False) as backend:
+            if backend.name == "local":  # a task per worker process, as before
+                futures = {t: backend.submit(make_task_corpora, t, per_task[t], args.out, args.snapshots, scores[t],
+                                             args.transitions, args.force, args.other_episodes) for t in tasks}
+                results = {t: backend.result(f) for t, f in futures.items()}
+            else:  # the tasks one after another here, each one's rollouts spread over the cluster
+                results = {t: make_task_corpora(t, per_task[t], args.out, args.snapshots, scores[t], args.transitions,
+                                                args.force, args.other_episodes, backend) for t in tasks}
+    except (FileExistsError, FileNotFoundError, ValueError, ComputeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     doc = json.loads(args.results.read_text()) if args.results.exists() else {"benchmark": "corpora", "tasks": {}}
