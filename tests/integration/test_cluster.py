@@ -160,20 +160,26 @@ def test_corpora_rollouts_on_the_cluster_make_the_local_corpus(cluster, tmp_path
     chunk at a time, and writes the corpus a local run writes: the same episodes, the same dataset.
     (The bags' own bytes differ between any two runs, local ones too: rclpy's serializer leaves
     CDR alignment padding uninitialised.)"""
-    from oil_nodes.nodes.corpora import make_task_corpora
     from oil_nodes.sim.paper_corpora import LEARNER
 
     scores = json.loads((REPO / "benchmarks/results/learners.json").read_text())[LEARNER["hopper"]]
     (tmp_path / "learners.json").write_text(json.dumps({LEARNER["hopper"]: scores}))
-    done = subprocess.run([sys.executable, "-m", "oil_nodes.nodes.corpora", "--task", "hopper", "--corpus", "random",
-                           "--transitions", "300", "--other-episodes", "20", "--out", str(tmp_path / "cluster"),
-                           "--snapshots", str(REPO / "learners"), "--scores", str(tmp_path / "learners.json"),
-                           "--results", str(tmp_path / "cluster.json"), "--cluster", cluster.address],
-                          env=cluster.env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
-    local = make_task_corpora("hopper", ["random"], tmp_path / "local", REPO / "learners", scores, 300, False, 20)
-    ours = json.loads((tmp_path / "cluster.json").read_text())["tasks"]["hopper"]["corpora"]["random"]
-    assert ours == local["corpora"]["random"]  # the dataset's sha256 among them
-    assert ours["episodes"] >= 20
+
+    def corpora(where: str, cluster_arg: str) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, "-m", "oil_nodes.nodes.corpora", "--task", "hopper", "--corpus",
+                                 "random", "--transitions", "300", "--other-episodes", "20", "--out",
+                                 str(tmp_path / where), "--snapshots", str(REPO / "learners"), "--scores",
+                                 str(tmp_path / "learners.json"), "--results", str(tmp_path / f"{where}.json"),
+                                 "--jobs", "1", "--cluster", cluster_arg],
+                                env=cluster.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    runs = [corpora("cluster", cluster.address), corpora("local", "local")]
+    for run in runs:
+        out, err = run.communicate(timeout=300)
+        assert run.returncode == 0, out[-2000:] + err[-3000:]
+    rows = [json.loads((tmp_path / f"{where}.json").read_text())["tasks"]["hopper"]["corpora"]["random"]
+            for where in ("cluster", "local")]
+    assert rows[0] == rows[1]  # the dataset's sha256 among them
+    assert rows[0]["episodes"] >= 20
     manifests = [json.loads((tmp_path / where / "hopper_random.json").read_text()) for where in ("cluster", "local")]
     assert manifests[0]["episodes"] == manifests[1]["episodes"]
