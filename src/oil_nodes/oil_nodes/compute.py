@@ -6,9 +6,11 @@ evaluations of a ranking and the bags of an ingest are independent tasks.
 
 * ``local`` (the default): ``concurrent.futures.ProcessPoolExecutor`` with
   spawned workers, as before this module (with one worker: in this process);
-* ``auto``: Ray, if it is importable: the cluster ``RAY_ADDRESS`` names, else
-  one started with ``ray start`` on this machine, else a private one started
-  here (on 127.0.0.1, dashboard and usage statistics off); without Ray, local;
+* ``auto``: Ray, if it is importable: the cluster ``RAY_ADDRESS`` names, else a
+  private one started for the run (on 127.0.0.1, dashboard and usage statistics
+  off, its own token). A cluster that ``ray start`` started on this machine is
+  not looked for (it may be another user's): name it, or set ``RAY_ADDRESS``.
+  Without Ray, local;
 * an address (``10.0.0.5:6379``, ``ray://head:10001``): that Ray cluster.
 
 With no ``--cluster`` given, ``RAY_ADDRESS`` (Ray's own convention) chooses Ray
@@ -44,8 +46,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
 CLUSTER_HELP = ("where tasks run: local (a process pool on this machine, the default), auto (Ray: RAY_ADDRESS's "
-                "cluster, one started on this machine, or a private one; local without Ray) or a Ray cluster's "
-                "address (host:6379); default: RAY_ADDRESS's cluster if set, else local")
+                "cluster, else a private one on this machine; local without Ray) or a Ray cluster's address "
+                "(host:6379); default: RAY_ADDRESS's cluster if set, else local")
 RETRIES = 3  # runs of a task whose worker died, after the first
 LOOPBACK_ONLY = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"  # 0: Ray on this machine only, on 127.0.0.1
 
@@ -290,6 +292,11 @@ class RayBackend:
         if self.started_here or self.connected_here:
             self.ray.shutdown()
             self.started_here = self.connected_here = False
+        if self._scratch is not None:  # the private cluster's files
+            import shutil
+
+            shutil.rmtree(self._scratch, ignore_errors=True)
+            self._scratch = None
 
     def __enter__(self):
         return self
@@ -324,20 +331,8 @@ def connect(cluster: str | None = None, workers: int | None = None, initializer:
         raise ComputeError(f"cluster {cluster}: Ray is not installed here (pip install ray), or use --cluster local")
     with _lock:
         if cluster == "auto":
-            address = os.environ.get("RAY_ADDRESS", "").strip() or _running_cluster()
-            return RayBackend(address, ship)
+            return RayBackend(os.environ.get("RAY_ADDRESS", "").strip() or None, ship)
         return RayBackend(cluster, ship)
-
-
-def _running_cluster() -> str | None:
-    """The address of a cluster ``ray start`` started on this machine, if one is running."""
-    try:
-        from ray._private.services import find_gcs_addresses
-
-        found = find_gcs_addresses()
-    except Exception:  # noqa: BLE001 - Ray's private helper moved: start a private cluster instead
-        return None
-    return sorted(found)[0] if found else None
 
 
 # --------------------------------------------------------------------------
