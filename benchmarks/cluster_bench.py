@@ -148,8 +148,8 @@ def projection(paper: dict, node_counts=(8, 32, 128), seeds: int = 5, dwbc_steps
         f"evaluation {eval_s:.0f} s per seed (10 episodes of up to 1000 steps)",
         "tasks scheduled longest first (LPT); no start-up, data transfer or stragglers counted; datasets "
         "on a shared file system (or copied to each node once)",
-        "one_seed_per_task_h needs paper_bench to split a part's seeds into tasks (not done: today a part "
-        "trains its seeds as one batched task, batched_parts_h)",
+        "batched_parts_h: a part's seeds as one batched task (paper_bench's default); one_seed_per_task_h: "
+        "paper_bench --seeds-per-task 1",
         "ant has no measured parts: its times are taken as the other tasks' (per algorithm)",
     ]
     return out
@@ -160,7 +160,14 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="small budgets and 40 bags (a smoke run)")
     ap.add_argument("--bags", type=int, default=1000, help="small bags for the ingest figure")
     ap.add_argument("--out", type=Path, default=RESULTS / "cluster.json")
+    ap.add_argument("--projection-only", action="store_true",
+                    help="recompute only the projection (from paper.json) into the existing --out")
     args = ap.parse_args()
+    if args.projection_only:
+        result = json.loads(args.out.read_text())
+        result["projection"] = projection(json.loads((RESULTS / "paper.json").read_text()))
+        emit(result, args.out)
+        return 0
     n_bags = 40 if args.quick else args.bags
     work = Path(tempfile.mkdtemp(prefix="oil_cluster_bench_"))
     scratch = Path(tempfile.mkdtemp(prefix="oilray-"))  # short: Ray's socket paths live under it
