@@ -76,7 +76,24 @@ def _with_state(fn: Callable, item: Any) -> Any:
     return fn(_STATE["state"], item)
 
 
-class LocalBackend:
+class _Backend:
+    """What both backends share: ``with connect(...) as backend:`` closes it."""
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def map(self, fn: Callable, items: Sequence, gpus: float = 0.0) -> list:
+        """``fn(item)`` for each item, as tasks; the results in the items' order."""
+        return [self.result(t) for t in [self.submit(fn, item, gpus=gpus) for item in items]]
+
+
+class LocalBackend(_Backend):
     """A process pool of ``workers`` spawned processes (1 and ``inline``: everything runs in this process)."""
 
     name = "local"
@@ -114,9 +131,6 @@ class LocalBackend:
     def result(task: Future) -> Any:
         return task.result()
 
-    def map(self, fn: Callable, items: Sequence, gpus: float = 0.0) -> list:
-        return [self.result(t) for t in [self.submit(fn, item, gpus=gpus) for item in items]]
-
     def map_with(self, make_state: Callable, state_args: tuple, fn: Callable, items: Sequence) -> list:
         """``fn(state, item)`` for each item, in order, where each worker builds ``state =
         make_state(*state_args)`` once (a simulator, a scorer) and keeps it for its items."""
@@ -132,12 +146,6 @@ class LocalBackend:
         if self._pool is not None:
             self._pool.shutdown(cancel_futures=True)
             self._pool = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def describe(self) -> dict:
         return {"backend": "local", "workers": self.workers}
@@ -202,7 +210,7 @@ class _Channel:
         return self.stop_requested
 
 
-class RayBackend:
+class RayBackend(_Backend):
     """Tasks on a Ray cluster (one CPU each, a GPU where asked), retried when their worker dies."""
 
     name = "ray"
@@ -265,9 +273,6 @@ class RayBackend:
         except self.ray.exceptions.RayTaskError as exc:  # the task's own exception, as the pool raises it
             raise exc.as_instanceof_cause() from None
 
-    def map(self, fn: Callable, items: Sequence, gpus: float = 0.0) -> list:
-        return [self.result(t) for t in [self.submit(fn, item, gpus=gpus) for item in items]]
-
     def map_with(self, make_state: Callable, state_args: tuple, fn: Callable, items: Sequence) -> list:
         from ray.util import ActorPool
 
@@ -297,12 +302,6 @@ class RayBackend:
 
             shutil.rmtree(self._scratch, ignore_errors=True)
             self._scratch = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def describe(self) -> dict:
         return {"backend": "ray", "workers": self.workers,
