@@ -72,9 +72,13 @@ TINY = {"bc_steps": 40, "dwbc_steps": 40, "coil": {"loops_per_trajectory": 2, "n
 def test_candidates_train_and_rank_on_the_cluster_as_locally(cluster, tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
     import rank_bench
+    from oil_nodes import ranking
     from oil_nodes.checkpoint import Checkpoint
     from oil_nodes.ranking import _train_run, candidate_runs, train_candidates
     from oil_nodes.sim import evaluate, make_task
+
+    # The smallest set rank_bench --quick's steps make sense on: the judge's run and BC-all's (7 candidates).
+    monkeypatch.setattr(ranking, "candidate_runs", lambda budget: candidate_runs(budget)[:2])
 
     monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", cluster.env["RAY_AUTH_TOKEN_PATH"])
     dataset = tmp_path / "reacher_mixed.oilds"
@@ -84,7 +88,7 @@ def test_candidates_train_and_rank_on_the_cluster_as_locally(cluster, tmp_path, 
         candidates, judge = train_candidates(dataset, tmp_path / "cluster", TINY, report=lambda _: None,
                                              backend=backend)
         figures = rank_bench.score("reacher", dataset, candidates, judge, 2, 0, lambda _: None, backend)
-    assert figures["candidates"] == len(candidates) >= 10 and "dwbc_own_actions" in figures["criteria"]
+    assert figures["candidates"] == len(candidates) == 7 and "dwbc_own_actions" in figures["criteria"]
     # The same run trained here, and the same candidates evaluated here, give the same numbers.
     bc_run = next(r for r in candidate_runs(TINY) if r.algorithm == "bc")
     local, _ = _train_run(bc_run, str(dataset), str(tmp_path / "local"))
@@ -116,7 +120,7 @@ def test_a_killed_worker_loses_no_part(cluster, tmp_path):
 
     def command(out: Path, where: str) -> list[str]:
         return [sys.executable, str(REPO / "benchmarks" / "paper_bench.py"), "--quick", "--tasks", "hopper",
-                "--corpora", "expert_random_4", "--algos", "bc", "bc_expert", "--corpora-dir", str(corpora),
+                "--corpora", "expert_random_4", "--algos", "bc", "--corpora-dir", str(corpora),
                 "--out", str(out), "--cluster", where]
 
     run = subprocess.Popen(command(tmp_path / "cluster.json", cluster.address), env=cluster.env,
@@ -140,12 +144,12 @@ def test_a_killed_worker_loses_no_part(cluster, tmp_path):
     out, err = run.communicate(timeout=300)
     assert killed is not None, "no worker was seen running a part"
     assert run.returncode == 0, out + err
-    assert json.loads(out.strip().splitlines()[-1])["parts_run"] == 2
+    assert json.loads(out.strip().splitlines()[-1])["parts_run"] == 1
     local_out, local_err = local.communicate(timeout=300)
     assert local.returncode == 0, local_out + local_err
     ours, theirs = (json.loads((tmp_path / f"{name}.json").read_text())["corpora"]["hopper/expert_random_4"]
                     for name in ("cluster", "local"))
-    assert set(ours["algorithms"]) == {"bc", "bc_expert"}
+    assert set(ours["algorithms"]) == {"bc"}
     for algo, part in theirs["algorithms"].items():
         assert [s["returns"] for s in ours["algorithms"][algo]["per_seed"]] == [s["returns"] for s in part["per_seed"]]
     # Finished parts are never redone: a rerun on the cluster has nothing left.

@@ -434,7 +434,7 @@ class LocalCluster:
         import time
 
         pids = self.processes()
-        for sig, wait_s in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 5.0)):
+        for sig, wait_s in ((signal.SIGTERM, 3.0), (signal.SIGKILL, 5.0)):
             for pid in pids:
                 try:
                     os.kill(pid, sig)
