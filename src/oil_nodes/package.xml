@@ -14,6 +14,8 @@
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>tf2_msgs</exec_depend>
+  <exec_depend>trajectory_msgs</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <!-- Python libraries from PyPI (rosdep keys where they exist) -->
   <exec_depend>python3-yaml</exec_depend>

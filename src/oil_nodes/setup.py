@@ -12,6 +12,7 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", glob("config/*.yaml")),
+        ("share/" + package_name + "/config/robots", glob("config/robots/*")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -34,6 +35,17 @@ setup(
             "sim_bridge = oil_nodes.nodes.sim_bridge:main",
             "spec_check = oil_nodes.nodes.spec_check:main",
             "trainer = oil_nodes.nodes.trainer:main",
+        ],
+        # Simulated tasks (oil_nodes.sim.plugins): a user's package adds its own to this group.
+        "oil_nodes.tasks": [
+            "reacher = oil_nodes.sim.tasks:Reacher",
+            "reacher_camera = oil_nodes.sim.tasks:ReacherCamera",
+            "inverted_double_pendulum = oil_nodes.sim.tasks:InvertedDoublePendulum",
+            "hopper = oil_nodes.sim.tasks:Hopper",
+            "walker2d = oil_nodes.sim.tasks:Walker2d",
+            "halfcheetah = oil_nodes.sim.tasks:HalfCheetah",
+            "ant = oil_nodes.sim.tasks:Ant",
+            "panda_push = oil_nodes.sim.arm:PandaPush",
         ],
     },
 )

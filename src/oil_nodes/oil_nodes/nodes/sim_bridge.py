@@ -8,8 +8,14 @@ the spec's cameras (sensor_msgs/Image, and CompressedImage where the spec's
 type asks; rendered offscreen at each camera's rate_hz, see simmsgs.py),
 std_msgs/Float64 on /reward, oil_msgs/EpisodeEvent on /episode and /clock;
 takes commands on the spec's action topic (std_msgs/Float64MultiArray, clipped
-to the actuator limits). All messages of one control step carry one stamp, the
-sim time.
+to the actuator limits). A task on a robot description (any MJCF, see
+oil_nodes/sim/robot.py and docs/your-robot.md) also publishes /tf
+(tf2_msgs/TFMessage) of its named bodies, and takes commands as a forward
+command controller (Float64MultiArray) and a joint trajectory controller
+(trajectory_msgs/JointTrajectory) do; a trajectory naming a joint the robot
+lacks is refused by name, and nothing of it is applied. The task is a plugin
+of the entry point group oil_nodes.tasks (oil_nodes/sim/plugins.py). All
+messages of one control step carry one stamp, the sim time.
 
 Modes:
   lockstep  one control step per command, as fast as the policy answers
@@ -52,8 +58,9 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray
+from std_msgs.msg import Float64
 from std_srvs.srv import SetBool
+from tf2_msgs.msg import TFMessage
 
 from oil_msgs.action import Evaluate
 from oil_msgs.msg import EpisodeEvent, EvaluationResult
@@ -119,11 +126,14 @@ class SimBridge(Node):
                             for cam in task.cameras for topic, cls in camera_topics(cam).items()}
         self.reward_pub = self.create_publisher(Float64, self.spec.reward.topic if self.spec.reward else "/reward", reliable)
         self.event_pub = self.create_publisher(EpisodeEvent, self.spec.episodes.topic or "/episode", EVENT_QOS)
+        self.tf_pubs = [self.create_publisher(TFMessage, "/tf", reliable)] if task.tf_transforms() else []
         self.publishers_by_topic = {pub.topic_name: pub for pub in
                                     (self.clock_pub, self.joint_pub, self.reward_pub, *self.extra_pubs.values(),
-                                     *self.camera_pubs.values())}
+                                     *self.camera_pubs.values(), *self.tf_pubs)}
 
-        self.command_sub = self.create_subscription(Float64MultiArray, self.spec.action.topic, self.on_command, reliable)
+        self.command_subs = [
+            self.create_subscription(message_class(type_), topic, lambda msg, t=topic: self.on_command(t, msg), reliable)
+            for topic, type_ in task.command_topics().items()]
         self.create_service(ResetSim, "~/reset", self.on_reset)
         self.create_service(SetBool, "~/pause", self.on_pause)
         self.create_service(StepSim, "~/step", self.on_step)
@@ -139,8 +149,8 @@ class SimBridge(Node):
         if self.auto_reset:
             self.start_episode(None, self.auto_label, self.auto_source)
         self.get_logger().info(
-            f"task {task.name} ({task.definition.env_id}) in {self.mode} mode at {self.spec.rate_hz:g} Hz; "
-            f"commands on {self.spec.action.topic}"
+            f"task {task.name} ({task.origin}) in {self.mode} mode at {self.spec.rate_hz:g} Hz; "
+            f"commands on {', '.join(task.command_topics())}"
             + "".join(f"; camera {c.name} {c.width}x{c.height} {c.channels} every {task.camera_every(c)} step(s) "
                       f"on {', '.join(camera_topics(c))}" for c in task.cameras))
 
@@ -202,11 +212,11 @@ class SimBridge(Node):
 
     # ---- callbacks ---------------------------------------------------------------
 
-    def on_command(self, msg: Float64MultiArray) -> None:
+    def on_command(self, topic: str, msg) -> None:
         try:
-            action = self.session.task.clip_action(self.spec.action_vector(msg))
+            action = self.session.task.clip_action(self.session.task.command_vector(topic, msg))
         except (MessageError, ValueError) as exc:
-            self.get_logger().warn(f"command on {self.spec.action.topic} ignored: {exc}", throttle_duration_sec=1.0)
+            self.get_logger().error(f"command on {topic} refused: {exc}", throttle_duration_sec=1.0)
             return
         with self.lock:
             self.held_command = action
@@ -242,7 +252,7 @@ class SimBridge(Node):
         """Wait until every state and event writer has matched its wanted readers (wait_for_subscribers,
         or its topic's wait_for_readers); what is short."""
         writers = [self.clock_pub, self.joint_pub, self.reward_pub, self.event_pub, *self.extra_pubs.values(),
-                   *self.camera_pubs.values()]
+                   *self.camera_pubs.values(), *self.tf_pubs]
         wanted = {w: self.wait_for_readers.get(w.topic_name, self.wait_for_subscribers) for w in writers}
         return readers_short(wanted, self.start_timeout_s)
 

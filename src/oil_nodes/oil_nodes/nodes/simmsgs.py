@@ -15,9 +15,11 @@ named so gets no raw twin.
 
 from __future__ import annotations
 
+from geometry_msgs.msg import TransformStamped
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Float64
+from tf2_msgs.msg import TFMessage
 
 from oil_msgs.msg import EpisodeEvent
 from oil_nodes.nodes.rosmsg import message_class, set_fields, time_msg
@@ -57,11 +59,24 @@ def camera_messages(task, stamp, resend: bool = False) -> list[tuple[str, object
     return out
 
 
+def tf_message(task, stamp) -> TFMessage | None:
+    """The task's /tf bodies (a robot description's ``tf.bodies``) as one TFMessage; None if it has none."""
+    transforms = []
+    for parent, child, pos, quat in task.tf_transforms():
+        t = TransformStamped()
+        t.header.stamp, t.header.frame_id, t.child_frame_id = stamp, parent, child
+        t.transform.translation.x, t.transform.translation.y, t.transform.translation.z = (float(v) for v in pos)
+        r = t.transform.rotation
+        r.w, r.x, r.y, r.z = (float(v) for v in quat)
+        transforms.append(t)
+    return TFMessage(transforms=transforms) if transforms else None
+
+
 def state_messages(task, stamp_ns: int, reward: float | None = None, reward_topic: str = "/reward",
                    with_clock: bool = True) -> list[tuple[str, object]]:
     """(topic, message) of one control step, in publishing order: the clock, the
     reward that step earned (if given), the task's extra observation topics, the
-    camera frames due, then /joint_states last (a subscriber has a complete step
+    camera frames due, /tf (a robot description's bodies), then /joint_states last (a subscriber has a complete step
     once it arrives). ``with_clock`` False: a resend of the step."""
     stamp = time_msg(stamp_ns)
     out: list[tuple[str, object]] = []
@@ -75,6 +90,9 @@ def state_messages(task, stamp_ns: int, reward: float | None = None, reward_topi
         msg.header.stamp, msg.header.frame_id = stamp, extra.frame_id
         out.append((extra.topic, msg))
     out += camera_messages(task, stamp, resend=not with_clock)
+    tf = tf_message(task, stamp)
+    if tf is not None:
+        out.append(("/tf", tf))
     names, pos, vel, eff = task.joint_state()
     js = JointState(name=list(names), position=pos.tolist(), velocity=vel.tolist(), effort=eff.tolist())
     js.header.stamp = stamp

@@ -39,11 +39,25 @@ HISTORY = {"reacher": 30, "inverted_double_pendulum": 10, "reacher_camera": 10}
 SEED_BASE = {"mixed": 10_000, "history": 20_000}  # apart from evaluation seeds 0..999
 
 
+def _add_plugin_plan(task: str) -> None:
+    """A task plugin's ``corpora`` (plugins.CorpusPlan) into MIXED and HISTORY, or KeyError."""
+    from oil_nodes.sim.plugins import task_plugin
+
+    try:
+        own = getattr(task_plugin(task), "corpora", None)
+    except KeyError:
+        own = None
+    if own is None:
+        raise KeyError(f"no corpus plan for task {task!r}; known: {', '.join(MIXED)} and task plugins with corpora")
+    MIXED[task] = (own.labelled, own.unlabelled, dict(own.worse))
+    HISTORY[task] = own.history
+
+
 def plan(task: str, corpus: str, scale: int = 1) -> list[PlannedEpisode]:
     if corpus not in CORPORA:
         raise ValueError(f"corpus {corpus!r} is not one of {', '.join(CORPORA)}")
     if task not in MIXED:
-        raise KeyError(f"no corpus plan for task {task!r}; known: {', '.join(MIXED)}")
+        _add_plugin_plan(task)
     base = SEED_BASE[corpus]
     if corpus == "history":
         n = HISTORY[task] * scale

@@ -139,15 +139,26 @@ LEVEL_FLAWS["reacher_camera"] = LEVEL_FLAWS["reacher"]
 SKILL_PATH["reacher_camera"] = SKILL_PATH["reacher"]
 
 
+def _plugin_table(task_name: str, attribute: str) -> Any:
+    """A task plugin's own demonstrator table (``levels``, ``skill_path``, ``expert_law``),
+    or None: the built-in tasks keep theirs in this module's tables."""
+    from oil_nodes.sim.plugins import task_plugin
+
+    try:
+        return getattr(task_plugin(task_name), attribute, None) or None
+    except KeyError:
+        return None
+
+
 def skill_flaws(task_name: str, skill: float) -> Flaws:
     """The flaws at ``skill`` in [0, 1], interpolated linearly along
-    ``SKILL_PATH[task]`` (0 about random, 1 the expert)."""
+    ``SKILL_PATH[task]`` (or the plugin's ``skill_path``; 0 about random, 1 the expert)."""
     skill = float(skill)
     if not 0.0 <= skill <= 1.0:
         raise ValueError(f"skill must be in [0, 1], got {skill}")
-    if task_name not in SKILL_PATH:
+    path = SKILL_PATH.get(task_name) or _plugin_table(task_name, "skill_path")
+    if not path:
         raise KeyError(f"no skill path for task {task_name!r}; known: {', '.join(sorted(SKILL_PATH))}")
-    path = SKILL_PATH[task_name]
     for (s0, f0), (s1, f1) in zip(path, path[1:]):
         if s0 <= skill <= s1:
             w = (skill - s0) / (s1 - s0)
@@ -164,7 +175,8 @@ def skill_flaws(task_name: str, skill: float) -> Flaws:
 
 def level_flaws(task_name: str, level: str) -> Flaws:
     """The flaws of a named level, or of ``"skill:<s>"``."""
-    if task_name not in LEVEL_FLAWS:
+    levels = LEVEL_FLAWS.get(task_name) or _plugin_table(task_name, "levels")
+    if not levels:
         raise KeyError(f"no demonstrator for task {task_name!r}; known: {', '.join(sorted(LEVEL_FLAWS))}")
     if level.startswith("skill:"):
         try:
@@ -172,11 +184,9 @@ def level_flaws(task_name: str, level: str) -> Flaws:
         except ValueError:
             raise ValueError(f"level {level!r}: expected skill:<number in [0, 1]>") from None
         return skill_flaws(task_name, s)
-    if level not in LEVEL_FLAWS[task_name]:
-        raise KeyError(
-            f"unknown level {level!r} for {task_name}; known: {', '.join(LEVEL_FLAWS[task_name])} or skill:<0..1>"
-        )
-    return LEVEL_FLAWS[task_name][level]
+    if level not in levels:
+        raise KeyError(f"unknown level {level!r} for {task_name}; known: {', '.join(levels)} or skill:<0..1>")
+    return levels[level]
 
 
 # --------------------------------------------------------------------------
@@ -364,9 +374,13 @@ def _design(task_name: str) -> tuple[Any, TaskSpec, np.ndarray, np.ndarray]:
     spec it acts on (a camera task's: the privileged ``expert_spec``)."""
     from oil_nodes.sim.tasks import expert_config, make_task
 
+    law_class = EXPERT_LAWS.get(task_name) or _plugin_table(task_name, "expert_law")
+    if law_class is None:
+        raise KeyError(f"no expert for task {task_name!r}; known: {', '.join(sorted(EXPERT_LAWS))} "
+                       f"and task plugins with an expert_law")
     task = make_task(task_name, expert_config(task_name))
     try:
-        law = EXPERT_LAWS[task_name](task)
+        law = law_class(task)
         return law, task.spec, task.action_low.copy(), task.action_high.copy()
     finally:
         task.close()

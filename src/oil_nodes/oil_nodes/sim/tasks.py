@@ -342,14 +342,25 @@ def camera_every(spec: TaskSpec, cam: Any) -> int:
 
 def expert_config(name: str) -> Path:
     """The spec YAML the demonstrators of ``name`` act on (its own, or the privileged ``expert_spec``)."""
-    return config_path((TASKS[name].expert_spec if name in TASKS else "") or name)
+    from oil_nodes.sim.plugins import task_plugin
+
+    return task_plugin(name).expert_spec_path()
 
 
-def make_task(name: str, spec: TaskSpec | str | Path | None = None) -> "SimTask":
-    """Build the task ``name`` of ``TASKS`` (spec: its YAML in config/ unless given)."""
-    if name not in TASKS:
-        raise KeyError(f"unknown task {name!r}; known tasks: {', '.join(sorted(TASKS))}")
-    return SimTask(TASKS[name], spec)
+def task_config(name: str) -> Path:
+    """The spec YAML of task ``name`` (a built-in's in config/, a plugin's beside its module)."""
+    from oil_nodes.sim.plugins import task_plugin
+
+    return task_plugin(name).spec_path()
+
+
+def make_task(name: str, spec: TaskSpec | str | Path | None = None) -> "TaskBase":
+    """Build the task ``name``: a plugin of the ``oil_nodes.tasks`` entry point group
+    (the rows of ``TASKS`` are the built-in ones; see ``oil_nodes.sim.plugins``).
+    ``spec``: the task's own spec YAML unless given."""
+    from oil_nodes.sim.plugins import task_plugin
+
+    return task_plugin(name).make(spec)
 
 
 # --------------------------------------------------------------------------
@@ -361,6 +372,7 @@ class StepResult:
     reward: float
     terminated: bool  # the task ended it (the pendulum fell)
     truncated: bool  # max_episode_steps reached
+    success: bool = False  # the task's goal is met (tasks with a success test: the arm's push)
 
 
 def _message(fields: Mapping[str, Any], **top: Any) -> SimpleNamespace:
@@ -377,76 +389,27 @@ def _message(fields: Mapping[str, Any], **top: Any) -> SimpleNamespace:
     return msg
 
 
-class SimTask:
-    """One MuJoCo task; see the module docstring."""
+class TaskBase:
+    """What every task exposes to the bridge, the demonstrators and the evaluator, given
+    that a subclass sets: ``name``, ``spec``, ``model``, ``data``, ``timestep``,
+    ``frame_skip``, ``dt``, ``max_episode_steps``, ``joint_names`` with ``_qpos_idx`` and
+    ``_dof_idx``, ``action_low``/``action_high``, ``random_return``/``expert_return``,
+    ``extra_topics`` (``ExtraTopic`` rows, read from ``_extras_source``: an object with
+    ``model`` and ``data``), ``camera_views`` (``SimCamera`` rows) and ``_physics_steps``;
+    and implements ``reset(seed)`` and ``step(action)``."""
 
-    def __init__(self, definition: TaskDef, spec: TaskSpec | str | Path | None = None):
-        import gymnasium  # noqa: F401  (registers the MuJoCo envs)
-        import mujoco
-
-        self.definition = definition
-        self.name = definition.name
-        self.max_episode_steps = definition.max_episode_steps
-        self.env = gymnasium.make(definition.env_id, **dict(definition.env_kwargs)).unwrapped
-        self.model = self.env.model
-        self.data = self.env.data
-        self.frame_skip = int(self.env.frame_skip)
-        self.timestep = float(self.model.opt.timestep)
-        self.dt = self.timestep * self.frame_skip
-        self._timestep_ns = int(round(self.timestep * 1e9))
-
-        m = self.model
-        jname = lambda j: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j)  # noqa: E731
-        hidden = set(definition.hidden_joints)
-        unknown = hidden - {jname(j) for j in range(m.njnt)}
-        if unknown:
-            raise ValueError(f"task {self.name}: hidden joints {sorted(unknown)} not in the model")
-        joints = [j for j in range(m.njnt) if jname(j) not in hidden]
-        for j in joints:
-            if int(m.jnt_type[j]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
-                raise ValueError(f"task {self.name}: joint {jname(j)} is not a hinge or slide")
-        self.joint_names: tuple[str, ...] = tuple(jname(j) for j in joints)
-        self._qpos_idx = np.array([m.jnt_qposadr[j] for j in joints], dtype=int)
-        self._dof_idx = np.array([m.jnt_dofadr[j] for j in joints], dtype=int)
-
-        # Actuators: one per actuated joint, in model order.
-        self.actuated_joints: tuple[str, ...] = tuple(
-            jname(int(m.actuator_trnid[a, 0])) for a in range(m.nu)
-        )
-        self.ctrl_low = m.actuator_ctrlrange[:, 0].copy()
-        self.ctrl_high = m.actuator_ctrlrange[:, 1].copy()
-
-        self.spec = spec if isinstance(spec, TaskSpec) else TaskSpec.load(spec or config_path(self.name))
-        self._check_spec()
-        # The spec's action order -> the model's actuator order.
-        order = list(self.spec.action.joints)
-        self._ctrl_from_action = np.array([order.index(j) for j in self.actuated_joints], dtype=int)
-        self.action_low = np.array([self.ctrl_low[self.actuated_joints.index(j)] for j in order])
-        self.action_high = np.array([self.ctrl_high[self.actuated_joints.index(j)] for j in order])
-
-        self._physics_steps = 0  # since construction: the clock
-        self.steps = 0  # control steps in this episode
-        self.episode_return = 0.0
-        self.seed: int | None = None
-        self.done = True  # no episode until reset()
-        self.last_action = np.zeros(self.spec.action_dim)
-        self._renderer: FrameRenderer | None = None  # made on the first frame (a GL context)
+    _renderer: FrameRenderer | None = None  # made on the first frame (a GL context)
+    camera_views: tuple[SimCamera, ...] = ()
 
     # ---- checks ---------------------------------------------------------
 
     def _check_spec(self) -> None:
+        """The spec against the model: rate, published topics and types, joints, action limits."""
         s, where = self.spec, f"task {self.name}: spec {self.spec.task!r}"
         if not math.isclose(s.rate_hz, 1.0 / self.dt, rel_tol=1e-9):
             raise ValueError(f"{where}: rate_hz {s.rate_hz} != 1/dt = {1.0 / self.dt} of the model")
-        published = {"/joint_states": JOINT_STATE, **{e.topic: e.type for e in self.definition.extras}}
-        known = {c.name for c in self.definition.cameras}
-        for cam in self.cameras:
-            if cam.name not in known:
-                raise ValueError(f"{where}: camera {cam.name!r} is not one of the task's cameras "
-                                 f"({', '.join(sorted(known)) or 'it has none'})")
-            if cam.rate_hz is not None and cam.rate_hz > s.rate_hz * (1 + 1e-9):
-                raise ValueError(f"{where}: camera {cam.name} rate_hz {cam.rate_hz:g} is above the control rate "
-                                 f"{s.rate_hz:g} (a frame is rendered at most once per control step)")
+        published = {"/joint_states": JOINT_STATE, **{e.topic: e.type for e in self.extra_topics}}
+        self._check_cameras(where)
         for src in s.observation:
             if src.topic not in published:
                 raise ValueError(
@@ -488,40 +451,18 @@ class SimTask:
         sec, nanosec = divmod(self.sim_time_ns, 1_000_000_000)
         return SimpleNamespace(sec=int(sec), nanosec=int(nanosec))
 
-    # ---- episodes ---------------------------------------------------------
+    def command_topics(self) -> dict[str, str]:
+        """topic -> message type of the command interfaces sim_bridge subscribes to: the spec's action topic."""
+        return {self.spec.action.topic: self.spec.action.type}
 
-    def reset(self, seed: int) -> None:
-        """Start an episode; the same seed gives the same episode, bit for bit."""
-        seed = int(seed)
-        self.env.reset(seed=seed)  # mj_resetData + the env's seeded initial state
-        self.seed = seed
-        self.steps = 0
-        self.episode_return = 0.0
-        self.done = False
-        self.last_action = np.zeros(self.spec.action_dim)
+    def command_vector(self, topic: str, msg: Any) -> np.ndarray:
+        """A command message as the action vector (spec order); MessageError if it does not fit."""
+        return self.spec.action_vector(msg)
 
     def clip_action(self, action: Any) -> np.ndarray:
         a = checked_vector(action, self.spec.action_dim,
                            f"task {self.name}: action for joints {list(self.spec.action.joints)}")
         return np.clip(a, self.action_low, self.action_high)
-
-    def step(self, action: Any) -> StepResult:
-        """One control step (``frame_skip`` physics steps) with ``action``
-        (spec order), clipped to the actuator limits."""
-        if self.done:
-            raise RuntimeError(f"task {self.name}: no episode running; call reset(seed) first")
-        a = self.clip_action(action)
-        ctrl = a[self._ctrl_from_action]
-        _, reward, terminated, _, _ = self.env.step(ctrl)
-        self._physics_steps += self.frame_skip
-        self.steps += 1
-        self.last_action = a
-        reward = float(reward)
-        self.episode_return += reward
-        terminated = bool(terminated)
-        truncated = not terminated and self.steps >= self.max_episode_steps
-        self.done = terminated or truncated
-        return StepResult(reward, terminated, truncated)
 
     # ---- what the robot publishes ------------------------------------------
 
@@ -538,11 +479,12 @@ class SimTask:
 
     def extra_messages(self) -> dict[str, dict[str, float]]:
         """topic -> {field path: value} for the task's extra observation topics."""
-        return {e.topic: e.read(self.env) for e in self.definition.extras}
+        return {e.topic: e.read(self._extras_source) for e in self.extra_topics}
 
-    @property
-    def extra_topics(self) -> tuple[ExtraTopic, ...]:
-        return self.definition.extras
+    def tf_transforms(self) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
+        """(parent frame, child frame, position, quaternion w x y z) of each body the
+        task puts on /tf; none here (the robot description names them, ``robot.py``)."""
+        return []
 
     def latest_messages(self) -> dict[str, SimpleNamespace]:
         """topic -> message-like object, with the attributes of the ROS message
@@ -558,9 +500,9 @@ class SimTask:
                 effort=eff.tolist(),
             )
         }
-        for e in self.definition.extras:
+        for e in self.extra_topics:
             out[e.topic] = _message(
-                e.read(self.env), header=SimpleNamespace(stamp=stamp, frame_id=e.frame_id)
+                e.read(self._extras_source), header=SimpleNamespace(stamp=stamp, frame_id=e.frame_id)
             )
         return out
 
@@ -581,8 +523,118 @@ class SimTask:
     def render(self, cam: Any) -> np.ndarray:
         """The frame ``cam`` (a spec camera) sees now: cam.shape, cam.dtype, RGB channel order."""
         if self._renderer is None:
-            self._renderer = FrameRenderer(self.model, self.data, self.definition.cameras)
+            self._renderer = FrameRenderer(self.model, self.data, self.camera_views)
         return self._renderer.render(cam.name, cam.height, cam.width, cam.channels)
+
+    def _check_cameras(self, where: str) -> None:
+        known = {c.name for c in self.camera_views}
+        for cam in self.cameras:
+            if cam.name not in known:
+                raise ValueError(f"{where}: camera {cam.name!r} is not one of the task's cameras "
+                                 f"({', '.join(sorted(known)) or 'it has none'})")
+            if cam.rate_hz is not None and cam.rate_hz > self.spec.rate_hz * (1 + 1e-9):
+                raise ValueError(f"{where}: camera {cam.name} rate_hz {cam.rate_hz:g} is above the control rate "
+                                 f"{self.spec.rate_hz:g} (a frame is rendered at most once per control step)")
+
+    # ---- scores -------------------------------------------------------------
+
+    def normalized_score(self, ret: float) -> float:
+        """100 * (ret - random) / (expert - random): 0 random, 100 the expert."""
+        r, e = self.random_return, self.expert_return
+        return 100.0 * (float(ret) - r) / (e - r)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class SimTask(TaskBase):
+    """One gymnasium MuJoCo task; see the module docstring."""
+
+    def __init__(self, definition: TaskDef, spec: TaskSpec | str | Path | None = None):
+        import gymnasium  # noqa: F401  (registers the MuJoCo envs)
+        import mujoco
+
+        self.definition = definition
+        self.name = definition.name
+        self.max_episode_steps = definition.max_episode_steps
+        self.env = gymnasium.make(definition.env_id, **dict(definition.env_kwargs)).unwrapped
+        self.model = self.env.model
+        self.data = self.env.data
+        self.frame_skip = int(self.env.frame_skip)
+        self.timestep = float(self.model.opt.timestep)
+        self.dt = self.timestep * self.frame_skip
+        self._timestep_ns = int(round(self.timestep * 1e9))
+
+        m = self.model
+        jname = lambda j: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j)  # noqa: E731
+        hidden = set(definition.hidden_joints)
+        unknown = hidden - {jname(j) for j in range(m.njnt)}
+        if unknown:
+            raise ValueError(f"task {self.name}: hidden joints {sorted(unknown)} not in the model")
+        joints = [j for j in range(m.njnt) if jname(j) not in hidden]
+        for j in joints:
+            if int(m.jnt_type[j]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+                raise ValueError(f"task {self.name}: joint {jname(j)} is not a hinge or slide")
+        self.joint_names: tuple[str, ...] = tuple(jname(j) for j in joints)
+        self._qpos_idx = np.array([m.jnt_qposadr[j] for j in joints], dtype=int)
+        self._dof_idx = np.array([m.jnt_dofadr[j] for j in joints], dtype=int)
+
+        # Actuators: one per actuated joint, in model order.
+        self.actuated_joints: tuple[str, ...] = tuple(
+            jname(int(m.actuator_trnid[a, 0])) for a in range(m.nu)
+        )
+        self.ctrl_low = m.actuator_ctrlrange[:, 0].copy()
+        self.ctrl_high = m.actuator_ctrlrange[:, 1].copy()
+
+        self.extra_topics: tuple[ExtraTopic, ...] = definition.extras
+        self._extras_source = self.env  # what the ExtraTopic readers get (model, data)
+        self.camera_views = definition.cameras
+        self.spec = spec if isinstance(spec, TaskSpec) else TaskSpec.load(spec or config_path(self.name))
+        self._check_spec()
+        # The spec's action order -> the model's actuator order.
+        order = list(self.spec.action.joints)
+        self._ctrl_from_action = np.array([order.index(j) for j in self.actuated_joints], dtype=int)
+        self.action_low = np.array([self.ctrl_low[self.actuated_joints.index(j)] for j in order])
+        self.action_high = np.array([self.ctrl_high[self.actuated_joints.index(j)] for j in order])
+
+        self._physics_steps = 0  # since construction: the clock
+        self.steps = 0  # control steps in this episode
+        self.episode_return = 0.0
+        self.seed: int | None = None
+        self.done = True  # no episode until reset()
+        self.last_action = np.zeros(self.spec.action_dim)
+
+    # ---- episodes ---------------------------------------------------------
+
+    def reset(self, seed: int) -> None:
+        """Start an episode; the same seed gives the same episode, bit for bit."""
+        seed = int(seed)
+        self.env.reset(seed=seed)  # mj_resetData + the env's seeded initial state
+        self.seed = seed
+        self.steps = 0
+        self.episode_return = 0.0
+        self.done = False
+        self.last_action = np.zeros(self.spec.action_dim)
+
+    def step(self, action: Any) -> StepResult:
+        """One control step (``frame_skip`` physics steps) with ``action``
+        (spec order), clipped to the actuator limits."""
+        if self.done:
+            raise RuntimeError(f"task {self.name}: no episode running; call reset(seed) first")
+        a = self.clip_action(action)
+        ctrl = a[self._ctrl_from_action]
+        _, reward, terminated, _, _ = self.env.step(ctrl)
+        self._physics_steps += self.frame_skip
+        self.steps += 1
+        self.last_action = a
+        reward = float(reward)
+        self.episode_return += reward
+        terminated = bool(terminated)
+        truncated = not terminated and self.steps >= self.max_episode_steps
+        self.done = terminated or truncated
+        return StepResult(reward, terminated, truncated)
 
     # ---- scores -------------------------------------------------------------
 
@@ -594,15 +646,49 @@ class SimTask:
     def expert_return(self) -> float:
         return self.definition.expert_return
 
-    def normalized_score(self, ret: float) -> float:
-        """100 * (ret - random) / (expert - random): 0 random, 100 the expert."""
-        return normalized_score(self.definition, ret)
-
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        super().close()
         self.env.close()
+
+    @property
+    def origin(self) -> str:
+        """Where the model comes from, for logs."""
+        return self.definition.env_id
 
     def __repr__(self) -> str:
         return f"SimTask({self.name!r}, {self.definition.env_id}, dt={self.dt}, joints={list(self.joint_names)})"
+
+
+# --------------------------------------------------------------------------
+# The built-in tasks as plugins (registered in setup.py, group oil_nodes.tasks):
+# each is its row of TASKS.
+
+from oil_nodes.sim.plugins import GymnasiumTask  # noqa: E402
+
+
+class Reacher(GymnasiumTask):
+    name = "reacher"
+
+
+class ReacherCamera(GymnasiumTask):
+    name = "reacher_camera"
+
+
+class InvertedDoublePendulum(GymnasiumTask):
+    name = "inverted_double_pendulum"
+
+
+class Hopper(GymnasiumTask):
+    name = "hopper"
+
+
+class Walker2d(GymnasiumTask):
+    name = "walker2d"
+
+
+class HalfCheetah(GymnasiumTask):
+    name = "halfcheetah"
+
+
+class Ant(GymnasiumTask):
+    name = "ant"
