@@ -1,5 +1,5 @@
 <!-- The Franka Panda of gymnasium-robotics (its kitchen assets, Apache-2.0, from
-     vikashplus/franka), used in place: package:// is resolved by oil_nodes.sim.robot.
+     vikashplus/franka), used in place: oil_nodes.sim.robot resolves the package URIs.
      This file adds only a base pose, a light and a table top at z = 0. -->
 <mujoco model="panda">
   <include file="package://gymnasium_robotics/envs/assets/kitchen_franka/franka_assets/assets.xml"/>

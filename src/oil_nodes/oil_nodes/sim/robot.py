@@ -457,6 +457,9 @@ class RobotSim(TaskBase):
         self.data.ctrl[self._ctrl_idx] = a[self._ctrl_from_action]
         for _ in range(self.frame_skip):
             mujoco.mj_step(self.model, self.data)
+        # mj_step leaves body poses at the start of its last step: bring them to the new
+        # qpos, so /tf, the extra topics and the reward see the state JointState reports.
+        mujoco.mj_kinematics(self.model, self.data)
         self._physics_steps += self.frame_skip
         self.steps += 1
         self.last_action = a
