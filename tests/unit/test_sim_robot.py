@@ -7,14 +7,12 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
 from conftest import REPO
-
 from oil_nodes.sim import evaluate, make_demonstrator, make_task, random_policy
 from oil_nodes.sim.arm import ARM_JOINTS, PandaPush
 from oil_nodes.sim.evaluate import run_episode
 from oil_nodes.sim.plugins import BUILTIN, GymnasiumTask, task_names, task_plugin
-from oil_nodes.sim.robot import CommandError, RobotDescriptionError, load_robot
+from oil_nodes.sim.robot import CommandError, RobotDescriptionError
 from oil_nodes.sim.tasks import TASKS
 from user_task_package import write_user_package
 
@@ -68,7 +66,7 @@ def test_a_task_registered_twice_is_an_error_naming_both(user_package):
 def test_trajectory_commands_are_checked_by_joint_name(user_package):
     task = make_task("slider_reach")
     point = SimpleNamespace(positions=[0.1, 0.2], velocities=[], effort=[])
-    traj = lambda names: SimpleNamespace(joint_names=names, points=[point])  # noqa: E731
+    traj = lambda names: SimpleNamespace(joint_names=names, points=[point])
     np.testing.assert_array_equal(task.command_vector("/slider/joint_trajectory", traj(["wrist", "slide"])),
                                   [0.2, 0.1])  # by name, into the spec's order
     with pytest.raises(CommandError, match=r"\['elbow'\] are not joints this robot commands"):
@@ -102,7 +100,6 @@ def test_a_bad_robot_description_names_the_file_and_key(user_package, edit, matc
 
 def test_panda_joint_state_follows_the_mjcf_and_the_mjcf_is_the_packages():
     import mujoco
-
     from oil_nodes.sim.robot import resolve_package_uris
 
     task = make_task("panda_push")

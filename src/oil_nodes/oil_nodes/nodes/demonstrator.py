@@ -21,7 +21,6 @@ from __future__ import annotations
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from std_msgs.msg import Float64MultiArray
 
 from oil_msgs.msg import EpisodeEvent
 from oil_nodes.nodes.rosmsg import message_class, readers_short
@@ -29,7 +28,7 @@ from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import ObservationAssembler
 from oil_nodes.sim.paper_corpora import make_actor
 from oil_nodes.sim.tasks import expert_config
-from oil_nodes.spec import TaskSpec
+from oil_nodes.spec import JOINT_TRAJECTORY_POINT, TaskSpec
 
 
 class DemonstratorNode(Node):
@@ -56,7 +55,10 @@ class DemonstratorNode(Node):
         for src in self.spec.observation:
             self.create_subscription(message_class(src.type), src.topic,
                                      lambda msg, topic=src.topic: self.on_observation(topic, msg), reliable)
-        self.command_pub = self.create_publisher(Float64MultiArray, self.spec.action.topic, reliable)
+        # The spec's command type: Float64MultiArray, or a JointTrajectory of one point (the arm's).
+        self.command_class = message_class(self.spec.action.type)
+        self.point_class = message_class(JOINT_TRAJECTORY_POINT) if self.spec.action.point_field else None
+        self.command_pub = self.create_publisher(self.command_class, self.spec.action.topic, reliable)
         # Before the node spins, so that no reader misses a command; states that come meanwhile wait in the queue.
         short = readers_short({self.command_pub: int(p("wait_for_subscribers"))}, 60.0)
         if short:
@@ -86,7 +88,7 @@ class DemonstratorNode(Node):
         obs = self.assembler.add(topic, msg, self.get_clock().now().nanoseconds)
         if obs is not None:
             action = self.demonstrator.act(obs.vector)
-            self.command_pub.publish(self.spec.action_message(action, Float64MultiArray))
+            self.command_pub.publish(self.spec.action_message(action, self.command_class, self.point_class))
             if self.command_pub.get_subscription_count() == 0:
                 self.assembler.emit_again()  # the command is lost: answer the state's resent copy
 

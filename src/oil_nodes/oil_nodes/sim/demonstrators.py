@@ -150,6 +150,11 @@ def _plugin_table(task_name: str, attribute: str) -> Any:
         return None
 
 
+def has_demonstrators(task_name: str) -> bool:
+    """Whether ``task_name`` has a scripted expert and levels (a built-in table's, or its plugin's)."""
+    return task_name in LEVEL_FLAWS or bool(_plugin_table(task_name, "levels"))
+
+
 def skill_flaws(task_name: str, skill: float) -> Flaws:
     """The flaws at ``skill`` in [0, 1], interpolated linearly along
     ``SKILL_PATH[task]`` (or the plugin's ``skill_path``; 0 about random, 1 the expert)."""

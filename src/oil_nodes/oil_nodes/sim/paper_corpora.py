@@ -61,7 +61,6 @@ import numpy as np
 
 from oil_nodes.sim.corpora import PlannedEpisode
 from oil_nodes.sim.evaluate import EpisodeResult, random_policy, run_episode
-from oil_nodes.sim.tasks import BUNDLED
 
 LEARNER = {"hopper": "hopper_sac", "walker2d": "walker2d_sac", "halfcheetah": "halfcheetah_sac", "ant": "ant"}
 HISTORY_LEARNER = {task: f"{task}_history" for task in LEARNER}  # benchmarks/learners.py's recording learners
@@ -212,9 +211,9 @@ def make_actor(task_name: str, level: str, spec: Any, seed: int = 0, snapshots: 
         if snapshots is None:
             raise ValueError(f"level {level!r}: no snapshots directory given")
         return load_snapshot(Path(snapshots) / level.partition(":")[2], spec=spec).act_fn(stochastic=True, seed=seed)
-    if task_name in BUNDLED:  # an analytic demonstrator's level (its own "random" among them)
-        from oil_nodes.sim.demonstrators import make_demonstrator
+    from oil_nodes.sim.demonstrators import has_demonstrators, make_demonstrator
 
+    if has_demonstrators(task_name):  # a scripted demonstrator's level (its own "random" among them)
         return make_demonstrator(task_name, level, seed)
     if level == "random":
         box = SimpleNamespace(action_low=np.asarray(spec.action.low, dtype=np.float64),

@@ -40,9 +40,10 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -337,7 +338,7 @@ class RobotSim(TaskBase):
             raise RobotDescriptionError(f"{where}: tf.bodies: {unknown} not in the MJCF's bodies")
         self._tf_ids = np.array([body_names.index(b) for b in robot.tf_bodies], dtype=int)
         # Each body's parent on /tf: its nearest ancestor among the named bodies, else the frame (a tree, as tf2 wants).
-        named = set(int(b) for b in self._tf_ids)
+        named = {int(b) for b in self._tf_ids}
         self._tf_parents = []
         for b in self._tf_ids:
             p = int(m.body_parentid[b])
