@@ -31,7 +31,9 @@ from oil_nodes.nodes.clients import SimClient, set_parameter
 from oil_nodes.nodes.rosmsg import EVENT_QOS
 from oil_nodes.nodes.simmsgs import camera_topics
 from oil_nodes.sim.corpora import CORPORA, PlannedEpisode, plan
-from oil_nodes.sim.tasks import BUNDLED, TASKS, camera_every, config_path, expert_config, normalized_score
+from oil_nodes.sim.demonstrators import has_demonstrators
+from oil_nodes.sim.plugins import task_names, task_plugin
+from oil_nodes.sim.tasks import BUNDLED, camera_every, config_path, expert_config
 from oil_nodes.spec import TaskSpec
 
 STORAGE_SUFFIX = {"mcap": "mcap", "sqlite3": "db3"}
@@ -66,7 +68,7 @@ def episode_row(task: str, episode: int, seed: int, level: str, label: str, step
                 outcome: str) -> dict:
     """One episode of a bag's manifest (``<name>.json``)."""
     return {"episode": int(episode), "seed": int(seed), "level": level, "label": label, "steps": int(steps),
-            "return": float(episode_return), "normalized": round(float(normalized_score(TASKS[task], episode_return)), 3),
+            "return": float(episode_return), "normalized": round(float(task_plugin(task).normalized_score(episode_return)), 3),
             "outcome": outcome}
 
 
@@ -167,7 +169,8 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="collect", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", action="append", choices=BUNDLED, help="task(s) with demonstrators; default: all of them")
+    parser.add_argument("--task", action="append", choices=[t for t in task_names() if has_demonstrators(t)],
+                        help=f"task(s) with demonstrators; default: {', '.join(BUNDLED)}")
     parser.add_argument("--corpus", action="append", choices=CORPORA, help="corpus kind(s); default: all")
     parser.add_argument("--scale", type=int, default=1, help="episode count multiplier (1: the bundled corpora)")
     parser.add_argument("--out", type=Path, default=Path("bags"))

@@ -90,9 +90,10 @@ class PandaPush(RobotTask):
         (0.8, Flaws(bias=0.03, gain=0.8, noise=0.006)),
         (1.0, Flaws()),
     )
-    corpora = CorpusPlan(labelled=3, unlabelled=3,
-                         worse={"biased": 4, "slow": 4, "noisy": 3, "delayed": 3, "failing": 3, "random": 2},
-                         history=20)
+    # Small enough for bags/ (mcap, zstd); `--scale 10` for training-sized ones in out/.
+    corpora = CorpusPlan(labelled=2, unlabelled=2,
+                         worse={"biased": 3, "slow": 3, "noisy": 3, "delayed": 2, "failing": 2, "random": 2},
+                         history=12)
 
     @classmethod
     def spec_path(cls) -> Path:

@@ -78,6 +78,17 @@ class TaskPlugin:
         """The spec the demonstrators act on (the task's own unless privileged)."""
         return cls.spec_path()
 
+    @classmethod
+    def reference_returns(cls) -> tuple[float, float]:
+        """(random, expert) returns: the 0 and 100 of the normalized score."""
+        raise NotImplementedError
+
+    @classmethod
+    def normalized_score(cls, ret: float) -> float:
+        """100 * (ret - random) / (expert - random), without building the task."""
+        r, e = cls.reference_returns()
+        return 100.0 * (float(ret) - r) / (e - r)
+
 
 class GymnasiumTask(TaskPlugin):
     """A built-in task: one row of ``tasks.TASKS`` (its ``name``)."""
@@ -99,6 +110,12 @@ class GymnasiumTask(TaskPlugin):
         from oil_nodes.sim.tasks import TASKS, config_path
 
         return config_path(TASKS[cls.name].expert_spec or cls.name)
+
+    @classmethod
+    def reference_returns(cls) -> tuple[float, float]:
+        from oil_nodes.sim.tasks import TASKS
+
+        return TASKS[cls.name].random_return, TASKS[cls.name].expert_return
 
 
 @dataclass(frozen=True)
@@ -162,6 +179,10 @@ class RobotTask(TaskPlugin):
         if not path.is_file():
             raise FileNotFoundError(f"task {cls.name}: {relative!r} not found (looked at {path})")
         return path
+
+    @classmethod
+    def reference_returns(cls) -> tuple[float, float]:
+        return float(cls.random_return), float(cls.expert_return)
 
     @classmethod
     def spec_path(cls) -> Path:
