@@ -252,8 +252,10 @@ class SimBridge(Node):
         """Wait until every state and event writer has matched its wanted readers (wait_for_subscribers,
         or its topic's wait_for_readers); what is short."""
         writers = [self.clock_pub, self.joint_pub, self.reward_pub, self.event_pub, *self.extra_pubs.values(),
-                   *self.camera_pubs.values(), *self.tf_pubs]
+                   *self.camera_pubs.values()]
         wanted = {w: self.wait_for_readers.get(w.topic_name, self.wait_for_subscribers) for w in writers}
+        # /tf is for whoever listens (a recorder of the spec's topics does not): waited for only where named.
+        wanted.update({w: self.wait_for_readers.get(w.topic_name, 0) for w in self.tf_pubs})
         return readers_short(wanted, self.start_timeout_s)
 
     def on_pause(self, request: SetBool.Request, response: SetBool.Response):

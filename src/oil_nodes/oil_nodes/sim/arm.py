@@ -158,6 +158,7 @@ class PushLaw:
     BEHIND = BLOCK_HALF + 0.03  # where the fingertip starts a push, behind the block's centre
     SPEED = 0.30  # m/s of the fingertip
     LEAD = 3.0  # servo target ahead of the IK step: the joints' damping makes the servo lag
+    DAMPING = 1e-4 * np.eye(6)  # lambda^2 of the damped least squares
 
     def __init__(self, task: Any):
         import mujoco
@@ -173,6 +174,7 @@ class PushLaw:
         self.qadr = np.array([self.model.joint(j).qposadr[0] for j in ARM_JOINTS])
         self.dadr = np.array([self.model.joint(j).dofadr[0] for j in ARM_JOINTS])
         self.site = self.model.site(TIP).id
+        self.jacp, self.jacr = np.zeros((3, self.model.nv)), np.zeros((3, self.model.nv))
         # Pointing straight down, fingers across the push: the home pose's orientation.
         self.data.qpos[self.qadr] = HOME
         mujoco.mj_kinematics(self.model, self.data)
@@ -210,7 +212,7 @@ class PushLaw:
         m, d = self.model, self.data
         d.qpos[self.qadr] = q
         mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
+        mujoco.mj_comPos(m, d)  # the Jacobian needs the bodies' com frames
         tip = d.site_xpos[self.site].copy()
         step = self.target(tip, block, goal) - tip
         limit = self.SPEED * self.dt * flaws.gain
@@ -219,15 +221,13 @@ class PushLaw:
             step *= limit / norm
         R = d.site_xmat[self.site].reshape(3, 3)
         rot_err = 0.5 * np.cross(R.T, self.R_home.T).sum(axis=0)  # small-angle rotation to the home orientation
-        jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        mujoco.mj_jacSite(m, d, jacp, jacr, self.site)
-        J = np.vstack([jacp[:, self.dadr], jacr[:, self.dadr]])
+        mujoco.mj_jacSite(m, d, self.jacp, self.jacr, self.site)
+        J = np.vstack([self.jacp[:, self.dadr], self.jacr[:, self.dadr]])
         err = np.concatenate([step, 0.5 * rot_err])
-        lam = 1e-2
-        dq = J.T @ np.linalg.solve(J @ J.T + lam**2 * np.eye(6), err)
-        # Null space: drift toward the home posture (keeps the elbow where it belongs).
-        pinv = J.T @ np.linalg.inv(J @ J.T + lam**2 * np.eye(6))
-        dq += (np.eye(7) - pinv @ J) @ (0.05 * (HOME - q))
+        # Damped least squares, with a drift toward the home posture in the null space (keeps the
+        # elbow where it belongs): dq = z + J^T (J J^T + l^2 I)^-1 (err - J z), one 6x6 solve.
+        z = 0.05 * (HOME - q)
+        dq = z + J.T @ np.linalg.solve(J @ J.T + self.DAMPING, err - J @ z)
         return (q + self.LEAD * dq)[self.out]
 
 

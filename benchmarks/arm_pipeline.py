@@ -1,0 +1,131 @@
+#!/usr/bin/env python3
+"""The whole pipeline on the arm (task panda_push, the Franka Panda pushing a block), and
+the algorithms' success rates over seeds.
+
+1. Record the corpora over DDS (``collect``: sim_bridge, the graded demonstrators and a
+   recorder as separate processes): the mixed corpus (a few labelled expert episodes,
+   DWBC's setting) and the learning-history one (COIL's), ``--scale`` times the bundled
+   plan, into ``<out>/bags`` (mcap). ``--bags DIR`` takes recorded ones instead.
+2. Ingest each through the task spec (config/panda_push.yaml).
+3. Train, every seed of ``--seeds`` batched in one run: BC on all the mixed data, DWBC
+   on the mixed data, BC on its expert-labelled episodes, COIL on the history corpus.
+4. Serve each checkpoint through ``policy_server`` in closed loop over ROS against
+   ``sim_bridge`` (its commands are trajectory_msgs/JointTrajectory), ``--episodes``
+   held-out seeds per checkpoint; success = the episode ended on success (the task
+   terminates only then), beside the normalized return.
+
+Writes benchmarks/results/arm_pipeline.json and prints it as one JSON line.
+
+    python benchmarks/arm_pipeline.py [--quick] [--scale 5] [--steps 5000] [--seeds 0 1 2] [--episodes 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common import RESULTS as RESULTS_DIR, emit, ros_environment
+from oil_nodes import procs
+from oil_nodes.ingest import ingest
+from oil_nodes.nodes.clients import SimClient, client_node, load_policy
+from oil_nodes.nodes.collect import collect
+from oil_nodes.sim.corpora import plan
+from oil_nodes.sim.tasks import config_path
+from oil_nodes.train import train
+
+TASK = "panda_push"
+REPO = Path(__file__).resolve().parent.parent
+RESULTS = RESULTS_DIR / "arm_pipeline.json"
+EVAL_SEED0 = 7000  # held out: apart from the corpora's seeds
+
+
+def say(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def corpora(out: Path, scale: int, bags: Path | None) -> dict[str, Path]:
+    """corpus -> dataset path (recorded over DDS unless ``bags`` holds them)."""
+    datasets = {}
+    for corpus in ("mixed", "history"):
+        name = f"{TASK}_{corpus}"
+        if bags is None:
+            say(f"recording {name} (scale {scale}) over DDS")
+            collect(TASK, plan(TASK, corpus, scale), out / "bags", name, ("mcap",), log=say)
+            bag = out / "bags" / f"{name}_mcap"
+        else:
+            bag = bags / f"{name}_mcap"
+        datasets[corpus] = out / f"{name}.oilds"
+        ingest([bag], config_path(TASK), datasets[corpus])
+    return datasets
+
+
+def closed_loop(checkpoints: dict[str, str], episodes: int, logs: Path) -> dict[str, dict]:
+    first = next(iter(checkpoints.values()))
+    sim = procs.start("sim_bridge", {"task": TASK, "mode": "lockstep"}, logs / "sim_bridge.log")
+    server = procs.start("policy_server", {"checkpoint": first, "use_sim_time": True}, logs / "policy_server.log")
+    out = {}
+    try:
+        with client_node("arm_pipeline") as (node, executor):
+            client = SimClient(node, executor)
+            client.wait_ready(60.0)
+            for label, checkpoint in checkpoints.items():
+                policy_id = load_policy(node, executor, checkpoint)
+                res = client.evaluate(episodes, first_seed=EVAL_SEED0, policy_id=policy_id, command_timeout_s=30.0)
+                if not res.success:
+                    raise RuntimeError(f"{label}: {res.message} (logs in {logs})")
+                success = float(np.mean([o == "terminated" for o in res.result.outcomes]))
+                out[label] = {"success_rate": success, "normalized": round(float(res.result.normalized_score), 1),
+                              "mean_return": round(float(res.result.mean_return), 3)}
+                say(f"  {label:<28} success {success:5.2f}  normalized {res.result.normalized_score:6.1f}")
+    finally:
+        procs.stop(server, sim)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="scale 1, tiny budgets, one seed, 3 episodes")
+    ap.add_argument("--scale", type=int, default=5)
+    ap.add_argument("--bags", type=Path, help="recorded corpora (<task>_<corpus>_mcap) instead of recording")
+    ap.add_argument("--steps", type=int, default=5000, help="gradient steps of BC and DWBC")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--episodes", type=int, default=20, help="closed-loop episodes per checkpoint")
+    ap.add_argument("--out", type=Path, default=REPO / "out" / "arm")
+    ap.add_argument("--results", type=Path, default=RESULTS)
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.scale, args.steps, args.seeds, args.episodes = 1, 300, [0], 3
+    ros_environment()
+    t0 = time.perf_counter()
+    (args.out / "logs").mkdir(parents=True, exist_ok=True)
+    datasets = corpora(args.out, args.scale, args.bags)
+    coil = {"pretrain_steps": args.steps // 5, "loops_per_trajectory": max(5, args.steps // 100)}
+    runs = [("BC-all", "bc", "mixed", {"steps": args.steps}), ("DWBC", "dwbc", "mixed", {"steps": args.steps}),
+            ("BC-expert", "bc_expert", "mixed", {"steps": args.steps}), ("COIL", "coil", "history", coil)]
+    checkpoints = {}
+    for label, algorithm, corpus, config in runs:
+        say(f"training {label} on {corpus}, seeds {args.seeds}")
+        result = train(datasets[corpus], algorithm, args.out / "policies" / f"{algorithm}_{corpus}.safetensors",
+                       config, seeds=args.seeds)
+        for seed, checkpoint in zip(result["seeds"], result["checkpoints"]):
+            checkpoints[f"{label} seed {seed}"] = str(checkpoint)
+    say(f"closed loop over ROS, {args.episodes} held-out seeds per checkpoint")
+    scores = closed_loop(checkpoints, args.episodes, args.out / "logs")
+    by_algorithm = {}
+    for label, *_ in runs:
+        rates = [scores[f"{label} seed {s}"]["success_rate"] for s in args.seeds]
+        by_algorithm[label] = {"success_rate_mean": round(float(np.mean(rates)), 3),
+                               "success_rate_std": round(float(np.std(rates)), 3), "per_seed": rates}
+    record = {"benchmark": "arm_pipeline", "task": TASK, "quick": args.quick, "scale": args.scale,
+              "steps": args.steps, "seeds": args.seeds, "episodes": args.episodes,
+              "algorithms": by_algorithm, "checkpoints": scores, "wall_s": round(time.perf_counter() - t0, 1)}
+    emit(record, args.results)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
