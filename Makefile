@@ -3,7 +3,7 @@
 SHELL := /bin/bash
 RUN := . scripts/env.sh &&
 
-.PHONY: setup setup-interop freeze-interop test demo bench soak bags bags-large corpora freeze clean
+.PHONY: setup setup-interop freeze-interop test demo demo-arm bench soak bags bags-large corpora freeze clean
 
 setup:
 	@bash scripts/setup.sh
@@ -17,6 +17,11 @@ test: setup setup-interop
 
 demo: setup
 	@$(RUN) python scripts/demo.py
+
+# The whole pipeline on the Franka Panda pushing a block (docs/your-robot.md): corpora recorded
+# over DDS into out/arm, BC, DWBC and COIL over 3 seeds, served in closed loop; QUICK=1 for a smoke run.
+demo-arm: setup
+	@$(RUN) python benchmarks/arm_pipeline.py $(if $(QUICK),--quick)
 
 # SOAK=600 adds policy_latency's 10-minute memory soak.
 bench: setup setup-interop

@@ -43,16 +43,18 @@ from oil_nodes.sim.tasks import BUNDLED, TASKS, config_path, make_task
 RESULTS = RESULTS_DIR / "sim.json"
 
 
-def over_ros(task: str, episodes: int, logs: Path) -> tuple[float, int]:
+def over_ros(task: str, episodes: int, logs: Path, command_timeout_s: float = 0.0) -> tuple[float, int]:
+    """Lock-step control steps per second of wall time (``command_timeout_s`` > 0: the evaluation's own,
+    for a loaded machine)."""
     sim = procs.start("sim_bridge", {"task": task, "mode": "lockstep"}, logs / f"{task}_sim.log")
     demo = procs.start("demonstrator", {"task": task, "level": "expert"}, logs / f"{task}_demo.log")
     try:
         with client_node("sim_bench") as (node, executor):
             client = SimClient(node, executor)
             client.wait_ready()
-            client.evaluate(1, first_seed=999)  # warm-up: discovery, first allocations
+            client.evaluate(1, first_seed=999, command_timeout_s=command_timeout_s)  # warm-up: discovery, first allocations
             t0 = time.perf_counter()
-            res = client.evaluate(episodes, first_seed=0)
+            res = client.evaluate(episodes, first_seed=0, command_timeout_s=command_timeout_s)
             wall = time.perf_counter() - t0
     finally:
         procs.stop(demo, sim)

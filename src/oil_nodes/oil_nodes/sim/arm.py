@@ -67,10 +67,10 @@ class PandaPush(RobotTask):
     """See the module docstring."""
 
     max_episode_steps = 100
-    # Measured by benchmarks/arm_bench.py (--levels), seeds 0..49: uniform-random joint
-    # targets and the expert.
-    random_return = -13.3
-    expert_return = -4.2
+    # Measured by benchmarks/arm_bench.py, seeds 0..39: uniform-random joint targets
+    # (-12.552, success 0) and the expert (-3.152, success 1.0).
+    random_return = -12.552
+    expert_return = -3.152
     extras = (ExtraTopic("/block", "geometry_msgs/msg/PointStamped", _point("block")),
               ExtraTopic("/goal", "geometry_msgs/msg/PointStamped", _point("goal")))
     levels = {
@@ -92,8 +92,8 @@ class PandaPush(RobotTask):
     )
     # Small enough for bags/ (mcap, zstd); `--scale 10` for training-sized ones in out/.
     corpora = CorpusPlan(labelled=2, unlabelled=2,
-                         worse={"biased": 3, "slow": 3, "noisy": 3, "delayed": 2, "failing": 2, "random": 2},
-                         history=12)
+                         worse={"biased": 3, "slow": 3, "noisy": 2, "delayed": 2, "failing": 2, "random": 2},
+                         history=10)
 
     @classmethod
     def spec_path(cls) -> Path:

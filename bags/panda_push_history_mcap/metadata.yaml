@@ -1,0 +1,70 @@
+rosbag2_bagfile_information:
+  compression_format: ''
+  compression_mode: ''
+  custom_data: null
+  duration:
+    nanoseconds: 32720000000
+  files:
+  - duration:
+      nanoseconds: 32720000000
+    message_count: 4117
+    path: panda_push_history_mcap.mcap
+    starting_time:
+      nanoseconds_since_epoch: 40000000
+  message_count: 4117
+  relative_file_paths:
+  - panda_push_history_mcap.mcap
+  ros_distro: rosbags
+  starting_time:
+    nanoseconds_since_epoch: 40000000
+  storage_identifier: mcap
+  topics_with_message_count:
+  - message_count: 823
+    topic_metadata:
+      name: /joint_states
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: sensor_msgs/msg/JointState
+      type_description_hash: 
+        RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
+  - message_count: 823
+    topic_metadata:
+      name: /block
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: geometry_msgs/msg/PointStamped
+      type_description_hash: 
+        RIHS01_4c0296af86e01e562e9e0405d138a01537247580076c58ea38d7923ac1045897
+  - message_count: 823
+    topic_metadata:
+      name: /goal
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: geometry_msgs/msg/PointStamped
+      type_description_hash: 
+        RIHS01_4c0296af86e01e562e9e0405d138a01537247580076c58ea38d7923ac1045897
+  - message_count: 819
+    topic_metadata:
+      name: /panda/joint_trajectory_controller/joint_trajectory
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: trajectory_msgs/msg/JointTrajectory
+      type_description_hash: 
+        RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
+  - message_count: 809
+    topic_metadata:
+      name: /reward
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: std_msgs/msg/Float64
+      type_description_hash: 
+        RIHS01_705ba9c3d1a09df43737eb67095534de36fd426c0587779bda2bc51fe790182a
+  - message_count: 20
+    topic_metadata:
+      name: /episode
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: oil_msgs/msg/EpisodeEvent
+      type_description_hash: 
+        RIHS01_74f8672fb6b6c5daa81bd956d89158ea54225899b1b024193154e9517bd7d9bf
+  version: 9
