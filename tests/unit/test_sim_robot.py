@@ -132,3 +132,19 @@ def test_panda_expert_pushes_the_block_home_and_the_levels_grade():
     assert rows["expert"][0] > rows["biased"][0] > rows["random"][0], rows
     uniform = evaluate(task, random_policy(task), 4).mean
     assert task.normalized_score(rows["expert"][0]) > 90 and task.normalized_score(uniform) < 10
+
+
+def test_the_committed_arm_corpora_ingest_with_their_labels_and_joint_trajectory_commands(tmp_path):
+    from oil_nodes.dataset import Dataset
+    from oil_nodes.ingest import ingest
+    from oil_nodes.sim.corpora import plan
+    from oil_nodes.sim.tasks import config_path
+
+    for corpus in ("mixed", "history"):
+        ingest([REPO / "bags" / f"panda_push_{corpus}_mcap"], config_path("panda_push"), tmp_path / f"{corpus}.oilds")
+        ds = Dataset.load(tmp_path / f"{corpus}.oilds")
+        planned = plan("panda_push", corpus)
+        assert ds.num_episodes == len(planned)
+        assert ds.labels().count("expert") == sum(p.label == "expert" for p in planned)
+        assert ds.spec.action.type == "trajectory_msgs/msg/JointTrajectory" and ds.spec.action_dim == 7
+        assert ds.spec.obs_dim == 18
