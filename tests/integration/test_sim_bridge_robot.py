@@ -13,6 +13,7 @@ from oil_nodes.sim.tasks import make_task
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosutil import ros_node, spin_until
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 from simsys import logs, sim_system
 from tf2_msgs.msg import TFMessage
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -82,6 +83,41 @@ def test_a_users_task_from_its_own_package_runs_in_sim_bridge(tmp_path, ros_doma
             assert abs(last.transforms[0].transform.translation.x - slide) < 1e-9
     finally:
         procs.stop(bridge)
+
+
+def test_realtime_mode_holds_the_latest_forward_command(tmp_path, ros_domain):
+    import time
+
+    site = write_user_package(tmp_path / "site")
+    env = {"PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])}
+    bridge = procs.start("sim_bridge", {"task": "slider_reach", "mode": "realtime", "command_timeout_s": 30.0},
+                         tmp_path / "sim_bridge.log", env=env)
+    try:
+        with ros_node("test_client", ros_domain) as (node, executor):
+            states, events = [], []
+            node.create_subscription(JointState, "/joint_states", lambda m: states.append((time.monotonic(), m)),
+                                     RELIABLE)
+            node.create_subscription(EpisodeEvent, "/episode", events.append, RELIABLE)
+            command = node.create_publisher(Float64MultiArray, "/slider/commands", RELIABLE)
+            client = SimClient(node, executor)
+            client.wait_ready(60.0)
+            spin_until(executor, lambda: command.get_subscription_count() > 0, 20.0)
+            assert client.reset(seed=1).success
+            assert spin_until(executor, lambda: states, 10.0), logs(tmp_path)
+            # Forward command: one value per command.actuators (slide_servo, wrist_servo), sent once, held.
+            # The targets are within +-0.3, so 0.5 never succeeds: the episode runs its 40 steps.
+            command.publish(Float64MultiArray(data=[0.5, 0.0]))
+            ended = lambda: any(e.event == EpisodeEvent.END for e in events)  # noqa: E731
+            assert spin_until(executor, ended, 20.0), logs(tmp_path)
+            spin_until(executor, lambda: False, 0.3)
+    finally:
+        procs.stop(bridge)
+    end = next(e for e in events if e.event == EpisodeEvent.END)
+    assert end.outcome == "truncated" and end.steps == 40
+    positions = [m.position[0] for _, m in states]
+    assert abs(positions[-1] - 0.5) < 0.02, positions  # the held command drove the servo there
+    # Realtime: 40 control periods of 20 ms take about 0.8 s of wall time, not as fast as it can.
+    assert states[-1][0] - states[0][0] > 0.6, states[-1][0] - states[0][0]
 
 
 def test_panda_expert_pushes_over_ros_as_in_process(tmp_path, ros_domain):
