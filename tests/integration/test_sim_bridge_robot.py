@@ -102,10 +102,10 @@ def test_realtime_mode_holds_the_latest_forward_command(tmp_path, ros_domain):
             client = SimClient(node, executor)
             client.wait_ready(60.0)
             spin_until(executor, lambda: command.get_subscription_count() > 0, 20.0)
-            assert client.reset(seed=1).success
+            assert client.reset(seed=3).success  # target x -0.25: the carriage never passes it
             assert spin_until(executor, lambda: states, 10.0), logs(tmp_path)
             # Forward command: one value per command.actuators (slide_servo, wrist_servo), sent once, held.
-            # The targets are within +-0.3, so 0.5 never succeeds: the episode runs its 40 steps.
+            # The carriage runs from 0 to 0.5, away from the target: the episode runs its 40 steps.
             command.publish(Float64MultiArray(data=[0.5, 0.0]))
             ended = lambda: any(e.event == EpisodeEvent.END for e in events)  # noqa: E731
             assert spin_until(executor, ended, 20.0), logs(tmp_path)
