@@ -14,8 +14,12 @@ the episode length is kept here). It exposes what a robot would publish:
   is the observation, built by the same code the policy server runs on live
   topics. ``observation()`` is that.
 
-Tasks are rows of ``TASKS`` (a table, not if-chains): a task is one
-``TaskDef`` and one spec YAML in ``config/``. Two suites:
+Every task is a plugin of the entry point group ``oil_nodes.tasks``
+(``plugins.py``; ``make_task`` looks it up there). The gymnasium ones here are
+rows of ``TASKS`` (a table, not if-chains), each one ``TaskDef``, one spec YAML
+in ``config/`` and one ``GymnasiumTask`` class at the end of this module; a task
+on any MJCF with a robot description is a ``RobotTask`` (``robot.py``, the Panda
+in ``arm.py``). ``TaskBase`` holds what both kinds publish. Two suites here:
 
 * ``bundled`` (reacher, inverted_double_pendulum): analytic demonstrators
   (``demonstrators.py``), the small bags in ``bags/``, quick tests and the demo;
