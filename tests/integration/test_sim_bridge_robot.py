@@ -13,8 +13,8 @@ from oil_nodes.sim.tasks import make_task
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosutil import ros_node, spin_until
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
 from simsys import logs, sim_system
+from std_msgs.msg import Float64MultiArray
 from tf2_msgs.msg import TFMessage
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from user_task_package import write_user_package
@@ -107,7 +107,7 @@ def test_realtime_mode_holds_the_latest_forward_command(tmp_path, ros_domain):
             # Forward command: one value per command.actuators (slide_servo, wrist_servo), sent once, held.
             # The carriage runs from 0 to 0.5, away from the target: the episode runs its 40 steps.
             command.publish(Float64MultiArray(data=[0.5, 0.0]))
-            ended = lambda: any(e.event == EpisodeEvent.END for e in events)  # noqa: E731
+            ended = lambda: any(e.event == EpisodeEvent.END for e in events)
             assert spin_until(executor, ended, 20.0), logs(tmp_path)
             spin_until(executor, lambda: False, 0.3)
     finally:

@@ -55,6 +55,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from oil_nodes.sim.plugins import GymnasiumTask
 from oil_nodes.sim.render import FrameRenderer, SimCamera
 from oil_nodes.spec import JOINT_STATE, TaskSpec, checked_vector
 
@@ -358,7 +359,7 @@ def task_config(name: str) -> Path:
     return task_plugin(name).spec_path()
 
 
-def make_task(name: str, spec: TaskSpec | str | Path | None = None) -> "TaskBase":
+def make_task(name: str, spec: TaskSpec | str | Path | None = None) -> TaskBase:
     """Build the task ``name``: a plugin of the ``oil_nodes.tasks`` entry point group
     (the rows of ``TASKS`` are the built-in ones; see ``oil_nodes.sim.plugins``).
     ``spec``: the task's own spec YAML unless given."""
@@ -666,8 +667,6 @@ class SimTask(TaskBase):
 # --------------------------------------------------------------------------
 # The built-in tasks as plugins (registered in setup.py, group oil_nodes.tasks):
 # each is its row of TASKS.
-
-from oil_nodes.sim.plugins import GymnasiumTask  # noqa: E402
 
 
 class Reacher(GymnasiumTask):
