@@ -28,8 +28,11 @@ action:                         # joint position targets, as a joint trajectory 
   joints: [robot:panda0_joint1, robot:panda0_joint2, robot:panda0_joint3, robot:panda0_joint4,
            robot:panda0_joint5, robot:panda0_joint6, robot:panda0_joint7]
   fields: [positions]
-  low: [-2.9671, -1.8326, -2.9671, -3.1416, -2.9671, -3.7525, -2.9671]   # the servos' ctrlrange
-  high: [2.9671, 1.8326, 2.9671, 0.0, 2.9671, 2.1817, 2.9671]
+  # The box a policy may command, inside the servos' ctrlrange ([-2.97, 2.97] ... [-3.75, 2.18]):
+  # the expert's joint targets over 20 episodes plus 0.3 rad. A fifth of the ctrlrange's width,
+  # so a policy's squashed output resolves the few milliradians a push needs.
+  low: [-0.35, -0.4, -0.5, -3.06, -0.35, 0.5, -2.92]
+  high: [0.55, 0.93, 0.31, -1.6, 0.42, 1.64, -1.82]
 reward: {topic: /reward, type: std_msgs/msg/Float64}
 episodes: {from: episode_events, topic: /episode}
 labels: {default: unlabelled}

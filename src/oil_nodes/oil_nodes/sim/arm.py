@@ -67,9 +67,9 @@ class PandaPush(RobotTask):
     """See the module docstring."""
 
     max_episode_steps = 100
-    # Measured by benchmarks/arm_bench.py, seeds 0..39: uniform-random joint targets
-    # (-12.552, success 0) and the expert (-3.152, success 1.0).
-    random_return = -12.552
+    # Measured in-process, seeds 0..39: uniform-random joint targets in the spec's box
+    # (evaluate.random_policy: -14.105) and the expert (-3.152, success 1.0).
+    random_return = -14.105
     expert_return = -3.152
     extras = (ExtraTopic("/block", "geometry_msgs/msg/PointStamped", _point("block")),
               ExtraTopic("/goal", "geometry_msgs/msg/PointStamped", _point("goal")))

@@ -266,7 +266,10 @@ def _actuator_mode(m: Any, a: int) -> str:
 class RobotSim(TaskBase):
     """A robot description's MJCF plus a task plugin (``plugins.RobotTask``): the
     same interface as ``tasks.SimTask``, so the bridge, demonstrators and the
-    evaluator drive either."""
+    evaluator drive either. The spec's action limits may be a box inside the
+    actuators' ctrlrange (a work-space box for joint targets); commands are clipped to it."""
+
+    action_box_inside_ctrlrange = True
 
     def __init__(self, plugin: Any, robot: RobotDescription, spec: TaskSpec | str | Path):
         import mujoco
@@ -359,8 +362,9 @@ class RobotSim(TaskBase):
                              f"({', '.join(f'{t} {ty}' for t, ty in topics.items())})")
         order = list(self.spec.action.joints)
         self._ctrl_from_action = np.array([order.index(j) for j in self.actuated_joints], dtype=int)
-        self.action_low = np.array([self.ctrl_low[self.actuated_joints.index(j)] for j in order])
-        self.action_high = np.array([self.ctrl_high[self.actuated_joints.index(j)] for j in order])
+        # The spec's box (inside the ctrlrange, checked above): commands are clipped to it.
+        self.action_low = np.array(self.spec.action.low, dtype=np.float64)
+        self.action_high = np.array(self.spec.action.high, dtype=np.float64)
 
         self.random_return = float(plugin.random_return)
         self.expert_return = float(plugin.expert_return)

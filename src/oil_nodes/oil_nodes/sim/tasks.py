@@ -405,6 +405,9 @@ class TaskBase:
 
     _renderer: FrameRenderer | None = None  # made on the first frame (a GL context)
     camera_views: tuple[SimCamera, ...] = ()
+    # False: the spec's action limits are the actuators' ctrlrange (gymnasium's tasks). True (a robot
+    # description's): a box inside it, what the policy may command (joint targets near the work pose).
+    action_box_inside_ctrlrange = False
 
     # ---- checks ---------------------------------------------------------
 
@@ -433,10 +436,15 @@ class TaskBase:
             )
         for j, lo, hi in zip(a.joints, a.low, a.high):
             k = self.actuated_joints.index(j)
-            if not (math.isclose(lo, self.ctrl_low[k]) and math.isclose(hi, self.ctrl_high[k])):
+            lo_k, hi_k = self.ctrl_low[k], self.ctrl_high[k]
+            if self.action_box_inside_ctrlrange:
+                if lo < lo_k - 1e-9 or hi > hi_k + 1e-9:
+                    raise ValueError(f"{where}: action limits of {j} [{lo}, {hi}] leave the actuator's ctrlrange "
+                                     f"[{lo_k}, {hi_k}]")
+            elif not (math.isclose(lo, lo_k) and math.isclose(hi, hi_k)):
                 raise ValueError(
                     f"{where}: action limits of {j} [{lo}, {hi}] != the actuator's ctrlrange "
-                    f"[{self.ctrl_low[k]}, {self.ctrl_high[k]}]"
+                    f"[{lo_k}, {hi_k}]"
                 )
 
     # ---- the clock --------------------------------------------------------
