@@ -3,15 +3,15 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 52880000000
+    nanoseconds: 57400000000
   files:
   - duration:
-      nanoseconds: 52880000000
-    message_count: 6657
+      nanoseconds: 57400000000
+    message_count: 7198
     path: panda_push_mixed_mcap.mcap
     starting_time:
       nanoseconds_since_epoch: 40000000
-  message_count: 6657
+  message_count: 7198
   relative_file_paths:
   - panda_push_mixed_mcap.mcap
   ros_distro: rosbags
@@ -19,7 +19,7 @@ rosbag2_bagfile_information:
     nanoseconds_since_epoch: 40000000
   storage_identifier: mcap
   topics_with_message_count:
-  - message_count: 1331
+  - message_count: 1436
     topic_metadata:
       name: /joint_states
       offered_qos_profiles: []
@@ -27,7 +27,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/JointState
       type_description_hash: 
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-  - message_count: 1331
+  - message_count: 1436
     topic_metadata:
       name: /block
       offered_qos_profiles: []
@@ -35,7 +35,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/PointStamped
       type_description_hash: 
         RIHS01_4c0296af86e01e562e9e0405d138a01537247580076c58ea38d7923ac1045897
-  - message_count: 1331
+  - message_count: 1436
     topic_metadata:
       name: /goal
       offered_qos_profiles: []
@@ -43,7 +43,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/PointStamped
       type_description_hash: 
         RIHS01_4c0296af86e01e562e9e0405d138a01537247580076c58ea38d7923ac1045897
-  - message_count: 1323
+  - message_count: 1436
     topic_metadata:
       name: /panda/joint_trajectory_controller/joint_trajectory
       offered_qos_profiles: []
@@ -51,7 +51,7 @@ rosbag2_bagfile_information:
       type: trajectory_msgs/msg/JointTrajectory
       type_description_hash: 
         RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
-  - message_count: 1305
+  - message_count: 1418
     topic_metadata:
       name: /reward
       offered_qos_profiles: []

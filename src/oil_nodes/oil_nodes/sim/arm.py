@@ -77,17 +77,17 @@ class PandaPush(RobotTask):
         "expert": Flaws(),
         "biased": Flaws(bias=0.06),
         "slow": Flaws(gain=0.3),
-        "noisy": Flaws(noise=0.015),
+        "noisy": Flaws(noise=0.07),
         "delayed": Flaws(delay=4.0),
         "failing": Flaws(bias=0.12, gain=0.5),
         "random": Flaws(p_random=1.0),
     }
-    # Noise is a fraction of the joints' half range (about 3 rad): 0.01 is 0.03 rad.
+    # Noise is a fraction of the action box's half range (0.45-0.73 rad): 0.05 is about 0.03 rad.
     skill_path = (
-        (0.0, Flaws(bias=0.15, gain=0.3, noise=0.02, p_random=1.0)),
-        (0.2, Flaws(bias=0.15, gain=0.3, noise=0.02)),
-        (0.5, Flaws(bias=0.08, gain=0.5, noise=0.012)),
-        (0.8, Flaws(bias=0.03, gain=0.8, noise=0.006)),
+        (0.0, Flaws(bias=0.15, gain=0.3, noise=0.13, p_random=1.0)),
+        (0.2, Flaws(bias=0.15, gain=0.3, noise=0.13)),
+        (0.5, Flaws(bias=0.08, gain=0.5, noise=0.08)),
+        (0.8, Flaws(bias=0.03, gain=0.8, noise=0.04)),
         (1.0, Flaws()),
     )
     # Small enough for bags/ (mcap, zstd); `--scale 10` for training-sized ones in out/.
