@@ -14,8 +14,12 @@ the episode length is kept here). It exposes what a robot would publish:
   is the observation, built by the same code the policy server runs on live
   topics. ``observation()`` is that.
 
-Tasks are rows of ``TASKS`` (a table, not if-chains): a task is one
-``TaskDef`` and one spec YAML in ``config/``. Two suites:
+Every task is a plugin of the entry point group ``oil_nodes.tasks``
+(``plugins.py``; ``make_task`` looks it up there). The gymnasium ones here are
+rows of ``TASKS`` (a table, not if-chains), each one ``TaskDef``, one spec YAML
+in ``config/`` and one ``GymnasiumTask`` class at the end of this module; a task
+on any MJCF with a robot description is a ``RobotTask`` (``robot.py``, the Panda
+in ``arm.py``). ``TaskBase`` holds what both kinds publish. Two suites here:
 
 * ``bundled`` (reacher, inverted_double_pendulum): analytic demonstrators
   (``demonstrators.py``), the small bags in ``bags/``, quick tests and the demo;
@@ -51,6 +55,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from oil_nodes.sim.plugins import GymnasiumTask
 from oil_nodes.sim.render import FrameRenderer, SimCamera
 from oil_nodes.spec import JOINT_STATE, TaskSpec, checked_vector
 
@@ -342,14 +347,25 @@ def camera_every(spec: TaskSpec, cam: Any) -> int:
 
 def expert_config(name: str) -> Path:
     """The spec YAML the demonstrators of ``name`` act on (its own, or the privileged ``expert_spec``)."""
-    return config_path((TASKS[name].expert_spec if name in TASKS else "") or name)
+    from oil_nodes.sim.plugins import task_plugin
+
+    return task_plugin(name).expert_spec_path()
 
 
-def make_task(name: str, spec: TaskSpec | str | Path | None = None) -> "SimTask":
-    """Build the task ``name`` of ``TASKS`` (spec: its YAML in config/ unless given)."""
-    if name not in TASKS:
-        raise KeyError(f"unknown task {name!r}; known tasks: {', '.join(sorted(TASKS))}")
-    return SimTask(TASKS[name], spec)
+def task_config(name: str) -> Path:
+    """The spec YAML of task ``name`` (a built-in's in config/, a plugin's beside its module)."""
+    from oil_nodes.sim.plugins import task_plugin
+
+    return task_plugin(name).spec_path()
+
+
+def make_task(name: str, spec: TaskSpec | str | Path | None = None) -> TaskBase:
+    """Build the task ``name``: a plugin of the ``oil_nodes.tasks`` entry point group
+    (the rows of ``TASKS`` are the built-in ones; see ``oil_nodes.sim.plugins``).
+    ``spec``: the task's own spec YAML unless given."""
+    from oil_nodes.sim.plugins import task_plugin
+
+    return task_plugin(name).make(spec)
 
 
 # --------------------------------------------------------------------------
@@ -361,6 +377,7 @@ class StepResult:
     reward: float
     terminated: bool  # the task ended it (the pendulum fell)
     truncated: bool  # max_episode_steps reached
+    success: bool = False  # the task's goal is met (tasks with a success test: the arm's push)
 
 
 def _message(fields: Mapping[str, Any], **top: Any) -> SimpleNamespace:
@@ -377,8 +394,176 @@ def _message(fields: Mapping[str, Any], **top: Any) -> SimpleNamespace:
     return msg
 
 
-class SimTask:
-    """One MuJoCo task; see the module docstring."""
+class TaskBase:
+    """What every task exposes to the bridge, the demonstrators and the evaluator, given
+    that a subclass sets: ``name``, ``spec``, ``model``, ``data``, ``timestep``,
+    ``frame_skip``, ``dt``, ``max_episode_steps``, ``joint_names`` with ``_qpos_idx`` and
+    ``_dof_idx``, ``action_low``/``action_high``, ``random_return``/``expert_return``,
+    ``extra_topics`` (``ExtraTopic`` rows, read from ``_extras_source``: an object with
+    ``model`` and ``data``), ``camera_views`` (``SimCamera`` rows) and ``_physics_steps``;
+    and implements ``reset(seed)`` and ``step(action)``."""
+
+    _renderer: FrameRenderer | None = None  # made on the first frame (a GL context)
+    camera_views: tuple[SimCamera, ...] = ()
+    # False: the spec's action limits are the actuators' ctrlrange (gymnasium's tasks). True (a robot
+    # description's): a box inside it, what the policy may command (joint targets near the work pose).
+    action_box_inside_ctrlrange = False
+
+    # ---- checks ---------------------------------------------------------
+
+    def _check_spec(self) -> None:
+        """The spec against the model: rate, published topics and types, joints, action limits."""
+        s, where = self.spec, f"task {self.name}: spec {self.spec.task!r}"
+        if not math.isclose(s.rate_hz, 1.0 / self.dt, rel_tol=1e-9):
+            raise ValueError(f"{where}: rate_hz {s.rate_hz} != 1/dt = {1.0 / self.dt} of the model")
+        published = {"/joint_states": JOINT_STATE, **{e.topic: e.type for e in self.extra_topics}}
+        self._check_cameras(where)
+        for src in s.observation:
+            if src.topic not in published:
+                raise ValueError(
+                    f"{where}: observation topic {src.topic} is not published by the task "
+                    f"(it publishes {', '.join(published)})"
+                )
+            if src.type != published[src.topic]:
+                raise ValueError(f"{where}: {src.topic} has type {published[src.topic]}, spec says {src.type}")
+            missing = [j for j in src.joints if j not in self.joint_names]
+            if src.is_named and missing:
+                raise ValueError(f"{where}: {src.topic} joints {missing} not in the model's {list(self.joint_names)}")
+        a = s.action
+        if sorted(a.joints) != sorted(self.actuated_joints):
+            raise ValueError(
+                f"{where}: action joints {list(a.joints)} != the model's actuated joints {list(self.actuated_joints)}"
+            )
+        for j, lo, hi in zip(a.joints, a.low, a.high):
+            k = self.actuated_joints.index(j)
+            lo_k, hi_k = self.ctrl_low[k], self.ctrl_high[k]
+            if self.action_box_inside_ctrlrange:
+                if lo < lo_k - 1e-9 or hi > hi_k + 1e-9:
+                    raise ValueError(f"{where}: action limits of {j} [{lo}, {hi}] leave the actuator's ctrlrange "
+                                     f"[{lo_k}, {hi_k}]")
+            elif not (math.isclose(lo, lo_k) and math.isclose(hi, hi_k)):
+                raise ValueError(
+                    f"{where}: action limits of {j} [{lo}, {hi}] != the actuator's ctrlrange "
+                    f"[{lo_k}, {hi_k}]"
+                )
+
+    # ---- the clock --------------------------------------------------------
+
+    @property
+    def sim_time(self) -> float:
+        """Simulated seconds since construction; never decreases."""
+        return self._physics_steps * self.timestep
+
+    @property
+    def sim_time_ns(self) -> int:
+        """``sim_time`` in integer nanoseconds (for /clock and header stamps)."""
+        return self._physics_steps * self._timestep_ns
+
+    def stamp(self) -> SimpleNamespace:
+        """builtin_interfaces/Time-like stamp of ``sim_time``."""
+        sec, nanosec = divmod(self.sim_time_ns, 1_000_000_000)
+        return SimpleNamespace(sec=int(sec), nanosec=int(nanosec))
+
+    def command_topics(self) -> dict[str, str]:
+        """topic -> message type of the command interfaces sim_bridge subscribes to: the spec's action topic."""
+        return {self.spec.action.topic: self.spec.action.type}
+
+    def command_vector(self, topic: str, msg: Any) -> np.ndarray:
+        """A command message as the action vector (spec order); MessageError if it does not fit."""
+        return self.spec.action_vector(msg)
+
+    def clip_action(self, action: Any) -> np.ndarray:
+        a = checked_vector(action, self.spec.action_dim,
+                           f"task {self.name}: action for joints {list(self.spec.action.joints)}")
+        return np.clip(a, self.action_low, self.action_high)
+
+    # ---- what the robot publishes ------------------------------------------
+
+    def joint_state(self) -> tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
+        """(names, position, velocity, effort) of the robot joints; effort is
+        the actuator force on each joint (N or N m)."""
+        d = self.data
+        return (
+            self.joint_names,
+            d.qpos[self._qpos_idx].copy(),
+            d.qvel[self._dof_idx].copy(),
+            d.qfrc_actuator[self._dof_idx].copy(),
+        )
+
+    def extra_messages(self) -> dict[str, dict[str, float]]:
+        """topic -> {field path: value} for the task's extra observation topics."""
+        return {e.topic: e.read(self._extras_source) for e in self.extra_topics}
+
+    def tf_transforms(self) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
+        """(parent frame, child frame, position, quaternion w x y z) of each body the
+        task puts on /tf; none here (the robot description names them, ``robot.py``)."""
+        return []
+
+    def latest_messages(self) -> dict[str, SimpleNamespace]:
+        """topic -> message-like object, with the attributes of the ROS message
+        (header.stamp/frame_id, JointState name/position/..., point.x ...)."""
+        stamp = self.stamp()
+        names, pos, vel, eff = self.joint_state()
+        out = {
+            "/joint_states": SimpleNamespace(
+                header=SimpleNamespace(stamp=stamp, frame_id=""),
+                name=list(names),
+                position=pos.tolist(),
+                velocity=vel.tolist(),
+                effort=eff.tolist(),
+            )
+        }
+        for e in self.extra_topics:
+            out[e.topic] = _message(
+                e.read(self._extras_source), header=SimpleNamespace(stamp=stamp, frame_id=e.frame_id)
+            )
+        return out
+
+    def observation(self) -> np.ndarray:
+        """The spec's observation vector, built like the policy server builds it."""
+        return self.spec.observation_vector(self.latest_messages())
+
+    # ---- cameras --------------------------------------------------------------
+
+    @property
+    def cameras(self) -> tuple:
+        """The spec's cameras (``oil_nodes.camera.CameraSpec``), each one of the task's ``SimCamera``s."""
+        return tuple(getattr(self.spec, "cameras", ()))
+
+    def camera_every(self, cam: Any) -> int:
+        return camera_every(self.spec, cam)
+
+    def render(self, cam: Any) -> np.ndarray:
+        """The frame ``cam`` (a spec camera) sees now: cam.shape, cam.dtype, RGB channel order."""
+        if self._renderer is None:
+            self._renderer = FrameRenderer(self.model, self.data, self.camera_views)
+        return self._renderer.render(cam.name, cam.height, cam.width, cam.channels)
+
+    def _check_cameras(self, where: str) -> None:
+        known = {c.name for c in self.camera_views}
+        for cam in self.cameras:
+            if cam.name not in known:
+                raise ValueError(f"{where}: camera {cam.name!r} is not one of the task's cameras "
+                                 f"({', '.join(sorted(known)) or 'it has none'})")
+            if cam.rate_hz is not None and cam.rate_hz > self.spec.rate_hz * (1 + 1e-9):
+                raise ValueError(f"{where}: camera {cam.name} rate_hz {cam.rate_hz:g} is above the control rate "
+                                 f"{self.spec.rate_hz:g} (a frame is rendered at most once per control step)")
+
+    # ---- scores -------------------------------------------------------------
+
+    def normalized_score(self, ret: float) -> float:
+        """100 * (ret - random) / (expert - random): 0 random, 100 the expert."""
+        r, e = self.random_return, self.expert_return
+        return 100.0 * (float(ret) - r) / (e - r)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class SimTask(TaskBase):
+    """One gymnasium MuJoCo task; see the module docstring."""
 
     def __init__(self, definition: TaskDef, spec: TaskSpec | str | Path | None = None):
         import gymnasium  # noqa: F401  (registers the MuJoCo envs)
@@ -416,6 +601,9 @@ class SimTask:
         self.ctrl_low = m.actuator_ctrlrange[:, 0].copy()
         self.ctrl_high = m.actuator_ctrlrange[:, 1].copy()
 
+        self.extra_topics: tuple[ExtraTopic, ...] = definition.extras
+        self._extras_source = self.env  # what the ExtraTopic readers get (model, data)
+        self.camera_views = definition.cameras
         self.spec = spec if isinstance(spec, TaskSpec) else TaskSpec.load(spec or config_path(self.name))
         self._check_spec()
         # The spec's action order -> the model's actuator order.
@@ -430,63 +618,6 @@ class SimTask:
         self.seed: int | None = None
         self.done = True  # no episode until reset()
         self.last_action = np.zeros(self.spec.action_dim)
-        self._renderer: FrameRenderer | None = None  # made on the first frame (a GL context)
-
-    # ---- checks ---------------------------------------------------------
-
-    def _check_spec(self) -> None:
-        s, where = self.spec, f"task {self.name}: spec {self.spec.task!r}"
-        if not math.isclose(s.rate_hz, 1.0 / self.dt, rel_tol=1e-9):
-            raise ValueError(f"{where}: rate_hz {s.rate_hz} != 1/dt = {1.0 / self.dt} of the model")
-        published = {"/joint_states": JOINT_STATE, **{e.topic: e.type for e in self.definition.extras}}
-        known = {c.name for c in self.definition.cameras}
-        for cam in self.cameras:
-            if cam.name not in known:
-                raise ValueError(f"{where}: camera {cam.name!r} is not one of the task's cameras "
-                                 f"({', '.join(sorted(known)) or 'it has none'})")
-            if cam.rate_hz is not None and cam.rate_hz > s.rate_hz * (1 + 1e-9):
-                raise ValueError(f"{where}: camera {cam.name} rate_hz {cam.rate_hz:g} is above the control rate "
-                                 f"{s.rate_hz:g} (a frame is rendered at most once per control step)")
-        for src in s.observation:
-            if src.topic not in published:
-                raise ValueError(
-                    f"{where}: observation topic {src.topic} is not published by the task "
-                    f"(it publishes {', '.join(published)})"
-                )
-            if src.type != published[src.topic]:
-                raise ValueError(f"{where}: {src.topic} has type {published[src.topic]}, spec says {src.type}")
-            missing = [j for j in src.joints if j not in self.joint_names]
-            if src.is_named and missing:
-                raise ValueError(f"{where}: {src.topic} joints {missing} not in the model's {list(self.joint_names)}")
-        a = s.action
-        if sorted(a.joints) != sorted(self.actuated_joints):
-            raise ValueError(
-                f"{where}: action joints {list(a.joints)} != the model's actuated joints {list(self.actuated_joints)}"
-            )
-        for j, lo, hi in zip(a.joints, a.low, a.high):
-            k = self.actuated_joints.index(j)
-            if not (math.isclose(lo, self.ctrl_low[k]) and math.isclose(hi, self.ctrl_high[k])):
-                raise ValueError(
-                    f"{where}: action limits of {j} [{lo}, {hi}] != the actuator's ctrlrange "
-                    f"[{self.ctrl_low[k]}, {self.ctrl_high[k]}]"
-                )
-
-    # ---- the clock --------------------------------------------------------
-
-    @property
-    def sim_time(self) -> float:
-        """Simulated seconds since construction; never decreases."""
-        return self._physics_steps * self.timestep
-
-    @property
-    def sim_time_ns(self) -> int:
-        """``sim_time`` in integer nanoseconds (for /clock and header stamps)."""
-        return self._physics_steps * self._timestep_ns
-
-    def stamp(self) -> SimpleNamespace:
-        """builtin_interfaces/Time-like stamp of ``sim_time``."""
-        sec, nanosec = divmod(self.sim_time_ns, 1_000_000_000)
-        return SimpleNamespace(sec=int(sec), nanosec=int(nanosec))
 
     # ---- episodes ---------------------------------------------------------
 
@@ -499,11 +630,6 @@ class SimTask:
         self.episode_return = 0.0
         self.done = False
         self.last_action = np.zeros(self.spec.action_dim)
-
-    def clip_action(self, action: Any) -> np.ndarray:
-        a = checked_vector(action, self.spec.action_dim,
-                           f"task {self.name}: action for joints {list(self.spec.action.joints)}")
-        return np.clip(a, self.action_low, self.action_high)
 
     def step(self, action: Any) -> StepResult:
         """One control step (``frame_skip`` physics steps) with ``action``
@@ -523,67 +649,6 @@ class SimTask:
         self.done = terminated or truncated
         return StepResult(reward, terminated, truncated)
 
-    # ---- what the robot publishes ------------------------------------------
-
-    def joint_state(self) -> tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
-        """(names, position, velocity, effort) of the robot joints; effort is
-        the actuator force on each joint (N or N m)."""
-        d = self.data
-        return (
-            self.joint_names,
-            d.qpos[self._qpos_idx].copy(),
-            d.qvel[self._dof_idx].copy(),
-            d.qfrc_actuator[self._dof_idx].copy(),
-        )
-
-    def extra_messages(self) -> dict[str, dict[str, float]]:
-        """topic -> {field path: value} for the task's extra observation topics."""
-        return {e.topic: e.read(self.env) for e in self.definition.extras}
-
-    @property
-    def extra_topics(self) -> tuple[ExtraTopic, ...]:
-        return self.definition.extras
-
-    def latest_messages(self) -> dict[str, SimpleNamespace]:
-        """topic -> message-like object, with the attributes of the ROS message
-        (header.stamp/frame_id, JointState name/position/..., point.x ...)."""
-        stamp = self.stamp()
-        names, pos, vel, eff = self.joint_state()
-        out = {
-            "/joint_states": SimpleNamespace(
-                header=SimpleNamespace(stamp=stamp, frame_id=""),
-                name=list(names),
-                position=pos.tolist(),
-                velocity=vel.tolist(),
-                effort=eff.tolist(),
-            )
-        }
-        for e in self.definition.extras:
-            out[e.topic] = _message(
-                e.read(self.env), header=SimpleNamespace(stamp=stamp, frame_id=e.frame_id)
-            )
-        return out
-
-    def observation(self) -> np.ndarray:
-        """The spec's observation vector, built like the policy server builds it."""
-        return self.spec.observation_vector(self.latest_messages())
-
-    # ---- cameras --------------------------------------------------------------
-
-    @property
-    def cameras(self) -> tuple:
-        """The spec's cameras (``oil_nodes.camera.CameraSpec``), each one of the task's ``SimCamera``s."""
-        return tuple(getattr(self.spec, "cameras", ()))
-
-    def camera_every(self, cam: Any) -> int:
-        return camera_every(self.spec, cam)
-
-    def render(self, cam: Any) -> np.ndarray:
-        """The frame ``cam`` (a spec camera) sees now: cam.shape, cam.dtype, RGB channel order."""
-        if self._renderer is None:
-            self._renderer = FrameRenderer(self.model, self.data, self.definition.cameras)
-        return self._renderer.render(cam.name, cam.height, cam.width, cam.channels)
-
     # ---- scores -------------------------------------------------------------
 
     @property
@@ -594,15 +659,47 @@ class SimTask:
     def expert_return(self) -> float:
         return self.definition.expert_return
 
-    def normalized_score(self, ret: float) -> float:
-        """100 * (ret - random) / (expert - random): 0 random, 100 the expert."""
-        return normalized_score(self.definition, ret)
-
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        super().close()
         self.env.close()
+
+    @property
+    def origin(self) -> str:
+        """Where the model comes from, for logs."""
+        return self.definition.env_id
 
     def __repr__(self) -> str:
         return f"SimTask({self.name!r}, {self.definition.env_id}, dt={self.dt}, joints={list(self.joint_names)})"
+
+
+# --------------------------------------------------------------------------
+# The built-in tasks as plugins (registered in setup.py, group oil_nodes.tasks):
+# each is its row of TASKS.
+
+
+class Reacher(GymnasiumTask):
+    name = "reacher"
+
+
+class ReacherCamera(GymnasiumTask):
+    name = "reacher_camera"
+
+
+class InvertedDoublePendulum(GymnasiumTask):
+    name = "inverted_double_pendulum"
+
+
+class Hopper(GymnasiumTask):
+    name = "hopper"
+
+
+class Walker2d(GymnasiumTask):
+    name = "walker2d"
+
+
+class HalfCheetah(GymnasiumTask):
+    name = "halfcheetah"
+
+
+class Ant(GymnasiumTask):
+    name = "ant"
