@@ -29,8 +29,8 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from common import RESULTS as RESULTS_DIR
-from common import emit, ros_environment
+
+from common import RESULTS as RESULTS_DIR, emit, ros_environment
 from oil_nodes.sim.demonstrators import make_demonstrator
 from oil_nodes.sim.evaluate import random_policy, run_episode
 from oil_nodes.sim.tasks import make_task

@@ -27,16 +27,15 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import RESULTS as RESULTS_DIR
-from common import emit, ros_environment
+
+from common import RESULTS as RESULTS_DIR, emit, ros_environment
+from oil_nodes import procs
 from oil_nodes.ingest import ingest
 from oil_nodes.nodes.clients import SimClient, client_node, load_policy
 from oil_nodes.nodes.collect import collect
 from oil_nodes.sim.corpora import plan
 from oil_nodes.sim.tasks import config_path
 from oil_nodes.train import train
-
-from oil_nodes import procs
 
 TASK = "panda_push"
 REPO = Path(__file__).resolve().parent.parent

@@ -4,8 +4,8 @@ write them atomically to benchmarks/results/."""
 import fcntl
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from oil_nodes.atomic import write_error, write_json
 

@@ -186,7 +186,7 @@ LEARNERS: dict[str, Learner] = {
 # Files.
 
 
-def actor_tensors(model) -> dict[str, "np.ndarray"]:
+def actor_tensors(model) -> dict[str, np.ndarray]:
     """The actor as named arrays: hidden layers ``pi.<i>.weight/bias`` and the
     mean head ``mean.weight/bias``; then PPO's state-independent ``log_std``
     (mean = mean(f(... f(pi.0(obs)))), action ~ N(mean, exp(log_std)), clipped

@@ -35,8 +35,17 @@ from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import format_report, ingest
 from oil_nodes.nodes.clients import SimClient
-from oil_nodes.ranking import (DEFAULT_CRITERION, FULL_BUDGET, HEADINGS, QUICK_BUDGET, OfflineScorer, compare,
-                               criteria_table, table, train_candidates)
+from oil_nodes.ranking import (
+    DEFAULT_CRITERION,
+    FULL_BUDGET,
+    HEADINGS,
+    QUICK_BUDGET,
+    OfflineScorer,
+    compare,
+    criteria_table,
+    table,
+    train_candidates,
+)
 from oil_nodes.sim import make_task
 from oil_nodes.sim.tasks import config_path
 

@@ -24,8 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "unit"))  # test_cdr's reference helpers
 
@@ -178,10 +177,9 @@ def cdr_case(data) -> None:
 @functools.lru_cache(maxsize=1)
 def bag_fixtures() -> dict:
     """Small acme recordings, once: {kind: (file bytes, suffix, the whole bag's streams)}."""
-    from robot_bags import ACME_ARM_STATE, write_acme_mcap
-
     from oil_nodes import msgtypes
     from oil_nodes.bagio import BagWriter
+    from robot_bags import ACME_ARM_STATE, write_acme_mcap
 
     work = Path(tempfile.mkdtemp(prefix="oil_fuzz_bags_"))
     files = {}
@@ -211,9 +209,8 @@ def bag_fixtures() -> dict:
 
 @functools.lru_cache(maxsize=1)
 def acme_spec():
-    from robot_bags import ACME_ARM_STATE, ACME_SPEC
-
     from oil_nodes.spec import TaskSpec
+    from robot_bags import ACME_ARM_STATE, ACME_SPEC
 
     return TaskSpec.from_yaml(ACME_SPEC, source="acme", bag_definitions={"acme_msgs/msg/ArmState": ACME_ARM_STATE})
 

@@ -16,7 +16,7 @@ scene); success within 1 cm ends the episode.
 from pathlib import Path
 
 MODULE = '''"""A user's task: a carriage reaches a target position."""
-from oil_nodes.sim.plugins import RobotTask
+from oil_nodes.sim.robot import RobotTask
 from oil_nodes.sim.tasks import ExtraTopic
 
 

@@ -215,13 +215,13 @@ def send_goal(args) -> int:
         client = ActionClient(node, action_type, name)
         print("Waiting for an action server to become available...")
         wait_action_server(executor, client, timeout_s=float("inf"))
-        print("Sending goal:\n     {}".format(to_yaml(goal)))
-        feedback = (lambda m: print("Feedback:\n    {}".format(to_yaml(m.feedback)), flush=True)) if args.feedback else None
+        print(f"Sending goal:\n     {to_yaml(goal)}")
+        feedback = (lambda m: print(f"Feedback:\n    {to_yaml(m.feedback)}", flush=True)) if args.feedback else None
         handle = wait_future(executor, client.send_goal_async(goal, feedback_callback=feedback), float("inf"), name)
         if not handle.accepted:
             print("Goal was rejected.")
             return 1
-        print("Goal accepted with ID: {}\n".format(bytes(handle.goal_id.uuid).hex()), flush=True)
+        print(f"Goal accepted with ID: {bytes(handle.goal_id.uuid).hex()}\n", flush=True)
         try:
             result = wait_future(executor, handle.get_result_async(), float("inf"), name)
         except KeyboardInterrupt:
@@ -229,6 +229,6 @@ def send_goal(args) -> int:
             wait_future(executor, handle.cancel_goal_async(), 10.0, name)
             print("Goal canceled.")
             raise
-        print("Result:\n    {}".format(to_yaml(result.result)))
-        print("Goal finished with status: {}".format(_STATUS.get(result.status, result.status)))
+        print(f"Result:\n    {to_yaml(result.result)}")
+        print(f"Goal finished with status: {_STATUS.get(result.status, result.status)}")
     return 0 if result.status == GoalStatus.STATUS_SUCCEEDED else 1

@@ -65,7 +65,7 @@ def add_qos_arguments(parser) -> None:
 
 def choose_qos(node, topic: str, args):
     """As ros2cli: the profile, made reliable or transient local where every publisher offers it."""
-    from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSPresetProfiles, ReliabilityPolicy)
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSPresetProfiles, ReliabilityPolicy
 
     qos = QoSPresetProfiles.get_from_short_key(args.qos_profile)
     publishers = node.get_publishers_info_by_topic(topic)

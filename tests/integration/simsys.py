@@ -2,9 +2,10 @@
 
 import contextlib
 
+from rosutil import ros_node
+
 from oil_nodes import procs
 from oil_nodes.nodes.clients import SimClient
-from rosutil import ros_node
 
 
 @contextlib.contextmanager

@@ -6,10 +6,12 @@ import zlib
 
 import numpy as np
 import yaml
+from oil_msgs.msg import PolicyDiagnostics
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosutil import spin_until
+from simsys import logs, sim_system
 
 from conftest import CONFIG
-from oil_msgs.msg import PolicyDiagnostics
 from oil_nodes import procs
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
@@ -17,8 +19,6 @@ from oil_nodes.ingest import ingest
 from oil_nodes.nodes.collect import collect
 from oil_nodes.sim.corpora import PlannedEpisode
 from oil_nodes.train import train
-from rosutil import spin_until
-from simsys import logs, sim_system
 
 TASK, RAW = "reacher_camera", "/camera/top/image_raw"
 DIAGNOSTICS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)

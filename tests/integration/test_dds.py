@@ -4,12 +4,12 @@ import sys
 from pathlib import Path
 
 from geometry_msgs.msg import PointStamped
+from oil_msgs.msg import EpisodeEvent, EvaluationResult
+from rosutil import ros_node, spin_until
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from conftest import CONFIG
-from oil_msgs.msg import EpisodeEvent, EvaluationResult
-from rosutil import ros_node, spin_until
 
 HELPER = Path(__file__).parent / "helpers" / "observation_echo.py"
 

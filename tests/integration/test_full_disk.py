@@ -24,12 +24,12 @@ import time
 from pathlib import Path
 
 import pytest
+from rosutil import ros_node, spin_until
 from std_msgs.msg import String
 
 from conftest import CONFIG, REPO
 from oil_nodes import procs
 from oil_nodes.ingest import ingest
-from rosutil import ros_node, spin_until
 
 MODES = ["fsize", "full", "readonly", "file"]
 WHY = {"fsize": "file size limit", "full": "no space left", "readonly": "read-only file system",

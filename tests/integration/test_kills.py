@@ -158,9 +158,10 @@ def test_rank_retries_or_reports_the_candidate_whose_sim_bridge_died(tmp_path, r
     """sim_bridge SIGKILLed during the second candidate's evaluation and back a second later:
     the retry evaluates it. Killed again during the third's and back only once rank has
     given that one up: the third is reported failed, by name, and the fourth evaluated."""
+    from simsys import logs, sim_system
+
     from oil_nodes.sim.evaluate import evaluate
     from oil_nodes.sim.tasks import make_task
-    from simsys import logs, sim_system
 
     judge, paths = candidates
     out = tmp_path / "ranking.json"
@@ -213,9 +214,10 @@ def test_policy_server_killed_the_command_stream_stops_and_it_comes_back_inactiv
     configured and activated, and then the same command again."""
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState, GetState
-    from oil_nodes.nodes.clients import call, wait_future
     from rosutil import ros_node, spin_until
     from test_policy_server import FakeRobot
+
+    from oil_nodes.nodes.clients import call, wait_future
 
     policy = train(dataset, "bc", tmp_path / "bc.safetensors", {"steps": 200})["checkpoint"]
     params = {"checkpoint": policy, "autostart": False, "safe_command": "zero"}

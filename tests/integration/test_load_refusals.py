@@ -4,14 +4,15 @@ only checkpoints in the configured directories, no symlink out of them, none ove
 import os
 import shutil
 
-from conftest import CONFIG, REPO
 from oil_msgs.srv import LoadPolicy
+from rosutil import ros_node, spin_until
+
+from conftest import CONFIG, REPO
 from oil_nodes import procs
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.ingest import ingest
 from oil_nodes.nodes.clients import call
 from oil_nodes.train import train
-from rosutil import ros_node, spin_until
 
 
 def test_load_refuses_paths_outside_links_out_and_large_files(tmp_path, ros_domain):

@@ -17,13 +17,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from simsys import logs, sim_system
 
 from conftest import REPO
 from oil_nodes import procs
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.sim import evaluate, make_task
 from oil_nodes.snapshots import load_snapshot
-from simsys import logs, sim_system
 
 STEPS = 150  # per episode, both sides
 

@@ -8,14 +8,16 @@ import re
 import numpy as np
 import pytest
 from geometry_msgs.msg import PointStamped
+from oil_msgs.msg import PolicyDiagnostics
+from oil_msgs.srv import LoadPolicy
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.highlevel import AnyReader
+from rosutil import ros_node, spin_until
 from sensor_msgs.msg import JointState
+from simsys import logs, sim_system
 from std_msgs.msg import Float64MultiArray
 
 from conftest import CONFIG, REPO
-from oil_msgs.msg import PolicyDiagnostics
-from oil_msgs.srv import LoadPolicy
 from oil_nodes import procs
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
@@ -25,8 +27,6 @@ from oil_nodes.nodes.rosmsg import time_msg
 from oil_nodes.sim.evaluate import evaluate
 from oil_nodes.sim.tasks import make_task
 from oil_nodes.train import train
-from rosutil import ros_node, spin_until
-from simsys import logs, sim_system
 
 RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 # Diagnostics keep their last few for a late reader: an evaluation can be over

@@ -5,10 +5,12 @@ import json
 import math
 
 import pytest
+from oil_msgs.action import Rank
 from rclpy.action import ActionClient
+from rosutil import ros_node
+from simsys import logs, sim_system
 
 from conftest import CONFIG, REPO
-from oil_msgs.action import Rank
 from oil_nodes import procs
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.ingest import ingest
@@ -16,8 +18,6 @@ from oil_nodes.nodes.clients import send_goal, wait_future
 from oil_nodes.sim.evaluate import evaluate
 from oil_nodes.sim.tasks import make_task
 from oil_nodes.train import train
-from rosutil import ros_node
-from simsys import logs, sim_system
 
 HELD_OUT = 1  # reacher_mixed's second expert episode
 ALL_CRITERIA = {"dwbc_discriminator", "dwbc_logit", "dwbc_own_actions", "expert_nll", "action_mse"}

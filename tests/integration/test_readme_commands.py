@@ -47,7 +47,9 @@ def page_path(page: str) -> Path:
 
 
 def page_commands(path: Path) -> list[str]:
-    """Every command line of a page's bash blocks that starts with `ros2 ` (continued lines joined)."""
+    """Every command line of a page's bash blocks that starts with `ros2 ` (continued lines joined).
+    A bash block is commands to copy as they stand; templates with placeholders (a cluster's
+    address) go in sh blocks."""
     commands, block, pending = [], False, ""
     for raw in path.read_text().splitlines():
         line = raw.strip()
@@ -437,6 +439,18 @@ def test_normal_install_line(tmp_path, ros_domain):
     (tmp_path / "src" / "oil").symlink_to(REPO)
     shell = Shell(tmp_path, tmp_path / "logs")
     assert "observation" in shell.run(page_line("ros2-without-ros", "ros2 run oil_nodes spec_check src/oil/src/oil_nodes/config/example_arm.yaml"))
+
+
+def test_your_robot_worked_example(shell):
+    """docs/your-robot.md: the Panda in sim_bridge, its expert, its joint states and /tf as the MJCF names them."""
+    shell.start(page_line("your-robot", "ros2 run oil_nodes sim_bridge --ros-args -p task:=panda_push"))
+    shell.start(page_line("your-robot", "ros2 run oil_nodes demonstrator --ros-args -p task:=panda_push"))
+    state = first_yaml_document(shell.run(page_line("your-robot", "ros2 topic echo /joint_states --once")))
+    assert state["name"] == [f"robot:panda0_joint{i}" for i in range(1, 8)] + [
+        "robot:panda0_finger_joint1", "robot:panda0_finger_joint2"], state["name"]
+    tf = first_yaml_document(shell.run(page_line("your-robot", "ros2 topic echo /tf --once")))
+    frames = {t["child_frame_id"] for t in tf["transforms"]}
+    assert {"panda0_link0", "panda0_link7"} <= frames, frames
 
 
 def test_every_page_command_ran():

@@ -6,6 +6,7 @@ import signal
 
 import pytest
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosutil import ros_node, spin_until
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -13,7 +14,6 @@ from oil_nodes import procs
 from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import IngestError, format_report, ingest
 from robot_bags import ARM_TRAJECTORY_SPEC
-from rosutil import ros_node, spin_until
 
 RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
 STEPS = 100  # 2 s at 50 Hz

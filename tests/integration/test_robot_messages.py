@@ -3,6 +3,7 @@ joint_trajectory_controller takes it, and a tool pose from /tf and /tf_static.""
 
 from geometry_msgs.msg import TransformStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosutil import ros_node, spin_until
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from tf2_msgs.msg import TFMessage
@@ -12,7 +13,6 @@ from oil_nodes import procs
 from oil_nodes.ingest import ingest
 from oil_nodes.train import train
 from robot_bags import ARM_TRAJECTORY_SPEC, TF_SPEC, write_tf_bag, write_trajectory_bag
-from rosutil import ros_node, spin_until
 
 RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 

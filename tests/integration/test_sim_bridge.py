@@ -4,24 +4,24 @@ import json
 
 import numpy as np
 import pytest
-from rclpy.action import ActionClient
-from rosbags.highlevel import AnyReader
-from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState
-from std_srvs.srv import SetBool
-
-from conftest import REPO
 from oil_msgs.action import Evaluate
 from oil_msgs.msg import EpisodeEvent
 from oil_msgs.srv import StepSim
+from rclpy.action import ActionClient
+from rosbags.highlevel import AnyReader
+from rosgraph_msgs.msg import Clock
+from rosutil import spin_until
+from sensor_msgs.msg import JointState
+from simsys import logs, sim_system
+from std_srvs.srv import SetBool
+
+from conftest import REPO
 from oil_nodes.nodes.clients import call, send_goal, wait_future
 from oil_nodes.nodes.collect import collect
 from oil_nodes.sim.corpora import PlannedEpisode
 from oil_nodes.sim.demonstrators import make_demonstrator
 from oil_nodes.sim.evaluate import evaluate
 from oil_nodes.sim.tasks import make_task
-from rosutil import spin_until
-from simsys import logs, sim_system
 
 
 @pytest.mark.parametrize("task, seeds", [("reacher", 5), ("inverted_double_pendulum", 2)])

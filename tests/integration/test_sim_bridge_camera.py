@@ -4,14 +4,14 @@ same pixels raw and compressed, in lock-step and realtime; the expert drives the
 from dataclasses import replace
 
 import numpy as np
+from rosutil import spin_until
 from sensor_msgs.msg import CompressedImage, Image, JointState
+from simsys import logs, sim_system
 
 from oil_nodes.camera import preprocess
 from oil_nodes.sim.demonstrators import make_demonstrator
 from oil_nodes.sim.evaluate import evaluate
 from oil_nodes.sim.tasks import make_task
-from rosutil import spin_until
-from simsys import logs, sim_system
 
 RAW, COMPRESSED = "/camera/top/image_raw", "/camera/top/image_raw/compressed"
 stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec  # noqa: E731

@@ -6,10 +6,7 @@ pushing its block with the expert demonstrator over ROS."""
 import os
 
 from geometry_msgs.msg import PointStamped
-from oil_nodes.nodes.clients import SimClient
-from oil_nodes.sim.demonstrators import make_demonstrator
-from oil_nodes.sim.evaluate import evaluate
-from oil_nodes.sim.tasks import make_task
+from oil_msgs.msg import EpisodeEvent
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosutil import ros_node, spin_until
 from sensor_msgs.msg import JointState
@@ -17,10 +14,13 @@ from simsys import logs, sim_system
 from std_msgs.msg import Float64MultiArray
 from tf2_msgs.msg import TFMessage
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-from user_task_package import write_user_package
 
-from oil_msgs.msg import EpisodeEvent
 from oil_nodes import procs
+from oil_nodes.nodes.clients import SimClient
+from oil_nodes.sim.demonstrators import make_demonstrator
+from oil_nodes.sim.evaluate import evaluate
+from oil_nodes.sim.tasks import make_task
+from user_task_package import write_user_package
 
 RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
@@ -71,7 +71,7 @@ def test_a_users_task_from_its_own_package_runs_in_sim_bridge(tmp_path, ros_doma
                     answered.add(stamp)
                     command.publish(trajectory(["wrist", "slide"], [0.0, goal]))
 
-            ended = lambda: any(e.event == EpisodeEvent.END for e in events)
+            ended = lambda: any(e.event == EpisodeEvent.END for e in events)  # noqa: E731
             assert spin_until(executor, ended, 30.0, step=answer), logs(tmp_path)
             end = next(e for e in events if e.event == EpisodeEvent.END)
             assert end.outcome == "terminated" and end.seed == 5 and 1 < end.steps < 40, end
@@ -107,7 +107,7 @@ def test_realtime_mode_holds_the_latest_forward_command(tmp_path, ros_domain):
             # Forward command: one value per command.actuators (slide_servo, wrist_servo), sent once, held.
             # The carriage runs from 0 to 0.5, away from the target: the episode runs its 40 steps.
             command.publish(Float64MultiArray(data=[0.5, 0.0]))
-            ended = lambda: any(e.event == EpisodeEvent.END for e in events)
+            ended = lambda: any(e.event == EpisodeEvent.END for e in events)  # noqa: E731
             assert spin_until(executor, ended, 20.0), logs(tmp_path)
             spin_until(executor, lambda: False, 0.3)
     finally:

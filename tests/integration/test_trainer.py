@@ -6,17 +6,17 @@ import subprocess
 
 import pytest
 import torch
-from rclpy.action import ActionClient
-
-from conftest import CONFIG, REPO
 from oil_msgs.action import Train
 from oil_msgs.msg import TrainingProgress
+from rclpy.action import ActionClient
+from rosutil import ros_node, spin_until
+
+from conftest import CONFIG, REPO
 from oil_nodes import procs
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.ingest import ingest
 from oil_nodes.nodes.clients import send_goal, wait_future
 from oil_nodes.train import resumable_path, train
-from rosutil import ros_node, spin_until
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from oil_nodes import msgtypes
-from oil_nodes.camera import (COMPRESSED_IMAGE, IMAGE, CameraSpec, FrameError, compressed_fields, decode,
-                              image_fields, preprocess)
+from oil_nodes.camera import COMPRESSED_IMAGE, IMAGE, CameraSpec, FrameError, compressed_fields, decode, image_fields, preprocess
 from oil_nodes.nodes import spec_check
 from oil_nodes.spec import SpecError, TaskSpec
 

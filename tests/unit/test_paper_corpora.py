@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO
-from oil_nodes.sim.paper_corpora import (CORPORA, DE_SIZES, LEARNER, Pools, Take, choose_snapshots, compositions,
-                                         make_actor)
+from oil_nodes.sim.paper_corpora import CORPORA, DE_SIZES, LEARNER, Pools, Take, choose_snapshots, compositions, make_actor
 from oil_nodes.sim.tasks import make_task
 from oil_nodes.spec import TaskSpec
 

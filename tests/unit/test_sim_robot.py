@@ -7,13 +7,14 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+
 from conftest import REPO
 from oil_nodes.sim import evaluate, make_demonstrator, make_task, random_policy
 from oil_nodes.sim.arm import ARM_JOINTS, PandaPush
 from oil_nodes.sim.evaluate import run_episode
-from oil_nodes.sim.plugins import BUILTIN, GymnasiumTask, task_names, task_plugin
+from oil_nodes.sim.plugins import BUILTIN, task_names, task_plugin
 from oil_nodes.sim.robot import CommandError, RobotDescriptionError
-from oil_nodes.sim.tasks import TASKS
+from oil_nodes.sim.tasks import TASKS, GymnasiumTask
 from user_task_package import write_user_package
 
 
@@ -59,14 +60,16 @@ def test_a_task_registered_twice_is_an_error_naming_both(user_package):
     other.mkdir()
     (other / "METADATA").write_text("Metadata-Version: 2.1\nName: other\nVersion: 0.1\n")
     (other / "entry_points.txt").write_text("[oil_nodes.tasks]\nslider_reach = other_pkg:Slider\n")
-    with pytest.raises(ValueError, match=r"slider_reach. is registered twice: (?=.*slider_task:SliderReach \(entry point of slider-task\))(?=.*other_pkg:Slider \(entry point of other\))"):
+    both = (r"slider_reach. is registered twice: (?=.*slider_task:SliderReach \(entry point of slider-task\))"
+            r"(?=.*other_pkg:Slider \(entry point of other\))")
+    with pytest.raises(ValueError, match=both):
         task_plugin("slider_reach")
 
 
 def test_trajectory_commands_are_checked_by_joint_name(user_package):
     task = make_task("slider_reach")
     point = SimpleNamespace(positions=[0.1, 0.2], velocities=[], effort=[])
-    traj = lambda names: SimpleNamespace(joint_names=names, points=[point])
+    traj = lambda names: SimpleNamespace(joint_names=names, points=[point])  # noqa: E731
     np.testing.assert_array_equal(task.command_vector("/slider/joint_trajectory", traj(["wrist", "slide"])),
                                   [0.2, 0.1])  # by name, into the spec's order
     with pytest.raises(CommandError, match=r"\['elbow'\] are not joints this robot commands"):
@@ -100,6 +103,7 @@ def test_a_bad_robot_description_names_the_file_and_key(user_package, edit, matc
 
 def test_panda_joint_state_follows_the_mjcf_and_the_mjcf_is_the_packages():
     import mujoco
+
     from oil_nodes.sim.robot import resolve_package_uris
 
     task = make_task("panda_push")

@@ -9,8 +9,16 @@ from oil_nodes.ingest import IngestError, ingest
 from oil_nodes.observe import ObservationAssembler
 from oil_nodes.spec import SpecError, TaskSpec
 from oil_nodes.tf import TfError, TfTree
-from robot_bags import (TF_SPEC as SPEC, TF_STEPS as STEPS, arm_in_base, camera_in_base, expected_tool_in_camera,
-                        tool_in_arm, transform, write_tf_bag)
+from robot_bags import (
+    TF_SPEC as SPEC,
+    TF_STEPS as STEPS,
+    arm_in_base,
+    camera_in_base,
+    expected_tool_in_camera,
+    tool_in_arm,
+    transform,
+    write_tf_bag,
+)
 
 PERIOD_NS, T0 = 20_000_000, 2_000_000_000
 

@@ -16,8 +16,9 @@ import os
 import re
 import resource
 import shutil
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 
 def pid_alive(pid: int) -> bool:

@@ -152,7 +152,7 @@ class Checkpoint:
         return group
 
     @classmethod
-    def load(cls, path: str | Path, device: str = "cpu") -> "Checkpoint":
+    def load(cls, path: str | Path, device: str = "cpu") -> Checkpoint:
         path = Path(path)
         if not path.is_file():
             raise CheckpointError(f"checkpoint {path}: no such file")

@@ -42,9 +42,10 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -114,7 +115,7 @@ def statistics(observations: np.ndarray, actions: np.ndarray) -> dict[str, Any]:
 
 def write_dataset(path: str | Path, spec: TaskSpec, arrays: dict[str, np.ndarray], episodes: Sequence[EpisodeInfo],
                   provenance: list[dict] | None = None, report: dict | None = None,
-                  frames: Mapping[str, "np.ndarray | NpyAppender"] | None = None) -> Path:
+                  frames: Mapping[str, np.ndarray | NpyAppender] | None = None) -> Path:
     """Write a dataset directory atomically; returns its path. ``frames`` gives
     each camera's frames: an array, or a finished frame file (oil_nodes.frames,
     moved into the dataset, so it must be on the same file system)."""
@@ -244,7 +245,7 @@ class Dataset:
     timestamps: np.ndarray
 
     @classmethod
-    def load(cls, path: str | Path, mmap: bool = True) -> "Dataset":
+    def load(cls, path: str | Path, mmap: bool = True) -> Dataset:
         path = Path(path)
         meta_path = path / "meta.json"
         if not meta_path.is_file():
@@ -330,7 +331,7 @@ class Dataset:
         """The episodes ``holding_out`` left out (indices into the dataset on disk); [] for a whole dataset."""
         return list(self.meta.get("holdout_episodes", []))
 
-    def holding_out(self, episodes: Sequence[int]) -> "Dataset":
+    def holding_out(self, episodes: Sequence[int]) -> Dataset:
         """This dataset without ``episodes`` (indices into its episode table), in
         memory: what training sees when some episodes are kept back to rank
         policies on (``rank``'s held-out experts). Statistics are those of the

@@ -26,10 +26,10 @@ import os
 import struct
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -73,7 +73,7 @@ class NpyAppender:
         self.digest.update(data)
         self.rows += len(block)
 
-    def close(self) -> "NpyAppender":
+    def close(self) -> NpyAppender:
         if not self.file.closed:
             self.file.seek(0)
             self.file.write(npy_header((self.rows, *self.row_shape), self.dtype))

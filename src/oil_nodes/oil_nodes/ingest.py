@@ -40,9 +40,9 @@ import glob
 import hashlib
 import os
 import shutil
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
 
 import numpy as np
 from rosbags.highlevel import AnyReader
@@ -142,7 +142,7 @@ class Counts:
     incomplete_episodes: int = 0
     empty_episodes: int = 0
 
-    def add(self, other: "Counts") -> None:
+    def add(self, other: Counts) -> None:
         for k, v in other.__dict__.items():
             setattr(self, k, getattr(self, k) + v)
 

@@ -64,7 +64,7 @@ class Snapshot:
     scaler: ActionScaler
     spec: TaskSpec
 
-    def act_fn(self, stochastic: bool = False, seed: int = 0) -> "SnapshotActor":
+    def act_fn(self, stochastic: bool = False, seed: int = 0) -> SnapshotActor:
         """obs (spec vector) -> action in the spec's units: the deterministic
         clip(mean) or, with ``stochastic``, the learner's sampled action. It
         has ``reset(episode_seed)`` (``sim.evaluate`` calls it), which reseeds

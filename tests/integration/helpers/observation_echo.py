@@ -10,12 +10,12 @@ oil_msgs/EvaluationResult whose returns hold that observation's sum.
 import sys
 
 import rclpy
+from oil_msgs.msg import EpisodeEvent, EvaluationResult
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from oil_msgs.msg import EpisodeEvent, EvaluationResult
-from oil_nodes.spec import TaskSpec
 from oil_nodes.nodes.rosmsg import message_class
+from oil_nodes.spec import TaskSpec
 
 
 class ObservationEcho(Node):

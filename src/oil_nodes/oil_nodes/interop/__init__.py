@@ -22,14 +22,14 @@ import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
 from oil_nodes.atomic import replace_dir
-from oil_nodes.interop.arrays import PEAK_LINE
 from oil_nodes.dataset import Dataset, EpisodeInfo, write_dataset
+from oil_nodes.interop.arrays import PEAK_LINE
 from oil_nodes.spec import TaskSpec
 
 FORMATS = ("lerobot", "minari")

@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -75,7 +76,7 @@ def _adam_meta(meta: dict[str, Any], prefix: str, tensors: dict[str, Tensor]) ->
 class Member:
     """Seed k of a run, as a single run looks to checkpoints and ranking."""
 
-    def __init__(self, algorithm: "AlgorithmBase", k: int):
+    def __init__(self, algorithm: AlgorithmBase, k: int):
         self.algorithm, self.k = algorithm, int(k)
         self.name, self.config = algorithm.name, algorithm.config
         self.normalizer, self.scaler = algorithm.normalizer, algorithm.scaler

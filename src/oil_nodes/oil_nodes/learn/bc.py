@@ -20,8 +20,9 @@ batched policy (``seeds=[...]``, see ``base``), each exactly as it would alone.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn

@@ -69,8 +69,9 @@ curriculum (``"stop"``); the stage record says how many qualified.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch

@@ -3,8 +3,10 @@ validated once at construction, and the check helpers ``validate`` uses."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Iterable
+from typing import Any
+
 
 @dataclass
 class ConfigBase:
@@ -25,7 +27,7 @@ class ConfigBase:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any] | None) -> "ConfigBase":
+    def from_dict(cls, d: dict[str, Any] | None) -> ConfigBase:
         d = dict(d or {})
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)

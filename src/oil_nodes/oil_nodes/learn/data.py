@@ -12,7 +12,8 @@ that drew them (a resumed or batched run draws exactly the same)."""
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch

@@ -24,7 +24,8 @@ ranking use (``config``, ``forward``, ``log_prob``, ``log_prob_per_dim``,
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F

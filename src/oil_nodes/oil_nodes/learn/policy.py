@@ -31,7 +31,8 @@ vector and the cameras' features. An ensemble's members each have their own.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch

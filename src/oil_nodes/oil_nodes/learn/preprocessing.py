@@ -4,11 +4,13 @@ serving needs only this module and ``policy``)."""
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
+
 
 class Normalizer:
     """``(obs - mean) / (std + eps)``; from dataset statistics (DWBC code: the
@@ -29,12 +31,12 @@ class Normalizer:
         self._cache: dict[str, tuple[Tensor, Tensor]] = {}
 
     @classmethod
-    def from_dataset(cls, dataset: Any, eps: float = 1e-3) -> "Normalizer":
+    def from_dataset(cls, dataset: Any, eps: float = 1e-3) -> Normalizer:
         s = dataset.stats["observations"]
         return cls(s["mean"], s["std"], eps)
 
     @classmethod
-    def identity(cls, dim: int) -> "Normalizer":
+    def identity(cls, dim: int) -> Normalizer:
         return cls(np.zeros(dim), np.ones(dim), 0.0)
 
     @property
@@ -58,7 +60,7 @@ class Normalizer:
         return {"mean": self.mean.tolist(), "std": self.std.tolist(), "eps": self.eps}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Normalizer":
+    def from_dict(cls, d: dict[str, Any]) -> Normalizer:
         return cls(d["mean"], d["std"], d.get("eps", 1e-3))
 
     def __eq__(self, other: object) -> bool:
@@ -81,7 +83,7 @@ class ActionScaler:
         self._mid = 0.5 * (self.high + self.low)
 
     @classmethod
-    def from_spec(cls, spec: Any) -> "ActionScaler":
+    def from_spec(cls, spec: Any) -> ActionScaler:
         return cls(spec.action.low, spec.action.high)
 
     @property
@@ -101,7 +103,7 @@ class ActionScaler:
         return {"low": self.low.tolist(), "high": self.high.tolist()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ActionScaler":
+    def from_dict(cls, d: dict[str, Any]) -> ActionScaler:
         return cls(d["low"], d["high"])
 
     def __eq__(self, other: object) -> bool:

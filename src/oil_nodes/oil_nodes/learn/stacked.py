@@ -37,7 +37,8 @@ resumable checkpoint is that of a single run.
 from __future__ import annotations
 
 import copy
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -104,7 +105,7 @@ class Stack:
         if list(self._shapes) != list(self.module.state_dict()):
             raise ValueError("Stack: the batched module's tensors do not line up with the member's")
 
-    def to(self, device: torch.device) -> "Stack":
+    def to(self, device: torch.device) -> Stack:
         self.module.to(device)
         return self
 

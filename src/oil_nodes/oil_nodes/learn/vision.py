@@ -25,14 +25,14 @@ ensemble's ``BatchedConv2d`` (BCND's M members) is concatenated to K x M.
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-
-from dataclasses import dataclass
 
 from oil_nodes.learn.config import ConfigBase, check
 

@@ -20,16 +20,14 @@ import time
 import uuid
 
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
-
+from oil_msgs.action import Evaluate
+from oil_msgs.srv import LoadPolicy, ResetSim
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.action import ActionClient
 from rclpy.action.client import ClientGoalHandle
+from rclpy.executors import SingleThreadedExecutor
 from unique_identifier_msgs.msg import UUID
-
-from oil_msgs.action import Evaluate
-from oil_msgs.srv import LoadPolicy, ResetSim
 
 
 @contextlib.contextmanager

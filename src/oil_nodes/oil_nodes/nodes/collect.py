@@ -22,9 +22,9 @@ import time
 from pathlib import Path
 
 import rclpy
+from oil_msgs.msg import EpisodeEvent
 from rosbags.rosbag2 import Reader
 
-from oil_msgs.msg import EpisodeEvent
 from oil_nodes import procs
 from oil_nodes.atomic import write_json
 from oil_nodes.nodes.clients import SimClient, set_parameter

@@ -46,10 +46,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from oil_msgs.msg import EpisodeEvent
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray
 
-from oil_msgs.msg import EpisodeEvent
 from oil_nodes.atomic import write_json
 from oil_nodes.bagio import BagWriter, typestore_with
 from oil_nodes.compute import CLUSTER_HELP, ComputeError, connect
@@ -58,8 +58,19 @@ from oil_nodes.nodes.record import oil_msg_files, spec_topics
 from oil_nodes.nodes.simmsgs import event_message, state_messages
 from oil_nodes.sim.bridge import BridgeSession, EpisodeEnd, EpisodeStart
 from oil_nodes.sim.corpora import PlannedEpisode
-from oil_nodes.sim.paper_corpora import (CORPORA, HISTORY_LEARNER, LEARNER, OTHER_EPISODES, POOLS, TRANSITIONS,
-                                         LevelActors, Pools, compare_histories, compositions, real_history)
+from oil_nodes.sim.paper_corpora import (
+    CORPORA,
+    HISTORY_LEARNER,
+    LEARNER,
+    OTHER_EPISODES,
+    POOLS,
+    TRANSITIONS,
+    LevelActors,
+    Pools,
+    compare_histories,
+    compositions,
+    real_history,
+)
 from oil_nodes.sim.tasks import make_task
 
 

@@ -18,11 +18,11 @@ episode is the same every time.
 
 from __future__ import annotations
 
+from oil_msgs.msg import EpisodeEvent
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from oil_msgs.msg import EpisodeEvent
 from oil_nodes.nodes.rosmsg import message_class, readers_short
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import ObservationAssembler

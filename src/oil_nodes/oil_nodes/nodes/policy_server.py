@@ -41,21 +41,20 @@ import zlib
 from pathlib import Path
 
 import numpy as np
+import rclpy
+from oil_msgs.msg import PolicyDiagnostics
+from oil_msgs.srv import LoadPolicy
+from rclpy.clock import JumpThreshold
+from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-import rclpy
-from rclpy.clock import JumpThreshold
-from rclpy.duration import Duration
 
-from oil_msgs.msg import PolicyDiagnostics
-from oil_msgs.srv import LoadPolicy
 from oil_nodes.checkpoint import Checkpoint, CheckpointError, allowed_checkpoint
 from oil_nodes.nodes.rosmsg import STATUS_QOS, message_class, readers_short, time_msg
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import TRIGGERS, ObservationAssembler
-from oil_nodes.serving import (INVALID, MISSING, OK, SAFE_COMMANDS, STALE, ActionComparison, CommandGuard,
-                               PolicyMismatch)
+from oil_nodes.serving import INVALID, MISSING, OK, SAFE_COMMANDS, STALE, ActionComparison, CommandGuard, PolicyMismatch
 from oil_nodes.spec import JOINT_TRAJECTORY_POINT, MessageError, SpecError, TaskSpec
 
 MODES = ("observation", "timer")

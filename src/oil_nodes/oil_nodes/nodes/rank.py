@@ -36,21 +36,29 @@ import threading
 import traceback
 
 import rclpy
+from oil_msgs.action import Rank
+from oil_msgs.msg import PolicyScore
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.action import ActionServer
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 
-from oil_msgs.action import Rank
-from oil_msgs.msg import PolicyScore
 from oil_nodes.atomic import write_json
 from oil_nodes.checkpoint import CheckpointError
 from oil_nodes.compute import ComputeError, connect
 from oil_nodes.dataset import DatasetError
 from oil_nodes.nodes.clients import SimClient
 from oil_nodes.nodes.runner import run_node
-from oil_nodes.ranking import (DEFAULT_CRITERION, EvaluationFailed, RankingError, criteria_of, criteria_table, rank,
-                               rank_order, table)
+from oil_nodes.ranking import (
+    DEFAULT_CRITERION,
+    EvaluationFailed,
+    RankingError,
+    criteria_of,
+    criteria_table,
+    rank,
+    rank_order,
+    table,
+)
 
 
 class Ranker(Node):

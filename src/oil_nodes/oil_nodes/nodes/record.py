@@ -26,7 +26,6 @@ from ament_index_python.packages import get_package_share_directory
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
 from rosgraph_msgs.msg import Clock
 
 from oil_nodes import msgtypes

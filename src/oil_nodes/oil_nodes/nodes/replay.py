@@ -32,7 +32,6 @@ from rosgraph_msgs.msg import Clock
 from oil_nodes.nodes.rosmsg import message_class, time_msg
 from oil_nodes.nodes.runner import run_node
 
-
 MATCH_TIMEOUT_S = 5.0  # the longest the start waits for subscribers to appear and match
 ACK_TIMEOUT_S = 5.0  # the longest the end waits for readers to acknowledge the last messages
 

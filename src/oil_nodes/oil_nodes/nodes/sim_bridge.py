@@ -51,8 +51,11 @@ import threading
 import time
 
 import numpy as np
-from rclpy.action import ActionServer, CancelResponse, GoalResponse
 import rclpy
+from oil_msgs.action import Evaluate
+from oil_msgs.msg import EpisodeEvent, EvaluationResult
+from oil_msgs.srv import ResetSim, StepSim
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -62,12 +65,9 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool
 from tf2_msgs.msg import TFMessage
 
-from oil_msgs.action import Evaluate
-from oil_msgs.msg import EpisodeEvent, EvaluationResult
-from oil_msgs.srv import ResetSim, StepSim
 from oil_nodes.nodes.rosmsg import EVENT_QOS, message_class, readers_short
-from oil_nodes.nodes.simmsgs import camera_topics, event_message, state_messages
 from oil_nodes.nodes.runner import run_node
+from oil_nodes.nodes.simmsgs import camera_topics, event_message, state_messages
 from oil_nodes.sim.bridge import BridgeSession, EpisodeEnd, EpisodeStart
 from oil_nodes.sim.tasks import make_task
 from oil_nodes.spec import MessageError

@@ -16,12 +16,12 @@ named so gets no raw twin.
 from __future__ import annotations
 
 from geometry_msgs.msg import TransformStamped
+from oil_msgs.msg import EpisodeEvent
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Float64
 from tf2_msgs.msg import TFMessage
 
-from oil_msgs.msg import EpisodeEvent
 from oil_nodes.nodes.rosmsg import message_class, set_fields, time_msg
 from oil_nodes.sim.bridge import EpisodeEnd, EpisodeStart
 

@@ -15,7 +15,6 @@ it is a plain command-line tool.
 import argparse
 import json
 import sys
-
 from pathlib import Path
 
 from oil_nodes.spec import EPISODE_EVENT, SpecError, TaskSpec
@@ -86,9 +85,8 @@ def main(argv=None) -> int:
     status = 0
     definitions = {}
     if args.bag:
-        from oil_nodes.ingest import IngestError, bag_definitions, resolve_bags
-
         from oil_nodes.bagread import unfinished
+        from oil_nodes.ingest import IngestError, bag_definitions, resolve_bags
 
         try:
             bags = resolve_bags([args.bag])

@@ -41,17 +41,17 @@ from pathlib import Path
 
 import rclpy
 import yaml
-from tqdm import tqdm
+from oil_msgs.action import Train
+from oil_msgs.msg import TrainingProgress
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.duration import Duration
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.node import Node
+from tqdm import tqdm
 
-from oil_msgs.action import Train
-from oil_msgs.msg import TrainingProgress
-from oil_nodes.nodes.runner import run_node
 from oil_nodes.compute import ComputeError, connect, gpus_for
+from oil_nodes.nodes.runner import run_node
 from oil_nodes.train import TrainError, resumable_path, train, train_remotely
 
 

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from oil_nodes.sim.demonstrators import Flaws
-from oil_nodes.sim.plugins import CorpusPlan, RobotTask
+from oil_nodes.sim.robot import CorpusPlan, RobotTask
 from oil_nodes.sim.tasks import ExtraTopic, config_path
 
 ARM_JOINTS = tuple(f"robot:panda0_joint{i}" for i in range(1, 8))

@@ -40,7 +40,7 @@ SEED_BASE = {"mixed": 10_000, "history": 20_000}  # apart from evaluation seeds 
 
 
 def _add_plugin_plan(task: str) -> None:
-    """A task plugin's ``corpora`` (plugins.CorpusPlan) into MIXED and HISTORY, or KeyError."""
+    """A task plugin's ``corpora`` (robot.CorpusPlan) into MIXED and HISTORY, or KeyError."""
     from oil_nodes.sim.plugins import task_plugin
 
     try:

@@ -47,8 +47,9 @@ from __future__ import annotations
 import copy
 import functools
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -373,7 +374,7 @@ EXPERT_LAWS: dict[str, Callable[[Any], Any]] = {
 }
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _design(task_name: str) -> tuple[Any, TaskSpec, np.ndarray, np.ndarray]:
     """The expert law of a task, designed once from its model (cached), on the
     spec it acts on (a camera task's: the privileged ``expert_spec``)."""

@@ -39,9 +39,9 @@ dropped with the rest of the unsaved state (a resumed run starts a new one).
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
 
 import numpy as np
 

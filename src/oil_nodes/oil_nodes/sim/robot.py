@@ -38,15 +38,17 @@ This module does not import rclpy.
 
 from __future__ import annotations
 
+import inspect
 import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
+from oil_nodes.sim.plugins import TaskPlugin
 from oil_nodes.sim.render import SimCamera
 from oil_nodes.sim.tasks import StepResult, TaskBase
 from oil_nodes.spec import JOINT_TRAJECTORY, TaskSpec, load_yaml
@@ -264,7 +266,7 @@ def _actuator_mode(m: Any, a: int) -> str:
 
 
 class RobotSim(TaskBase):
-    """A robot description's MJCF plus a task plugin (``plugins.RobotTask``): the
+    """A robot description's MJCF plus a task plugin (``RobotTask``, below): the
     same interface as ``tasks.SimTask``, so the bridge, demonstrators and the
     evaluator drive either. The spec's action limits may be a box inside the
     actuators' ctrlrange (a work-space box for joint targets); commands are clipped to it."""
@@ -505,3 +507,82 @@ class RobotSim(TaskBase):
     def __repr__(self) -> str:
         return (f"RobotSim({self.name!r}, robot {self.robot.name} from {self.robot.mjcf.name}, dt={self.dt}, "
                 f"joints={list(self.joint_names)})")
+
+
+@dataclass(frozen=True)
+class CorpusPlan:
+    """A task's corpora at scale 1 (see ``sim/corpora.py``): the mixed corpus's
+    labelled and unlabelled expert episodes and {worse level: count}, and the
+    number of learning-history episodes."""
+
+    labelled: int
+    unlabelled: int
+    worse: Mapping[str, int]
+    history: int
+
+
+class RobotTask(TaskPlugin):
+    """A task on a robot description. Subclass it and set the class attributes;
+    override ``reset``, ``reward``, ``success`` (and ``terminated``, ``scene``).
+
+    Each hook gets the running ``RobotSim`` (``sim.model``, ``sim.data``, and
+    helpers such as ``sim.body_xpos(name)``); ``reset`` also gets a generator
+    seeded from the episode's seed, so one seed is one episode, bit for bit.
+    ``random_return`` and ``expert_return`` are the 0 and 100 of the normalized
+    score (measure them with the task's random and expert demonstrators).
+    """
+
+    robot: ClassVar[str] = ""  # robot description YAML, relative to the class's module
+    spec: ClassVar[str] = ""  # task spec YAML, relative to the class's module
+    max_episode_steps: ClassVar[int] = 100
+    random_return: ClassVar[float] = -1.0
+    expert_return: ClassVar[float] = 0.0
+    extras: ClassVar[tuple] = ()  # tasks.ExtraTopic rows: the task's observation topics besides /joint_states
+    # Demonstrators (optional): a law class (sim, Flaws) -> see demonstrators.py, the
+    # levels' flaws, the skill path, the corpus plan.
+    expert_law: ClassVar[Any] = None
+    levels: ClassVar[Mapping[str, Any]] = {}
+    skill_path: ClassVar[tuple] = ()
+    corpora: ClassVar[CorpusPlan | None] = None
+
+    def scene(self, spec: Any) -> None:
+        """Add the task's objects to the robot's model (a ``mujoco.MjSpec``) before it compiles."""
+
+    def reset(self, sim: Any, rng: np.random.Generator) -> None:
+        """Set the episode's initial state in ``sim.data`` (after ``mj_resetData``)."""
+
+    def reward(self, sim: Any, action: np.ndarray) -> float:
+        raise NotImplementedError(f"task {self.name}: reward() not written")
+
+    def success(self, sim: Any) -> bool:
+        return False
+
+    def terminated(self, sim: Any) -> bool:
+        """The episode ends here (default: on success)."""
+        return self.success(sim)
+
+    @classmethod
+    def resolve(cls, relative: str) -> Path:
+        """A file named by the class, relative to the module that defines it."""
+        path = Path(relative)
+        if not path.is_absolute():
+            path = Path(inspect.getfile(cls)).resolve().parent / path
+        if not path.is_file():
+            raise FileNotFoundError(f"task {cls.name}: {relative!r} not found (looked at {path})")
+        return path
+
+    @classmethod
+    def reference_returns(cls) -> tuple[float, float]:
+        return float(cls.random_return), float(cls.expert_return)
+
+    @classmethod
+    def spec_path(cls) -> Path:
+        if not cls.spec:
+            raise ValueError(f"task {cls.name}: the plugin class {cls.__qualname__} names no spec")
+        return cls.resolve(cls.spec)
+
+    @classmethod
+    def make(cls, spec: TaskSpec | str | Path | None = None) -> Any:
+        if not cls.robot:
+            raise ValueError(f"task {cls.name}: the plugin class {cls.__qualname__} names no robot description")
+        return RobotSim(cls(), load_robot(cls.resolve(cls.robot)), spec or cls.spec_path())

@@ -48,14 +48,15 @@ This module does not import rclpy.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
-from oil_nodes.sim.plugins import GymnasiumTask
+from oil_nodes.sim.plugins import TaskPlugin
 from oil_nodes.sim.render import FrameRenderer, SimCamera
 from oil_nodes.spec import JOINT_STATE, TaskSpec, checked_vector
 
@@ -675,6 +676,26 @@ class SimTask(TaskBase):
 # --------------------------------------------------------------------------
 # The built-in tasks as plugins (registered in setup.py, group oil_nodes.tasks):
 # each is its row of TASKS.
+
+
+class GymnasiumTask(TaskPlugin):
+    """A built-in task: one row of ``tasks.TASKS`` (its ``name``)."""
+
+    @classmethod
+    def make(cls, spec: TaskSpec | str | Path | None = None) -> Any:
+        return SimTask(TASKS[cls.name], spec)
+
+    @classmethod
+    def spec_path(cls) -> Path:
+        return config_path(cls.name)
+
+    @classmethod
+    def expert_spec_path(cls) -> Path:
+        return config_path(TASKS[cls.name].expert_spec or cls.name)
+
+    @classmethod
+    def reference_returns(cls) -> tuple[float, float]:
+        return TASKS[cls.name].random_return, TASKS[cls.name].expert_return
 
 
 class Reacher(GymnasiumTask):

@@ -7,8 +7,9 @@ rclpy messages and on rosbags-deserialised messages alike (same attributes).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -6,7 +6,8 @@ the file it is in."""
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 
 class SpecError(ValueError):

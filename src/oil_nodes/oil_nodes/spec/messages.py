@@ -7,12 +7,21 @@ loads, so a typo fails here and not on the first message.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from oil_nodes import msgtypes
-from oil_nodes.spec.fields import (JOINT_STATE, JOINT_STATE_FIELDS, JOINT_TRAJECTORY_FIELDS, NAMED_TYPES, POSE_FIELDS,
-                                   TF_MESSAGE, ObservationSource, TopicFields)
+from oil_nodes.spec.fields import (
+    JOINT_STATE,
+    JOINT_STATE_FIELDS,
+    JOINT_TRAJECTORY_FIELDS,
+    NAMED_TYPES,
+    POSE_FIELDS,
+    TF_MESSAGE,
+    ObservationSource,
+    TopicFields,
+)
 from oil_nodes.spec.keys import KeyChecks
 
 
@@ -80,7 +89,7 @@ class MessageChecks(KeyChecks):
         except Exception as exc:  # rosbags' parser raises its own error types
             raise self.fail(key, f"not a valid .msg definition: {exc}") from None
 
-    def tf_entry(self, item: dict, key: str, max_age: float | None) -> "ObservationSource":
+    def tf_entry(self, item: dict, key: str, max_age: float | None) -> ObservationSource:
         """A frame's pose in another, from /tf and /tf_static: ``tf: {parent, child}``."""
         frames = self.mapping(item["tf"], f"{key}.tf", {"parent", "child"}, ["parent", "child"])
         parent, child = (self.string(frames[k], f"{key}.tf.{k}").lstrip("/") for k in ("parent", "child"))

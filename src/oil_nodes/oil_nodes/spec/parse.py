@@ -7,7 +7,8 @@ are its bases' (oil_nodes.spec.keys, oil_nodes.spec.messages).
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from oil_nodes import msgtypes
 from oil_nodes.camera import CAMERA_TYPES, CHANNELS, NAME_PATTERN, CameraSpec

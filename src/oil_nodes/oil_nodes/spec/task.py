@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import yaml
@@ -45,7 +46,7 @@ class TaskSpec:
 
     @classmethod
     def load(cls, path: str | Path, bag_definitions: Mapping[str, str] | None = None,
-             allow_outside_types: bool = False) -> "TaskSpec":
+             allow_outside_types: bool = False) -> TaskSpec:
         """Read a spec file. ``bag_definitions`` ({type: .msg text}, as a bag carries
         them) define the custom types the spec names and does not define itself. The
         .msg files under ``types`` must be inside the spec's folder (a spec is input
@@ -60,7 +61,7 @@ class TaskSpec:
 
     @classmethod
     def from_yaml(cls, text: str, source: str = "<string>", base_dir: Path | None = None,
-                  bag_definitions: Mapping[str, str] | None = None, allow_outside_types: bool = False) -> "TaskSpec":
+                  bag_definitions: Mapping[str, str] | None = None, allow_outside_types: bool = False) -> TaskSpec:
         try:
             data = load_yaml(text)
         except yaml.YAMLError as exc:
@@ -70,7 +71,7 @@ class TaskSpec:
 
     @classmethod
     def from_dict(cls, data: Any, source: str = "<dict>", base_dir: Path | None = None,
-                  bag_definitions: Mapping[str, str] | None = None, allow_outside_types: bool = False) -> "TaskSpec":
+                  bag_definitions: Mapping[str, str] | None = None, allow_outside_types: bool = False) -> TaskSpec:
         return cls(**SpecParser(source, base_dir, bag_definitions, allow_outside_types).parse(data))
 
     def custom_types(self) -> dict[str, str]:
@@ -124,7 +125,7 @@ class TaskSpec:
         raise KeyError(f"task {self.task}: no camera {name!r} (cameras: {[c.name for c in self.cameras]})")
 
     @property
-    def tf_entries(self) -> list["ObservationSource"]:
+    def tf_entries(self) -> list[ObservationSource]:
         return [s for s in self.observation if s.is_tf]
 
     def observation_vector(self, latest: Mapping[str, Any]) -> np.ndarray:
@@ -155,7 +156,7 @@ class TaskSpec:
         point = point_factory() if point_factory is not None else None
         return self.action.to_message(action, msg_factory(), point, self.period_s)
 
-    def differences(self, other: "TaskSpec") -> list[str]:
+    def differences(self, other: TaskSpec) -> list[str]:
         """What differs between two specs in what reaches or leaves the policy,
         one line each; empty when a policy made for one runs on the other."""
         out = []
