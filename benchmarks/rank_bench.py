@@ -174,10 +174,10 @@ def main() -> int:
         def change(d: dict, name=task_name, entry=figures) -> None:  # each task as it finishes
             d["tasks"][name] = entry
             d["quick"] = args.quick
+            d["cluster"] = backend.describe()
             write_tables(d, args.out.with_suffix(".md"))
 
         doc = update_results(args.out, change, {"benchmark": "ranking", "quick": args.quick, "tasks": {}})
-    doc["cluster"] = backend.describe()
     backend.close()
     print(json.dumps(doc))
     return 0
