@@ -81,8 +81,8 @@ def test_dataset_is_memory_mapped_and_iterates_by_episode(tmp_path):
 def test_resolve_bags_folders_files_and_globs():
     assert resolve_bags([BAGS / "reacher_mixed_mcap"]) == [BAGS / "reacher_mixed_mcap"]
     assert resolve_bags([BAGS / "reacher_mixed_db3" / "reacher_mixed_db3.db3"]) == [BAGS / "reacher_mixed_db3"]
-    # bags/ holds three tasks' mixed and history corpora, each in both storage formats
-    assert len(resolve_bags([BAGS])) == 12
+    # bags/ holds three tasks' mixed and history corpora, each in both storage formats, and the Panda's two (mcap)
+    assert len(resolve_bags([BAGS])) == 14
     assert len(resolve_bags([str(BAGS / "reacher_*_mcap")])) == 4  # reacher's and reacher_camera's
     with pytest.raises(IngestError, match="no bag matches"):
         resolve_bags([str(BAGS / "nothing_*")])
