@@ -65,7 +65,10 @@ def test_record_ingest_train_serve_and_the_server_saw_what_ingest_wrote(tmp_path
                                                                  "use_sim_time": True, "wait_for_subscribers": 2},
                                                tmp_path / "policy_server.log")
         diagnostics = []
-        node.create_subscription(PolicyDiagnostics, "/policy_server/diagnostics", diagnostics.append, DIAGNOSTICS)
+        reader = node.create_subscription(PolicyDiagnostics, "/policy_server/diagnostics", diagnostics.append,
+                                          DIAGNOSTICS)
+        # The server publishes nothing before its first cycle; matched by then, this reader misses none.
+        assert spin_until(executor, lambda: reader.get_publisher_count() > 0, 60), logs(tmp_path)
         res = client.evaluate(2, first_seed=600, policy_id=checkpoint.policy_id, command_timeout_s=30.0)
         spin_until(executor, lambda: diagnostics and diagnostics[-1].commands_published >= sum(res.result.lengths), 30)
         spin_until(executor, lambda: False, 1.0)  # the recorder's last messages
