@@ -8,7 +8,8 @@ RUN := . scripts/env.sh &&
 setup:
 	@bash scripts/setup.sh
 
-# .venv-lerobot: LeRobot and Minari for export/import (oil_nodes/interop), a venv of their own.
+# .venv-lerobot: LeRobot and Minari for export/import (oil_nodes/interop), a venv of their own,
+# installed beside what `make setup` does, at the same time.
 setup-interop:
 	@bash scripts/setup.sh --interop
 
@@ -18,8 +19,11 @@ lint: setup
 	@.venv/bin/ruff check .
 	@.venv/bin/python scripts/import_cycles.py
 
-test: setup setup-interop
-	@$(RUN) python -m pytest tests
+# Two pytest-xdist workers, a test file to each (test_readme_commands' last test checks what
+# the file's other tests ran); TEST_WORKERS=0 runs them in one process.
+TEST_WORKERS ?= 2
+test: setup-interop
+	@$(RUN) python -m pytest -n $(TEST_WORKERS) --dist loadfile tests
 
 demo: setup
 	@$(RUN) python scripts/demo.py
@@ -30,7 +34,7 @@ demo-arm: setup
 	@$(RUN) python benchmarks/arm_pipeline.py $(if $(QUICK),--quick)
 
 # SOAK=600 adds policy_latency's 10-minute memory soak.
-bench: setup setup-interop
+bench: setup-interop
 	@$(RUN) for b in benchmarks/*_bench.py; do echo "== $$b"; python $$b || exit 1; done
 	@$(RUN) echo "== benchmarks/policy_latency.py" && python benchmarks/policy_latency.py $(if $(SOAK),--soak-s $(SOAK))
 

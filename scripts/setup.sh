@@ -11,6 +11,35 @@ PY="${PYTHON:-python3}"
 hash_of() { cat "$@" | sha256sum | cut -d' ' -f1; }
 step() { printf '\033[1m[setup]\033[0m %s\n' "$*"; }
 
+# 0. On demand (scripts/setup.sh --interop, make setup-interop): .venv-lerobot, where
+# oil_nodes/interop's LeRobot and Minari scripts run. lerobot 0.4.x (the newest for
+# Python 3.11) pins NumPy, torch and OpenCV below the main venv's, and Minari's storage
+# needs pyarrow, so they get a venv of their own, pinned by constraints-lerobot.txt.
+# It shares nothing with .venv, so it installs in the background while steps 1-3 run.
+setup_interop() {
+  local LVENV="$ROOT/.venv-lerobot" want
+  if [ ! -x "$LVENV/bin/python" ]; then
+    step "creating $LVENV with $($PY --version)"
+    "$PY" -m venv "$LVENV"
+  fi
+  mkdir -p "$LVENV/.oil-stamps"
+  want=$(hash_of requirements-lerobot.txt constraints-lerobot.txt)
+  if [ "$(cat "$LVENV/.oil-stamps/venv" 2>/dev/null)" != "$want" ]; then
+    step "installing LeRobot and Minari into $LVENV (torch with CUDA: several GB on a cold cache)"
+    nice -n 10 "$LVENV/bin/python" -m pip install --disable-pip-version-check -q -c constraints-lerobot.txt 'pip' 'setuptools' 'wheel'
+    nice -n 10 "$LVENV/bin/python" -m pip install --disable-pip-version-check -q -c constraints-lerobot.txt -r requirements-lerobot.txt
+    echo "$want" > "$LVENV/.oil-stamps/venv"
+  else
+    step "interop venv up to date"
+  fi
+}
+interop_pid=""
+if [ "${1:-}" = "--interop" ]; then
+  setup_interop &
+  interop_pid=$!
+  trap 'kill "$interop_pid" 2>/dev/null || true' EXIT  # a failed step 1-3 stops it too
+fi
+
 # 1. The virtual environment, pinned by constraints.txt.
 if [ ! -x "$VENV/bin/python" ]; then
   step "creating $VENV with $($PY --version)"
@@ -85,25 +114,7 @@ elif ! grep -qsF "$ROOT/scripts" "$shim"; then
     "import sys" "sys.path.insert(0, '$ROOT/scripts')" "from ros2_shim.cli import main" "sys.exit(main())" > "$shim"
   chmod +x "$shim"
 fi
-# 4. On demand (scripts/setup.sh --interop, make setup-interop): .venv-lerobot, where
-# oil_nodes/interop's LeRobot and Minari scripts run. lerobot 0.4.x (the newest for
-# Python 3.11) pins NumPy, torch and OpenCV below the main venv's, and Minari's storage
-# needs pyarrow, so they get a venv of their own, pinned by constraints-lerobot.txt.
-if [ "${1:-}" = "--interop" ]; then
-  LVENV="$ROOT/.venv-lerobot"
-  if [ ! -x "$LVENV/bin/python" ]; then
-    step "creating $LVENV with $($PY --version)"
-    "$PY" -m venv "$LVENV"
-  fi
-  mkdir -p "$LVENV/.oil-stamps"
-  want=$(hash_of requirements-lerobot.txt constraints-lerobot.txt)
-  if [ "$(cat "$LVENV/.oil-stamps/venv" 2>/dev/null)" != "$want" ]; then
-    step "installing LeRobot and Minari into $LVENV (torch with CUDA: several GB on a cold cache)"
-    nice -n 10 "$LVENV/bin/python" -m pip install --disable-pip-version-check -q -c constraints-lerobot.txt 'pip' 'setuptools' 'wheel'
-    nice -n 10 "$LVENV/bin/python" -m pip install --disable-pip-version-check -q -c constraints-lerobot.txt -r requirements-lerobot.txt
-    echo "$want" > "$LVENV/.oil-stamps/venv"
-  else
-    step "interop venv up to date"
-  fi
+if [ -n "$interop_pid" ] && ! wait "$interop_pid"; then
+  step "the interop venv (.venv-lerobot) failed to install: see the lines above"; exit 1
 fi
 step "ready: . scripts/env.sh to use it from a shell"

@@ -14,15 +14,20 @@ CONFIG = REPO / "src" / "oil_nodes" / "config"
 # Fast DDS multicasts discovery on every interface unless told otherwise.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
-# Domain ids 0..101 are valid on Linux; start from the pid so that two test
-# sessions on one machine are unlikely to share a domain.
-_domains = itertools.count((os.getpid() * 7) % 80)
+# Domain ids 0..101 are valid on Linux. Each pytest-xdist worker (make test runs two) takes
+# its own block of 20..99, so that two tests running at once never share a domain; the start
+# within the block comes from the pid, so that two test sessions are unlikely to share one.
+_worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
+_workers = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+_block = 80 // _workers
+_domains = itertools.count((os.getpid() * 7) % _block)
 
 
-@pytest.fixture
+@pytest.fixture(autouse=True)
 def ros_domain():
-    """A ROS_DOMAIN_ID of this test's own (also exported for subprocesses)."""
-    domain = 20 + next(_domains) % 80
+    """A ROS_DOMAIN_ID of this test's own, exported for subprocesses. Every test gets one,
+    also those whose benchmarks or commands start DDS processes without asking for it."""
+    domain = 20 + (_worker % _workers) * _block + next(_domains) % _block
     old = os.environ.get("ROS_DOMAIN_ID")
     os.environ["ROS_DOMAIN_ID"] = str(domain)
     yield domain

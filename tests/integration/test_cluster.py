@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -36,13 +38,18 @@ ARRAYS = ("observations", "actions", "rewards", "terminals", "timeouts", "stale"
 
 
 @pytest.fixture(scope="module")
-def cluster(tmp_path_factory):
-    ray_cluster = LocalCluster(tmp_path_factory.mktemp("ray"), nodes=2, cpus=1)
+def cluster():
+    # Not under pytest's tmp_path: Ray's socket paths must stay short (LocalCluster says why).
+    scratch = Path(tempfile.mkdtemp(prefix="oil-ray-"))
     try:
-        yield ray_cluster
+        ray_cluster = LocalCluster(scratch, nodes=2, cpus=1)
+        try:
+            yield ray_cluster
+        finally:
+            ray_cluster.stop()
+            assert ray_cluster.processes() == []
     finally:
-        ray_cluster.stop()
-        assert ray_cluster.processes() == []
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
 def same_dataset(a: Path, b: Path) -> None:

@@ -195,7 +195,13 @@ def test_rank_retries_or_reports_the_candidate_whose_sim_bridge_died(tmp_path, r
     third = record["candidates"][2]
     assert np.isnan(third["closed_loop"])
     assert third["closed_loop_error"].startswith(f"candidate {Path(paths[2]).stem}: closed-loop evaluation failed")
-    assert "closed loop FAILED" in log() and log().count("trying once more") == 2
+    assert "closed loop FAILED" in log()
+    retried = [line for line in log().splitlines() if "trying once more" in line]
+    stems = [Path(p).stem for p in paths]
+    # The second and third were retried, the first not. The fourth may be too: the bridge
+    # restarted after the third was given up can take longer than bridge_wait_s to answer
+    # on a loaded machine.
+    assert [sum(f"candidate {stem}:" in line for line in retried) for stem in stems[:3]] == [0, 1, 1], retried
     task = make_task("reacher")
     for i in (0, 1, 3):  # evaluated (the second on its retry) as if nothing had happened
         c = record["candidates"][i]

@@ -7,7 +7,7 @@ import math
 import pytest
 from oil_msgs.action import Rank
 from rclpy.action import ActionClient
-from rosutil import ros_node
+from rosutil import ros_node, spin_until
 from simsys import logs, sim_system
 
 from conftest import CONFIG, REPO
@@ -80,6 +80,8 @@ def test_rank_action_offline_and_a_judge_without_discriminator(tmp_path, ros_dom
 
             result, feedback = run(paths["judge"], holdout_episodes=[HELD_OUT], fqe_steps=20)
             assert result.success, result.message
+            # Feedback and result are separate topics: the last feedback may arrive after the result.
+            spin_until(executor, lambda: len(feedback) >= 2, 10.0)
             assert [f.feedback.candidates_done for f in feedback] == [1, 2]
             assert len(result.scores) == 12 and {s.criterion for s in result.scores} == ALL_CRITERIA | {"fqe"}
             assert all(s.offline_rank in (1, 2) and math.isnan(s.closed_loop_score) for s in result.scores)

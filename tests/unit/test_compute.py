@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from oil_nodes.compute import LocalBackend, connect, gpus_for
+from oil_nodes.compute import ComputeError, LocalBackend, LocalCluster, connect, gpus_for
 
 
 def square(x: int) -> int:
@@ -63,3 +63,10 @@ def test_map_with_builds_each_workers_state_once():
 def test_a_gpu_is_asked_for_cuda_only():
     assert gpus_for("cuda") == gpus_for("cuda:1") == 1.0
     assert gpus_for("cpu") == gpus_for("auto") == 0.0
+
+
+def test_a_local_cluster_refuses_a_scratch_too_long_for_rays_sockets(tmp_path):
+    scratch = tmp_path / ("x" * 60)
+    with pytest.raises(ComputeError, match="too long a path for Ray's sockets"):
+        LocalCluster(scratch)
+    assert not scratch.exists()  # refused before anything was made or started

@@ -375,7 +375,12 @@ class LocalCluster:
                  token: str | Path | None = None):
         import subprocess
 
-        self.scratch = Path(scratch)
+        self.scratch = Path(scratch).absolute()
+        # Ray puts its sockets at <temp-dir>/session_<date>_<time>_<us>_<pid>/sockets/plasma_store
+        # (up to 64 characters after the temp dir), and a socket's path is at most 107 bytes.
+        if len(str(self.scratch / "ray")) > 107 - 64:
+            raise ComputeError(f"{self.scratch}: too long a path for Ray's sockets (at most "
+                               f"{107 - 64 - 4} characters); take a shorter scratch folder, e.g. under /tmp")
         self.scratch.mkdir(parents=True, exist_ok=True)
         # A driver process reads its token once: clusters one process drives one after another share one.
         token = Path(token) if token else self.scratch / "auth_token"
