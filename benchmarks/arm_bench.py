@@ -60,7 +60,7 @@ def levels(seeds: int) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer episodes (a smoke run)")
-    ap.add_argument("--episodes", type=int, default=40, help="episodes for the speed comparison")
+    ap.add_argument("--episodes", type=int, default=120, help="episodes for the speed comparison (about 4000 steps)")
     ap.add_argument("--level-seeds", type=int, default=50, help="seeds per demonstrator level")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)

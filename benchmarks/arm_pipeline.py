@@ -13,6 +13,9 @@ the algorithms' success rates over seeds.
    ``sim_bridge`` (its commands are trajectory_msgs/JointTrajectory), ``--episodes``
    held-out seeds per checkpoint; success = the episode ended on success (the task
    terminates only then), beside the normalized return.
+5. Rank the checkpoints offline, as ``rank`` does, with the first seed's DWBC as the
+   judge on the mixed corpus's expert-labelled episodes: each criterion's Spearman and
+   top-pick regret against the closed-loop success rate (and the normalized return).
 
 Writes benchmarks/results/arm_pipeline.json and prints it as one JSON line.
 
@@ -30,9 +33,12 @@ import numpy as np
 
 from common import RESULTS as RESULTS_DIR, emit, ros_environment
 from oil_nodes import procs
+from oil_nodes.checkpoint import Checkpoint
+from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import ingest
 from oil_nodes.nodes.clients import SimClient, client_node, load_policy
 from oil_nodes.nodes.collect import collect
+from oil_nodes.ranking import Candidate, OfflineScorer, compare
 from oil_nodes.sim.corpora import plan
 from oil_nodes.sim.tasks import config_path
 from oil_nodes.train import train
@@ -86,6 +92,20 @@ def closed_loop(checkpoints: dict[str, str], episodes: int, logs: Path) -> dict[
     return out
 
 
+def offline_ranking(dataset: Path, judge: str, checkpoints: dict[str, str], scores: dict[str, dict]) -> dict:
+    """compare()'s figures (Spearman, Kendall, regret, top pick per criterion) against the closed-loop
+    success rate and against the normalized return."""
+    scorer = OfflineScorer(Checkpoint.load(judge), Dataset.load(dataset))
+    offline = {label: scorer.scores(Checkpoint.load(path)) for label, path in checkpoints.items()}
+    out = {"judge": Path(judge).name, "episodes_scored_on": scorer.episodes}
+    for against in ("success_rate", "normalized"):
+        candidates = [Candidate(label, checkpoints[label], offline[label], float(scores[label][against]))
+                      for label in checkpoints]
+        out[f"against_{against}"] = {k: {m: (round(v, 3) if isinstance(v, float) else v) for m, v in row.items()}
+                                     for k, row in compare(candidates).items()}
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="scale 1, tiny budgets, one seed, 3 episodes")
@@ -120,9 +140,12 @@ def main(argv=None) -> int:
         rates = [scores[f"{label} seed {s}"]["success_rate"] for s in args.seeds]
         by_algorithm[label] = {"success_rate_mean": round(float(np.mean(rates)), 3),
                                "success_rate_std": round(float(np.std(rates)), 3), "per_seed": rates}
+    say("ranking the checkpoints offline (DWBC's discriminator as the judge)")
+    ranking = offline_ranking(datasets["mixed"], checkpoints[f"DWBC seed {args.seeds[0]}"], checkpoints, scores)
     record = {"benchmark": "arm_pipeline", "task": TASK, "quick": args.quick, "scale": args.scale,
               "steps": args.steps, "seeds": args.seeds, "episodes": args.episodes,
-              "algorithms": by_algorithm, "checkpoints": scores, "wall_s": round(time.perf_counter() - t0, 1)}
+              "algorithms": by_algorithm, "checkpoints": scores, "ranking": ranking,
+              "wall_s": round(time.perf_counter() - t0, 1)}
     emit(record, args.results)
     return 0
 

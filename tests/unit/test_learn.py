@@ -39,7 +39,8 @@ class FakeDataset:
         for i, (o, _, ret, label) in enumerate(episodes):
             self.episodes.append(EpisodeInfo(i, start, len(o), label, float(ret), "truncated"))
             start += len(o)
-        self.spec = SimpleNamespace(action=SimpleNamespace(low=tuple(low), high=tuple(high)))
+        self.spec = SimpleNamespace(action=SimpleNamespace(low=tuple(low), high=tuple(high)),
+                                    relative_index=lambda: None)
         self.stats = statistics(obs, act)
         self.id = id_
 
@@ -580,3 +581,48 @@ def test_seeds_at_different_steps_do_not_share_a_run():
     b.run(should_stop=stop_after(b, 7))
     with pytest.raises(ValueError, match="different steps"):
         bc.BC(ds, cfg, seeds=[0, 1]).load_state_dicts([a.state_dict(), b.state_dict()])
+
+
+def test_relative_actions_are_steps_from_the_observed_joints(tmp_path):
+    """With action.relative_to the policy's [-1, 1] is the step from each joint's measured position
+    to its target, in the box of the steps the data takes; acting adds the position back."""
+    from conftest import CONFIG, REPO
+    from oil_nodes.checkpoint import Checkpoint
+    from oil_nodes.dataset import Dataset
+    from oil_nodes.ingest import ingest
+    from oil_nodes.spec import TaskSpec
+    from oil_nodes.train import train
+
+    spec = TaskSpec.load(CONFIG / "panda_push.yaml").to_dict()
+    spec["action"]["relative_to"] = "/joint_states/position"
+    spec["action"]["max_step"] = 0.2  # rad per control period (the expert's steps reach 0.19)
+    (tmp_path / "spec.yaml").write_text(json.dumps(spec))
+    ingest([REPO / "bags" / "panda_push_mixed_mcap"], tmp_path / "spec.yaml", tmp_path / "push.oilds")
+    ds = Dataset.load(tmp_path / "push.oilds")
+    index = ds.spec.relative_index()
+    steps = ds.actions - ds.observations[:, index]
+    scaler = ActionScaler.from_spec(ds.spec)
+    assert scaler.relative and np.all(scaler.high == 0.2) and np.all(scaler.low == -0.2)
+    unit = scaler.to_unit(ds.actions, ds.observations)
+    np.testing.assert_allclose(unit, np.clip(steps / 0.2, -1, 1))  # the random level's larger steps clip
+    inside = np.all(np.abs(steps) <= 0.2, axis=1)
+    assert inside.mean() > 0.5
+    np.testing.assert_allclose(scaler.from_unit(unit, ds.observations)[inside], ds.actions[inside], atol=1e-12)
+    with pytest.raises(ValueError, match="relative actions need the observation"):
+        scaler.to_unit(ds.actions)
+
+    ck = Checkpoint.load(train(ds.path, "bc_expert", tmp_path / "bc.safetensors", {"steps": 200})["checkpoint"])
+    assert ck.scaler == scaler and ck.meta["scaler"]["offset_index"] == index
+    obs = ds.observations[:50]
+    acted = ck.act_batch(obs)
+    step = acted - obs[:, index]
+    assert np.all(np.abs(step) <= scaler.high + 1e-9)  # a step from where each joint is, inside its box
+    with torch.no_grad():
+        unit = ck.policy.act(ck.normalized(obs)).double().numpy()
+    np.testing.assert_allclose(acted, np.clip(obs[:, index] + np.clip(unit * 0.2, -0.2, 0.2), ck.low, ck.high))
+    # Fitted: closer to the expert's targets than holding the joints where they are.
+    expert = [i for i, label in enumerate(ds.labels()) if label == "expert"]
+    rows = np.concatenate([np.arange(ds.episodes[i].start, ds.episodes[i].stop) for i in expert])
+    err = ck.act_batch(ds.observations[rows]) - ds.actions[rows]
+    hold = ds.observations[rows][:, index] - ds.actions[rows]
+    assert (err ** 2).mean() < 0.5 * (hold ** 2).mean()

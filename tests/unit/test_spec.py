@@ -214,6 +214,13 @@ BAD_SPECS = [
     ("observation_order", ["/target", "/joint_states/pos"],
      "observation_order: no prefix matches ['/joint_states/velocity/shoulder'"),
     ("observation_order", ["/target", "/nothing"], "observation_order[1]: '/nothing' starts none of"),
+    ("action.max_step", 0.1, "action.max_step: applies to relative actions only (set relative_to)"),
+    ("action.relative_to", "/joint_states/effort",
+     "action.relative_to: '/joint_states/effort/shoulder' is not in the observation vector (its names: "),
+    ("action.relative_to", ["/joint_states/position/shoulder"],
+     "action.relative_to: names 1 observation entries for 2 action dimensions"),
+    ("action.relative_to", ["/joint_states/position/shoulder", "/target/point.z"],
+     "action.relative_to[1]: '/target/point.z' is not in the observation vector"),
     ("observation_order", ["/target", "/joint_states", "/joint_states/velocity"],
      "observation_order[2]: /joint_states/velocity/shoulder is also matched by '/joint_states'"),
 ]
@@ -225,6 +232,25 @@ def test_bad_spec_names_the_key(path, value, message):
         TaskSpec.from_dict(edit(path, value), source="bad.yaml")
     assert str(err.value).startswith("task spec bad.yaml: ")
     assert message in str(err.value)
+
+
+def test_relative_actions_name_their_observation_entries():
+    d = example_dict()
+    d["action"]["relative_to"] = "/joint_states/position"  # each joint's target from its measured position
+    with pytest.raises(SpecError, match="action.max_step: needed with relative_to"):
+        TaskSpec.from_dict(d)
+    d["action"]["max_step"] = [0.1, 0.2]
+    with pytest.raises(SpecError, match=r"action.max_step\[0\]: must be > 0"):
+        TaskSpec.from_dict({**d, "action": {**d["action"], "max_step": [0.0, 0.2]}})
+    d["observation_order"] = ["/target", "/joint_states/velocity", "/joint_states/position"]
+    spec = TaskSpec.from_dict(d)
+    assert spec.action.relative_to == ("/joint_states/position/shoulder", "/joint_states/position/elbow")
+    assert spec.relative_index() == [4, 5]  # after the target and the velocities
+    assert spec.action.max_step == (0.1, 0.2)
+    assert TaskSpec.from_dict(spec.to_dict()).relative_index() == [4, 5]  # stored with the spec
+    d["action"]["relative_to"] = ["/target/point.y", "/joint_states/velocity/elbow"]
+    assert TaskSpec.from_dict(d).relative_index() == [1, 3]
+    assert TaskSpec.from_dict(example_dict()).relative_index() is None
 
 
 def test_omit_clip_and_observation_order_shape_the_vector():

@@ -140,6 +140,9 @@ class Checkpoint:
         if self.normalizer.dim != self.spec.obs_dim or self.scaler.dim != self.spec.action_dim:
             raise CheckpointError(f"{where}: normaliser/scaler sizes {self.normalizer.dim}/{self.scaler.dim} do not "
                                   f"match the spec's observation {self.spec.obs_dim} / action {self.spec.action_dim}")
+        if self.scaler.relative and self.scaler.offset_index.tolist() != self.spec.relative_index():
+            raise CheckpointError(f"{where}: its actions are relative to observation entries "
+                                  f"{self.scaler.offset_index.tolist()}, its spec says {self.spec.relative_index()}")
         self.tensors = tensors
         self.low = np.asarray(self.spec.action.low)
         self.high = np.asarray(self.spec.action.high)
@@ -233,7 +236,7 @@ class Checkpoint:
         deterministic actions within the limits."""
         with torch.no_grad():
             unit = self.policy.act(self.normalized(obs, frames)).double().cpu().numpy()
-        return np.clip(self.scaler.from_unit(unit), self.low, self.high)
+        return np.clip(self.scaler.from_unit(unit, obs), self.low, self.high)
 
     def act(self, obs: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
         """One observation vector (and {camera: frame}) -> the action."""
@@ -242,6 +245,6 @@ class Checkpoint:
     def log_prob(self, obs: np.ndarray, actions: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
         """log pi(a|s) of spec-unit actions, [B]."""
         with torch.no_grad():
-            unit = torch.as_tensor(self.scaler.to_unit(np.asarray(actions, dtype=np.float64)),
+            unit = torch.as_tensor(self.scaler.to_unit(np.asarray(actions, dtype=np.float64), obs),
                                    dtype=torch.float32, device=self.device)
             return self.policy.log_prob(self.normalized(obs, frames), unit).double().cpu().numpy()

@@ -79,10 +79,10 @@ def fqe(dataset: Any, candidates: Sequence[Any], steps: int = 20_000, gamma: flo
     starts = np.array([e.start for e in dataset.episodes if e.length > 0])
     as_tensor = lambda x: torch.from_numpy(np.array(x, dtype=np.float32)).to(dev)  # noqa: E731  (a copy: mmaps are read-only)
     obs = as_tensor(normalizer.normalize(obs_raw))
-    act = as_tensor(scaler.to_unit(np.asarray(dataset.actions, dtype=np.float64)))
+    act = as_tensor(scaler.to_unit(np.asarray(dataset.actions, dtype=np.float64), obs_raw))
     reward = as_tensor(np.asarray(dataset.rewards, dtype=np.float64))
     # Every candidate's action at every state, once: [K, N, act_dim] (unit scale, as Q sees actions).
-    pi = torch.stack([as_tensor(scaler.to_unit(c.act_batch(obs_raw))) for c in candidates])
+    pi = torch.stack([as_tensor(scaler.to_unit(c.act_batch(obs_raw), obs_raw)) for c in candidates])
     K, act_dim = len(candidates), act.shape[1]
     rows_t, nxt_t = torch.as_tensor(rows, device=dev), torch.as_tensor(nxt, device=dev)
     not_done = as_tensor(~done)

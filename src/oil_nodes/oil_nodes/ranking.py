@@ -138,7 +138,7 @@ class OfflineScorer:
         # Camera tasks: the frames of those rows, read from the memory-mapped store once.
         self.obs_frames = {c.name: np.asarray(dataset.frames(c.name)[rows]) for c in cameras}
         self.state_frames = {c.name: np.asarray(dataset.frames(c.name)[every]) for c in cameras}
-        self._judge_act = self._tensor(judge.scaler.to_unit(self.act))
+        self._judge_act = self._tensor(judge.scaler.to_unit(self.act, self.obs))
 
     def _batches(self, obs: np.ndarray, frames: dict[str, np.ndarray]):
         """(rows, {camera: their frames}): all rows at once, or CAMERA_BATCH at a time with cameras."""
@@ -168,11 +168,11 @@ class OfflineScorer:
         _check_spec("candidate", candidate, self.dataset)
         self._check_unseen("candidate", candidate)
         policy = candidate.policy
-        unit = lambda scaler, action: self._tensor(scaler.to_unit(action))  # noqa: E731
+        unit = lambda scaler, action, obs: self._tensor(scaler.to_unit(action, obs))  # noqa: E731
         log_pi, d, d_logit, error, own_d = [], [], [], [], []
         for rows, frames in self._batches(self.obs, self.obs_frames):
             lp = policy.log_prob_per_dim(candidate.normalized(self.obs[rows], frames),
-                                         unit(candidate.scaler, self.act[rows]).to(candidate.device)).cpu()
+                                         unit(candidate.scaler, self.act[rows], self.obs[rows]).to(candidate.device)).cpu()
             d_args = (self._judge_input(self.obs[rows], frames), self._judge_act[rows], lp)
             log_pi.append(lp)
             d.append(self.discriminator(*d_args))
@@ -181,9 +181,9 @@ class OfflineScorer:
         for rows, frames in self._batches(self.states, self.state_frames):
             own_action = candidate.act_batch(self.states[rows], frames)  # spec units
             own_log_pi = policy.log_prob_per_dim(candidate.normalized(self.states[rows], frames),
-                                                 unit(candidate.scaler, own_action).to(candidate.device)).cpu()
+                                                 unit(candidate.scaler, own_action, self.states[rows]).to(candidate.device)).cpu()
             own_d.append(self.discriminator.logit(self._judge_input(self.states[rows], frames),
-                                                  unit(self.judge.scaler, own_action), own_log_pi))
+                                                  unit(self.judge.scaler, own_action, self.states[rows]), own_log_pi))
         log_pi, error = torch.cat(log_pi), np.concatenate(error)
         return {"dwbc_discriminator": float(torch.cat(d).mean()),
                 "dwbc_logit": float(torch.cat(d_logit).mean()),

@@ -90,7 +90,7 @@ class TransitionData:
                     raise ValueError(f"dataset: camera {cam.name} has frames {tuple(store.shape)}, "
                                      f"expected {(len(obs), *cam.shape)}")
             self.obs = FlatObservations(self.obs, stores, [c.shape for c in self.cameras])
-        self.act = torch.as_tensor(scaler.to_unit(act), dtype=torch.float32, device=device)
+        self.act = torch.as_tensor(scaler.to_unit(act, obs), dtype=torch.float32, device=device)
         eps = list(dataset.episodes)
         self.starts = np.array([e.start for e in eps], dtype=np.int64)
         self.lengths = np.array([e.length for e in eps], dtype=np.int64)

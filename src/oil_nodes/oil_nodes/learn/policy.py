@@ -282,12 +282,13 @@ def make_act_fn(policy: nn.Module, normalizer: Normalizer, scaler: ActionScaler,
     encoder = getattr(policy, "encoder", None)
 
     def act(obs: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
-        x = torch.as_tensor(normalizer.normalize(np.asarray(obs, dtype=np.float64).reshape(1, -1)),
+        obs = np.asarray(obs, dtype=np.float64)
+        x = torch.as_tensor(normalizer.normalize(obs.reshape(1, -1)),
                             dtype=torch.float32, device=device)
         if encoder is not None:
             x = flat_observation(x, frames or {}, encoder.config)
         with torch.no_grad():
             u = policy.act(x)[0].double().cpu().numpy()
-        return scaler.from_unit(u)
+        return scaler.from_unit(u, obs)
 
     return act

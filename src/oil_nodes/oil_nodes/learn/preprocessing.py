@@ -68,9 +68,16 @@ class Normalizer:
 
 
 class ActionScaler:
-    """The task's action box [low, high] <-> the policy's [-1, 1]."""
+    """The task's action box [low, high] <-> the policy's [-1, 1].
 
-    def __init__(self, low: Sequence[float], high: Sequence[float]):
+    Relative actions (the spec's ``action.relative_to`` and ``max_step``): the policy's [-1, 1]
+    is the step from an observed value (a joint's measured position) to the action (its
+    target), within +-max_step; ``offset_index`` says which observation entry each action
+    dimension is relative to, and the conversions then need the observation. A position
+    target is a few milliradians from where the joint is: as a fraction of the whole box, a
+    step is finer than a tanh policy resolves."""
+
+    def __init__(self, low: Sequence[float], high: Sequence[float], offset_index: Sequence[int] | None = None):
         self.low = np.asarray(low, dtype=np.float64).reshape(-1)
         self.high = np.asarray(high, dtype=np.float64).reshape(-1)
         if self.low.shape != self.high.shape:
@@ -79,32 +86,55 @@ class ActionScaler:
             raise ValueError("ActionScaler: action limits must be finite (a tanh policy needs a box)")
         if np.any(self.high <= self.low):
             raise ValueError(f"ActionScaler: high must exceed low ({self.low.tolist()} .. {self.high.tolist()})")
+        self.offset_index = None if offset_index is None else np.asarray(offset_index, dtype=np.int64).reshape(-1)
+        if self.offset_index is not None and self.offset_index.shape != self.low.shape:
+            raise ValueError(f"ActionScaler: {self.offset_index.size} offset indices for {self.low.size} actions")
         self._half = 0.5 * (self.high - self.low)
         self._mid = 0.5 * (self.high + self.low)
 
     @classmethod
     def from_spec(cls, spec: Any) -> ActionScaler:
-        return cls(spec.action.low, spec.action.high)
+        """The spec's action box; with ``action.relative_to``, the box of the steps, +-``max_step``."""
+        index = spec.relative_index()
+        if index is None:
+            return cls(spec.action.low, spec.action.high)
+        step = np.asarray(spec.action.max_step, dtype=np.float64)
+        return cls(-step, step, index)
 
     @property
     def dim(self) -> int:
         return int(self.low.size)
 
-    def to_unit(self, action: Any) -> np.ndarray:
-        """Spec units -> [-1, 1] (clipped: a logged action beyond the limits is the limit)."""
-        return np.clip((np.asarray(action, dtype=np.float64) - self._mid) / self._half, -1.0, 1.0)
+    @property
+    def relative(self) -> bool:
+        return self.offset_index is not None
 
-    def from_unit(self, unit: Any) -> np.ndarray:
-        """[-1, 1] -> spec units, clipped to the limits."""
-        a = self._mid + np.asarray(unit, dtype=np.float64) * self._half
-        return np.clip(a, self.low, self.high)
+    def _offset(self, obs: Any) -> Any:
+        if obs is None:
+            raise ValueError("ActionScaler: relative actions need the observation they are relative to")
+        return np.asarray(obs, dtype=np.float64)[..., self.offset_index]
+
+    def to_unit(self, action: Any, obs: Any = None) -> np.ndarray:
+        """Spec units -> [-1, 1] (clipped: a logged action beyond the limits is the limit)."""
+        a = np.asarray(action, dtype=np.float64)
+        if self.relative:
+            a = a - self._offset(obs)
+        return np.clip((a - self._mid) / self._half, -1.0, 1.0)
+
+    def from_unit(self, unit: Any, obs: Any = None) -> np.ndarray:
+        """[-1, 1] -> spec units, clipped to the limits (of the step, for relative actions)."""
+        a = np.clip(self._mid + np.asarray(unit, dtype=np.float64) * self._half, self.low, self.high)
+        return a + self._offset(obs) if self.relative else a
 
     def to_dict(self) -> dict[str, Any]:
-        return {"low": self.low.tolist(), "high": self.high.tolist()}
+        d = {"low": self.low.tolist(), "high": self.high.tolist()}
+        if self.relative:
+            d["offset_index"] = self.offset_index.tolist()
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ActionScaler:
-        return cls(d["low"], d["high"])
+        return cls(d["low"], d["high"], d.get("offset_index"))
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, ActionScaler) and self.to_dict() == other.to_dict()

@@ -192,8 +192,11 @@ class SimBridge(Node):
     def publish_state(self, reward: float | None = None, resend: bool = False) -> None:
         """Publish the state of this control step (``resend``: the observation
         topics again, same stamp, for a policy that never got them)."""
+        # /tf only while someone reads it: ten transforms a step are the most costly message to
+        # build and send, and a lock-step loop whose policy does not read them need not wait on them.
+        with_tf = bool(self.tf_pubs) and self.tf_pubs[0].get_subscription_count() > 0
         for topic, msg in state_messages(self.session.task, self.session.stamp_ns, reward,
-                                         self.reward_pub.topic_name, with_clock=not resend):
+                                         self.reward_pub.topic_name, with_clock=not resend, with_tf=with_tf):
             self.publishers_by_topic[topic].publish(msg)
         self.last_state_time = time.monotonic()
         if not resend:

@@ -15,6 +15,8 @@ named so gets no raw twin.
 
 from __future__ import annotations
 
+import weakref
+
 from geometry_msgs.msg import TransformStamped
 from oil_msgs.msg import EpisodeEvent
 from rosgraph_msgs.msg import Clock
@@ -59,25 +61,37 @@ def camera_messages(task, stamp, resend: bool = False) -> list[tuple[str, object
     return out
 
 
+# One TFMessage per task, its transforms made once (their frame names never change) and
+# their numbers set each control step: building ten TransformStamped anew took more than
+# half of the step's message time on the Panda. Valid until the next call for that task.
+_TF_MESSAGES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def tf_message(task, stamp) -> TFMessage | None:
     """The task's /tf bodies (a robot description's ``tf.bodies``) as one TFMessage; None if it has none."""
-    transforms = []
-    for parent, child, pos, quat in task.tf_transforms():
-        t = TransformStamped()
-        t.header.stamp, t.header.frame_id, t.child_frame_id = stamp, parent, child
-        t.transform.translation.x, t.transform.translation.y, t.transform.translation.z = (float(v) for v in pos)
-        r = t.transform.rotation
-        r.w, r.x, r.y, r.z = (float(v) for v in quat)
-        transforms.append(t)
-    return TFMessage(transforms=transforms) if transforms else None
+    rows = task.tf_transforms()
+    if not rows:
+        return None
+    msg = _TF_MESSAGES.get(task)
+    if msg is None:
+        msg = TFMessage(transforms=[TransformStamped() for _ in rows])
+        for t, (parent, child, _, _) in zip(msg.transforms, rows):
+            t.header.frame_id, t.child_frame_id = parent, child
+        _TF_MESSAGES[task] = msg
+    for t, (_, _, pos, quat) in zip(msg.transforms, rows):
+        t.header.stamp = stamp
+        v, r = t.transform.translation, t.transform.rotation
+        v.x, v.y, v.z = pos.tolist()
+        r.w, r.x, r.y, r.z = quat.tolist()
+    return msg
 
 
 def state_messages(task, stamp_ns: int, reward: float | None = None, reward_topic: str = "/reward",
-                   with_clock: bool = True) -> list[tuple[str, object]]:
+                   with_clock: bool = True, with_tf: bool = True) -> list[tuple[str, object]]:
     """(topic, message) of one control step, in publishing order: the clock, the
     reward that step earned (if given), the task's extra observation topics, the
     camera frames due, /tf (a robot description's bodies), then /joint_states last (a subscriber has a complete step
-    once it arrives). ``with_clock`` False: a resend of the step."""
+    once it arrives). ``with_clock`` False: a resend of the step; ``with_tf`` False: no /tf."""
     stamp = time_msg(stamp_ns)
     out: list[tuple[str, object]] = []
     if with_clock:
@@ -90,7 +104,7 @@ def state_messages(task, stamp_ns: int, reward: float | None = None, reward_topi
         msg.header.stamp, msg.header.frame_id = stamp, extra.frame_id
         out.append((extra.topic, msg))
     out += camera_messages(task, stamp, resend=not with_clock)
-    tf = tf_message(task, stamp)
+    tf = tf_message(task, stamp) if with_tf else None
     if tf is not None:
         out.append(("/tf", tf))
     names, pos, vel, eff = task.joint_state()

@@ -350,6 +350,11 @@ class RobotSim(TaskBase):
             while p != 0 and p not in named:
                 p = int(m.body_parentid[p])
             self._tf_parents.append(p if p in named else -1)
+        self._tf_parents = np.array(self._tf_parents, dtype=int)
+        # Names fixed once (a body's name lookup per control step cost more than its pose).
+        self._tf_names = [(body_names[p] if p >= 0 else robot.tf_frame, body_names[b])
+                          for b, p in zip(self._tf_ids, self._tf_parents)]
+        self._tf_child = self._tf_parents >= 0  # those posed in a named parent's frame, not the fixed one
 
         self.extra_topics = tuple(plugin.extras)
         self._extras_source = self
@@ -483,21 +488,15 @@ class RobotSim(TaskBase):
 
     def tf_transforms(self) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
         """(parent, child, position, quaternion w x y z) of each tf body in its parent's frame."""
-        import mujoco
-
-        d, out = self.data, []
-        for b, p in zip(self._tf_ids, self._tf_parents):
-            pos, quat = d.xpos[b], d.xquat[b]
-            if p >= 0:
-                inv = np.empty(4)
-                mujoco.mju_negQuat(inv, d.xquat[p])
-                rel_pos, rel_quat = np.empty(3), np.empty(4)
-                mujoco.mju_rotVecQuat(rel_pos, pos - d.xpos[p], inv)
-                mujoco.mju_mulQuat(rel_quat, inv, quat)
-                pos, quat = rel_pos, rel_quat
-            parent = self.model.body(p).name if p >= 0 else self.robot.tf_frame
-            out.append((parent, self.model.body(int(b)).name, np.array(pos), np.array(quat)))
-        return out
+        d = self.data
+        pos, quat = d.xpos[self._tf_ids].copy(), d.xquat[self._tf_ids].copy()
+        if self._tf_child.any():
+            # In the parent's frame: p_rel = R_p^T (p - p_p), q_rel = conj(q_p) * q (all at once).
+            b, p = self._tf_ids[self._tf_child], self._tf_parents[self._tf_child]
+            rot = d.xmat[p].reshape(-1, 3, 3)
+            pos[self._tf_child] = np.einsum("nji,nj->ni", rot, d.xpos[b] - d.xpos[p])
+            quat[self._tf_child] = _quat_mul(d.xquat[p] * [1.0, -1.0, -1.0, -1.0], d.xquat[b])
+        return [(parent, child, pos[i], quat[i]) for i, (parent, child) in enumerate(self._tf_names)]
 
     @property
     def origin(self) -> str:
@@ -586,3 +585,13 @@ class RobotTask(TaskPlugin):
         if not cls.robot:
             raise ValueError(f"task {cls.name}: the plugin class {cls.__qualname__} names no robot description")
         return RobotSim(cls(), load_robot(cls.resolve(cls.robot)), spec or cls.spec_path())
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products of [N, 4] quaternions (w x y z), as mju_mulQuat."""
+    aw, ax, ay, az = a.T
+    bw, bx, by, bz = b.T
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
+                     aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw], axis=1)

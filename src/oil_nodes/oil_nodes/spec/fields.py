@@ -290,6 +290,10 @@ class ObservationSource(TopicFields):
 class ActionSpec(TopicFields):
     low: tuple[float, ...] = ()
     high: tuple[float, ...] = ()
+    # The observation names the action dimensions are relative to (``relative_to``), or (),
+    # and the largest step a command takes from them (``max_step``, per dimension).
+    relative_to: tuple[str, ...] = ()
+    max_step: tuple[float, ...] = ()
 
     def clip(self, action: np.ndarray) -> np.ndarray:
         return np.clip(action, self.low, self.high)

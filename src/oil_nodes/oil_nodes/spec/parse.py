@@ -88,15 +88,19 @@ class SpecParser(MessageChecks):
 
         order = self.order(d.get("observation_order"), "observation_order", observation)
 
-        a = self.mapping(d["action"], "action", {"topic", "type", "joints", "names", "fields", "size", "low", "high"},
-                         ["topic", "type", "low", "high"])
+        a = self.mapping(d["action"], "action", {"topic", "type", "joints", "names", "fields", "size", "low", "high",
+                                                 "relative_to", "max_step"}, ["topic", "type", "low", "high"])
         action = self.topic_fields(a, "action", ActionSpec, low=(), high=())
         low = self.bounds(a["low"], "action.low", action.dim)
         high = self.bounds(a["high"], "action.high", action.dim)
         for i, (lo, hi) in enumerate(zip(low, high)):
             if not lo < hi:
                 raise self.fail(f"action.high[{i}]", f"must be > action.low[{i}] ({hi} <= {lo})")
-        action = ActionSpec(**{**action.__dict__, "low": low, "high": high})
+        relative_to = self.relative_to(a.get("relative_to"), "action.relative_to", action,
+                                       [n for s in observation for n in s.names()])
+        max_step = self.max_step(a.get("max_step"), "action.max_step", action.dim, bool(relative_to))
+        action = ActionSpec(**{**action.__dict__, "low": low, "high": high, "relative_to": relative_to,
+                               "max_step": max_step})
         if action.topic in topics or action.topic in [c.topic for c in cameras]:
             raise self.fail("action.topic", f"{action.topic} is also an observation topic")
 
@@ -172,6 +176,41 @@ class SpecParser(MessageChecks):
             max_age = self.number(c["max_age_s"], f"{key}.max_age_s", positive=True)
         return CameraSpec(name=name, topic=self.topic(c["topic"], f"{key}.topic"), type=mtype, height=height,
                           width=width, channels=channels, crop=crop, max_age_s=max_age, rate_hz=rate_hz)
+
+    def relative_to(self, value: Any, key: str, action: ActionSpec, names: Sequence[str]) -> tuple[str, ...]:
+        """action.relative_to: one observation name per action dimension, or a prefix that the
+        action's own last name parts complete (``/joint_states/position``: each joint's measured
+        position for that joint's target)."""
+        if value is None:
+            return ()
+        if isinstance(value, str):
+            prefix = value.rstrip("/")
+            wanted = tuple(f"{prefix}/{n.rsplit('/', 1)[-1]}" for n in action.names())
+        else:
+            wanted = self.string_list(value, key)
+            if len(wanted) != action.dim:
+                raise self.fail(key, f"names {len(wanted)} observation entries for {action.dim} action dimensions")
+        for i, name in enumerate(wanted):
+            if name not in names:
+                raise self.fail(key if isinstance(value, str) else f"{key}[{i}]",
+                                f"{name!r} is not in the observation vector (its names: {', '.join(names)})")
+        return wanted
+
+    def max_step(self, value: Any, key: str, dim: int, relative: bool) -> tuple[float, ...]:
+        """action.max_step: with relative_to, the largest step a command takes from the observed
+        value in one control period (a number for every dimension, or one each)."""
+        if not relative:
+            if value is not None:
+                raise self.fail(key, "applies to relative actions only (set relative_to)")
+            return ()
+        if value is None:
+            raise self.fail(key, "needed with relative_to: the largest step a command takes from the observed "
+                                 "value in one control period (a number, or one per action dimension)")
+        steps = self.bounds(value, key, dim) if isinstance(value, list) else (self.number(value, key),) * dim
+        for i, v in enumerate(steps):
+            if not v > 0:
+                raise self.fail(key if not isinstance(value, list) else f"{key}[{i}]", f"must be > 0, got {v}")
+        return steps
 
     def order(self, value: Any, key: str, observation: Sequence[ObservationSource]) -> tuple[int, ...]:
         """observation_order: a list of name prefixes (``/joint_states/position``,

@@ -103,6 +103,14 @@ class TaskSpec:
         names = [n for s in self.observation for n in s.names()]
         return [names[i] for i in self.order] if self.order else names
 
+    def relative_index(self) -> list[int] | None:
+        """Where in the observation vector each action dimension's reference is (``action.relative_to``),
+        or None for absolute actions."""
+        if not self.action.relative_to:
+            return None
+        names = self.observation_names()
+        return [names.index(n) for n in self.action.relative_to]
+
     def observation_topics(self) -> list[str]:
         return [s.topic for s in self.observation]
 
