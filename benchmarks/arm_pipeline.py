@@ -31,12 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common import RESULTS as RESULTS_DIR, emit, ros_environment
-from oil_nodes import procs
+from common import RESULTS as RESULTS_DIR, closed_loop, emit, ros_environment
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import ingest
-from oil_nodes.nodes.clients import SimClient, client_node, load_policy
 from oil_nodes.nodes.collect import collect
 from oil_nodes.ranking import Candidate, OfflineScorer, compare
 from oil_nodes.sim.corpora import plan
@@ -67,29 +65,6 @@ def corpora(out: Path, scale: int, bags: Path | None) -> dict[str, Path]:
         datasets[corpus] = out / f"{name}.oilds"
         ingest([bag], config_path(TASK), datasets[corpus])
     return datasets
-
-
-def closed_loop(checkpoints: dict[str, str], episodes: int, logs: Path) -> dict[str, dict]:
-    first = next(iter(checkpoints.values()))
-    sim = procs.start("sim_bridge", {"task": TASK, "mode": "lockstep"}, logs / "sim_bridge.log")
-    server = procs.start("policy_server", {"checkpoint": first, "use_sim_time": True}, logs / "policy_server.log")
-    out = {}
-    try:
-        with client_node("arm_pipeline") as (node, executor):
-            client = SimClient(node, executor)
-            client.wait_ready(60.0)
-            for label, checkpoint in checkpoints.items():
-                policy_id = load_policy(node, executor, checkpoint)
-                res = client.evaluate(episodes, first_seed=EVAL_SEED0, policy_id=policy_id, command_timeout_s=30.0)
-                if not res.success:
-                    raise RuntimeError(f"{label}: {res.message} (logs in {logs})")
-                success = float(np.mean([o == "terminated" for o in res.result.outcomes]))
-                out[label] = {"success_rate": success, "normalized": round(float(res.result.normalized_score), 1),
-                              "mean_return": round(float(res.result.mean_return), 3)}
-                say(f"  {label:<28} success {success:5.2f}  normalized {res.result.normalized_score:6.1f}")
-    finally:
-        procs.stop(server, sim)
-    return out
 
 
 def offline_ranking(dataset: Path, judge: str, checkpoints: dict[str, str], scores: dict[str, dict]) -> dict:
@@ -134,7 +109,7 @@ def main(argv=None) -> int:
         for seed, checkpoint in zip(result["seeds"], result["checkpoints"]):
             checkpoints[f"{label} seed {seed}"] = str(checkpoint)
     say(f"closed loop over ROS, {args.episodes} held-out seeds per checkpoint")
-    scores = closed_loop(checkpoints, args.episodes, args.out / "logs")
+    scores = closed_loop(TASK, checkpoints, args.episodes, args.out / "logs", EVAL_SEED0, say)
     by_algorithm = {}
     for label, *_ in runs:
         rates = [scores[f"{label} seed {s}"]["success_rate"] for s in args.seeds]

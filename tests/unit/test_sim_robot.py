@@ -139,6 +139,8 @@ def test_panda_expert_pushes_the_block_home_and_the_levels_grade():
 
 
 def test_the_committed_arm_corpora_ingest_with_their_labels_and_joint_trajectory_commands(tmp_path):
+    import mujoco
+
     from oil_nodes.dataset import Dataset
     from oil_nodes.ingest import ingest
     from oil_nodes.sim.corpora import plan
@@ -151,4 +153,15 @@ def test_the_committed_arm_corpora_ingest_with_their_labels_and_joint_trajectory
         assert ds.num_episodes == len(planned)
         assert ds.labels().count("expert") == sum(p.label == "expert" for p in planned)
         assert ds.spec.action.type == "trajectory_msgs/msg/JointTrajectory" and ds.spec.action_dim == 7
-        assert ds.spec.obs_dim == 18
+        assert ds.spec.obs_dim == 21
+    # The wrist's position came over /tf (sim_bridge -> record -> ingest's frame composition); it is
+    # the forward kinematics of the joint positions beside it, as the in-process task computes it.
+    task = make_task("panda_push")
+    names = ds.spec.observation_names()
+    q = ds.observations[:, [names.index(f"/joint_states/position/{j}") for j in ARM_JOINTS]]
+    wrist = ds.observations[:, [names.index(f"/tf/world/panda0_link7/position.{a}") for a in "xyz"]]
+    for k in range(0, len(ds), 97):
+        task.data.qpos[[task.model.joint(j).qposadr[0] for j in ARM_JOINTS]] = q[k]
+        mujoco.mj_kinematics(task.model, task.data)
+        np.testing.assert_allclose(wrist[k], task.data.body("panda0_link7").xpos, atol=1e-9)
+    assert task.observation().shape == (21,)

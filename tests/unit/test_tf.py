@@ -79,3 +79,50 @@ def test_frames_errors_name_the_frames(tmp_path, spec_file):
         TaskSpec.from_yaml(SPEC.replace("tf: {parent: camera, child: tool}", "tf: {parent: camera}"))
     spec = TaskSpec.from_yaml(SPEC)
     assert spec.input_topics() == {"/tf": "tf2_msgs/msg/TFMessage", "/tf_static": "tf2_msgs/msg/TFMessage"}
+
+
+def test_a_synchronized_step_waits_for_its_own_frame_whichever_comes_first():
+    """A simulator stamps /tf with the step's time: the step's observation holds that step's
+    pose, whether /tf arrives before or after the joint states (DDS keeps no order across
+    topics), as ingest takes the pose stamped at the sample time."""
+    spec = TaskSpec.from_yaml(SPEC.replace("""  - tf: {parent: camera, child: tool}
+    max_age_s: 0.05
+""", """  - topic: /joint_states
+    type: sensor_msgs/msg/JointState
+    joints: [j]
+    fields: [position]
+"""))
+    store = msgtypes.typestore()
+    T = store.types
+
+    def joints(ns, q):
+        stamp = T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)
+        return T["sensor_msgs/msg/JointState"](header=T["std_msgs/msg/Header"](stamp=stamp, frame_id=""),
+                                               name=["j"], position=np.array([q]), velocity=np.empty(0),
+                                               effort=np.empty(0))
+
+    def frame(ns, t):
+        return T["tf2_msgs/msg/TFMessage"](transforms=[transform(store, "base_link", "arm", ns, *arm_in_base(t))])
+
+    assembler = ObservationAssembler(spec, "synchronized")
+    for t, tf_first in ((0, True), (1, False), (2, True), (3, False), (4, False)):
+        ns = T0 + t * PERIOD_NS
+        if tf_first:
+            assert assembler.add("/tf", frame(ns, t), ns) is None
+            obs = assembler.add("/joint_states", joints(ns, t), ns)
+        else:
+            assert assembler.add("/joint_states", joints(ns, t), ns) is None, t  # waits for its frame
+            obs = assembler.add("/tf", frame(ns, t), ns)
+        assert obs is not None and obs.stamp_ns == ns, t
+        np.testing.assert_allclose(obs.vector, [t, 0.01 * t, arm_in_base(t)[1].as_quat(canonical=True)[2]])
+    # Live, the tree keeps each edge's newest transform only (it would grow with every step), and
+    # a transform that comes late, older than the one held, does not replace it.
+    assert [len(e.times) for e in assembler.tree.edges.values()] == [1]
+    assembler.add("/tf", frame(T0, 0), T0 + 9 * PERIOD_NS)
+    assert assembler.current().vector[1] == pytest.approx(0.04)
+    # A frame stamped on a clock of its own never holds a step: the latest pose is taken.
+    other = ObservationAssembler(spec, "synchronized")
+    other.add("/tf", frame(T0 - 7, 1), T0)
+    for t in range(3):
+        obs = other.add("/joint_states", joints(T0 + t * PERIOD_NS, t), T0 + t * PERIOD_NS)
+        assert obs is not None and obs.vector[1] == pytest.approx(0.01)

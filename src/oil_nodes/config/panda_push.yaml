@@ -5,9 +5,10 @@ version: 1
 task: panda_push
 description: >-
   Franka Panda (gymnasium-robotics MJCF), seven position-controlled joints; push the
-  block within 3 cm of the goal. Joint positions and velocities, block and goal x, y.
+  block within 3 cm of the goal. Joint positions and velocities, block and goal x, y, the wrist's position;
+  joint targets as steps from the measured positions.
 rate_hz: 25                     # the robot description's control_rate_hz
-observation:                    # obs_dim 18
+observation:                    # obs_dim 21
   - topic: /joint_states
     type: sensor_msgs/msg/JointState
     joints: [robot:panda0_joint1, robot:panda0_joint2, robot:panda0_joint3, robot:panda0_joint4,
@@ -22,6 +23,9 @@ observation:                    # obs_dim 18
     type: geometry_msgs/msg/PointStamped
     fields: [point.x, point.y]
     max_age_s: 0.12
+  - tf: {parent: world, child: panda0_link7}   # the wrist, from the arm's /tf
+    fields: [position.x, position.y, position.z]
+    max_age_s: 0.12
 action:                         # joint position targets, as a joint trajectory controller takes them
   topic: /panda/joint_trajectory_controller/joint_trajectory
   type: trajectory_msgs/msg/JointTrajectory
@@ -33,6 +37,10 @@ action:                         # joint position targets, as a joint trajectory 
   # so a policy's squashed output resolves the few milliradians a push needs.
   low: [-0.35, -0.4, -0.5, -3.06, -0.35, 0.5, -2.92]
   high: [0.55, 0.93, 0.31, -1.6, 0.42, 1.64, -1.82]
+  # Policies model each target's step from the joint's measured position: the expert's
+  # largest steps over 40 episodes times 1.5.
+  relative_to: /joint_states/position
+  max_step: [0.09, 0.2, 0.08, 0.23, 0.11, 0.35, 0.33]
 reward: {topic: /reward, type: std_msgs/msg/Float64}
 episodes: {from: episode_events, topic: /episode}
 labels: {default: unlabelled}

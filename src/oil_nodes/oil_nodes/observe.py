@@ -26,8 +26,10 @@ server's diagnostics report.
 
 Frames (spec entries ``tf: {parent, child}``): messages on /tf and /tf_static
 feed a ``tf.TfTree``; each frame entry is then the pose from the latest
-transform of every edge on its path, as old as the oldest moving edge. They
-never complete a synchronized step on their own.
+transform of every edge on its path, as old as the oldest moving edge. A frame
+whose pose has once carried a synchronized step's stamp is a part of every
+step from then on (the step waits for it, as ingest takes the pose stamped at
+the sample time); one stamped otherwise is taken as it is, the latest.
 """
 
 from __future__ import annotations
@@ -35,14 +37,13 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from oil_nodes.camera import FrameError, preprocess
 from oil_nodes.spec import TF_TOPICS, MessageError, TaskSpec
-from oil_nodes.tf import NEVER_STALE, TfError, TfTree
+from oil_nodes.tf import NEVER_STALE, TfError, TfTree, pose_message
 
 TRIGGERS = ("synchronized", "latest")
 
@@ -78,9 +79,13 @@ class ObservationAssembler:
         self.latest: dict[str, Any] = {}
         self.stamps: dict[str, int] = {}
         self._stamped = {s.topic for s in spec.observation if s.has_header}
+        # A frame entry joins the synchronized steps once its pose has carried a step's stamp (a
+        # simulator, or robot_state_publisher, stamps /tf with the joint states' time): a step then
+        # waits for its own frame, which DDS may deliver after the step's other topics.
+        self._frame_topics = {s.topic for s in spec.tf_entries}
         self._last_emitted: int | None = None
         self._by_stamp: dict[int, dict[str, Any]] = {}  # synchronized: stamp -> the parts heard so far
-        self.tree = TfTree()
+        self.tree = TfTree(latest_only=True)
         self._never_stale: set[str] = set()  # frame entries whose path is static
         self.cameras = {c.topic: c for c in spec.cameras}
         self.frames: dict[str, np.ndarray] = {}  # camera name -> latest frame
@@ -95,7 +100,7 @@ class ObservationAssembler:
         self._last_emitted = None
         self.frames.clear()
         self.camera_status.clear()
-        moving = TfTree()
+        moving = TfTree(latest_only=True)
         moving.edges = {c: e for c, e in self.tree.edges.items() if e.static}
         self.tree = moving
 
@@ -106,13 +111,24 @@ class ObservationAssembler:
             return self._add_frame(self.cameras[topic], msg, receive_ns)
         if topic in TF_TOPICS and self.spec.tf_entries:
             self.stamps[topic] = receive_ns
-            self._add_frames(msg, topic == "/tf_static", receive_ns)
+            moved = self._add_frames(msg, topic == "/tf_static", receive_ns)
             if self.trigger == "synchronized" and self._stamped:
-                return None
+                done = None
+                for name in moved:
+                    if name not in self._stamped and self.stamps[name] in self._step_stamps():
+                        self._stamped.add(name)
+                    if name in self._stamped:
+                        done = self._add_synchronized(name, self.latest[name]) or done
+                return done
         else:
             self.latest[topic] = msg
             self.stamps[topic] = stamp_ns(msg) if topic in self._stamped else receive_ns
         if self.trigger == "synchronized" and topic in self._stamped:
+            stamp = self.stamps[topic]
+            for name in self._frame_topics - self._stamped:
+                if self.stamps.get(name) == stamp:  # this step's frame came before it
+                    self._stamped.add(name)
+                    self._by_stamp.setdefault(stamp, {})[name] = self.latest[name]
             return self._add_synchronized(topic, msg)
         if len(self.latest) < len(self.spec.observation) or len(self.frames) < len(self.cameras):
             return None
@@ -138,19 +154,27 @@ class ObservationAssembler:
             return None
         return Observation(self.spec.observation_vector(self.latest), max(self.stamps.values()), dict(self.frames))
 
-    def _add_frames(self, msg: Any, static: bool, receive_ns: int) -> None:
+    def _add_frames(self, msg: Any, static: bool, receive_ns: int) -> list[str]:
+        """Update the frame entries; the names of those whose pose moved (not static-only)."""
         self.tree.add_message(msg, static)
+        moved = []
         for src in self.spec.tf_entries:
             try:
                 pose, fresh = self.tree.lookup(*src.frames)
             except TfError:
                 continue  # not all of its path known yet: missing_topics names it
-            p = SimpleNamespace(**dict(zip(("x", "y", "z"), pose[:3])))
-            o = SimpleNamespace(**dict(zip(("x", "y", "z", "w"), pose[3:])))
-            self.latest[src.topic] = SimpleNamespace(position=p, orientation=o)
+            self.latest[src.topic] = pose_message(pose)
             if fresh == NEVER_STALE:
                 self._never_stale.add(src.topic)
-            self.stamps[src.topic] = receive_ns if fresh == NEVER_STALE else fresh
+                self.stamps[src.topic] = receive_ns
+            else:
+                self.stamps[src.topic] = fresh
+                moved.append(src.topic)
+        return moved
+
+    def _step_stamps(self) -> set[int]:
+        """The stamps of the steps heard of (synchronized), complete or not."""
+        return {*self._by_stamp, *((self._last_emitted,) if self._last_emitted is not None else ())}
 
     def _add_synchronized(self, topic: str, msg: Any, keep: int = 16) -> Observation | None:
         """Parts are matched by stamp, not just the latest of each topic: a node that falls

@@ -24,12 +24,20 @@ keeps a policy's input continuous).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 
 from oil_nodes.spec import POSE_FIELDS  # noqa: F401  (the order of a pose's 7 numbers)
 
 NEVER_STALE = np.iinfo(np.int64).max // 4
+
+
+def pose_message(pose: np.ndarray) -> SimpleNamespace:
+    """A frame entry's pose (x y z, then quaternion x y z w) as a geometry_msgs/Pose-like
+    object, the shape the spec's frame fields read."""
+    return SimpleNamespace(position=SimpleNamespace(x=pose[0], y=pose[1], z=pose[2]),
+                           orientation=SimpleNamespace(x=pose[3], y=pose[4], z=pose[5], w=pose[6]))
 
 
 class TfError(ValueError):
@@ -51,8 +59,12 @@ class _Edge:
 
 
 class TfTree:
-    def __init__(self):
+    """``latest_only``: keep each edge's newest transform alone (live use: a lookup is always as
+    of now, and a tree that kept every transform would grow and slow down with every step)."""
+
+    def __init__(self, latest_only: bool = False):
         self.edges: dict[str, _Edge] = {}  # child -> the edge from its parent
+        self.latest_only = latest_only
 
     def add(self, parent: str, child: str, stamp_ns: int, translation, rotation, static: bool = False) -> None:
         """One transform: ``child``'s pose in ``parent`` (translation xyz, quaternion xyzw)."""
@@ -61,7 +73,9 @@ class TfTree:
         if edge is None or edge.parent != parent or edge.static != static:
             # A frame re-parented (or made static) starts over: tf2 keeps one parent per frame.
             edge = self.edges[child] = _Edge(parent, static)
-        if static:  # a static transform replaces the one before
+        if static or self.latest_only:  # a static transform replaces the one before
+            if not static and edge.times and edge.times[-1] > stamp_ns:
+                return  # an older transform, late: the newer one stands
             edge.times, edge.translations, edge.rotations = [], [], []
         edge.times.append(int(stamp_ns))
         edge.translations.append([float(v) for v in translation])

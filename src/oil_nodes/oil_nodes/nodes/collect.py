@@ -155,7 +155,8 @@ def _record(task: str, episodes: list[PlannedEpisode], bags: dict[str, Path], na
         with Reader(path) as reader:
             counts = {c.topic: c.msgcount for c in reader.connections}
         exact = {spec.reward.topic: steps, spec.episodes.topic: 2 * len(episodes)}
-        at_least = {spec.action.topic: steps, **{src.topic: steps + len(episodes) for src in expert.observation}}
+        observed = [t for t in expert.input_topics() if t != "/tf_static"]  # a frame entry's: /tf
+        at_least = {spec.action.topic: steps, **{topic: steps + len(episodes) for topic in observed}}
         # A camera renders every k-th step of an episode from its first state on.
         for cam in getattr(spec, "cameras", ()):
             every = camera_every(spec, cam)

@@ -23,7 +23,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from oil_nodes.nodes.rosmsg import message_class, readers_short
+from oil_nodes.nodes.rosmsg import TF_STATIC_QOS, message_class, readers_short
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import ObservationAssembler
 from oil_nodes.sim.paper_corpora import make_actor
@@ -52,9 +52,9 @@ class DemonstratorNode(Node):
         # Episode events first: when an event and an observation wait together,
         # the executor takes the event, so a new episode starts reset.
         self.create_subscription(EpisodeEvent, self.spec.episodes.topic or "/episode", self.on_event, reliable)
-        for src in self.spec.observation:
-            self.create_subscription(message_class(src.type), src.topic,
-                                     lambda msg, topic=src.topic: self.on_observation(topic, msg), reliable)
+        for topic, msgtype in self.spec.input_topics().items():  # a frame entry's are /tf and /tf_static
+            self.create_subscription(message_class(msgtype), topic, lambda msg, topic=topic: self.on_observation(topic, msg),
+                                     TF_STATIC_QOS if topic == "/tf_static" else reliable)
         # The spec's command type: Float64MultiArray, or a JointTrajectory of one point (the arm's).
         self.command_class = message_class(self.spec.action.type)
         self.point_class = message_class(JOINT_TRAJECTORY_POINT) if self.spec.action.point_field else None

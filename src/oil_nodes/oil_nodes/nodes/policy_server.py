@@ -48,10 +48,10 @@ from rclpy.clock import JumpThreshold
 from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 from oil_nodes.checkpoint import Checkpoint, CheckpointError, allowed_checkpoint
-from oil_nodes.nodes.rosmsg import STATUS_QOS, message_class, readers_short, time_msg
+from oil_nodes.nodes.rosmsg import STATUS_QOS, TF_STATIC_QOS, message_class, readers_short, time_msg
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import TRIGGERS, ObservationAssembler
 from oil_nodes.serving import INVALID, MISSING, OK, SAFE_COMMANDS, STALE, ActionComparison, CommandGuard, PolicyMismatch
@@ -60,7 +60,6 @@ from oil_nodes.spec import JOINT_TRAJECTORY_POINT, MessageError, SpecError, Task
 MODES = ("observation", "timer")
 # Reliable, and nothing dropped while the node falls behind (the writer is slowed instead).
 KEEP_EVERY = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
-TF_STATIC_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class PolicyServer(LifecycleNode):
@@ -190,7 +189,6 @@ class PolicyServer(LifecycleNode):
             self.subscriptions_made.append(self.create_subscription(
                 cls, topic, lambda msg, info, topic=topic: self.on_message(topic, msg, info), camera_qos))
         for topic, cls in observation_classes.items():
-            # /tf_static is latched (transient local): a late subscriber still gets the static frames.
             qos = TF_STATIC_QOS if topic == "/tf_static" else observation_qos
             self.subscriptions_made.append(self.create_subscription(
                 cls, topic, lambda msg, info, topic=topic: self.on_message(topic, msg, info), qos))

@@ -17,6 +17,8 @@ EVENT_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durabi
 # reader that matches late, so it sees the latest state at once, even when the
 # node has gone quiet (sim time stopped at the end of an evaluation).
 STATUS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# /tf_static is latched (transient local): a late subscriber still gets the static frames.
+TF_STATIC_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def readers_short(wanted: dict, timeout_s: float) -> str:

@@ -9,10 +9,11 @@ the episode length is kept here). It exposes what a robot would publish:
   robot joints and are left out);
 * ``extra_messages()``: the task's other observation topics (the reacher's
   target point), as field path -> value;
-* ``latest_messages()``: both as message-like objects with the attributes the
-  ROS messages have, so ``task.spec.observation_vector(task.latest_messages())``
-  is the observation, built by the same code the policy server runs on live
-  topics. ``observation()`` is that.
+* ``latest_messages()``: both, and the spec's frames (``tf:``) from the task's
+  /tf, as message-like objects with the attributes the ROS messages have, so
+  ``task.spec.observation_vector(task.latest_messages())`` is the observation,
+  built by the same code the policy server runs on live topics.
+  ``observation()`` is that.
 
 Every task is a plugin of the entry point group ``oil_nodes.tasks``
 (``plugins.py``; ``make_task`` looks it up there). The gymnasium ones here are
@@ -59,6 +60,7 @@ import numpy as np
 from oil_nodes.sim.plugins import TaskPlugin
 from oil_nodes.sim.render import FrameRenderer, SimCamera
 from oil_nodes.spec import JOINT_STATE, TaskSpec, checked_vector
+from oil_nodes.tf import TfError, TfTree, pose_message
 
 PACKAGE = "oil_nodes"
 
@@ -419,7 +421,14 @@ class TaskBase:
             raise ValueError(f"{where}: rate_hz {s.rate_hz} != 1/dt = {1.0 / self.dt} of the model")
         published = {"/joint_states": JOINT_STATE, **{e.topic: e.type for e in self.extra_topics}}
         self._check_cameras(where)
+        tree = self._tf_tree(0) if s.tf_entries else None
         for src in s.observation:
+            if src.is_tf:
+                try:
+                    tree.path(*src.frames)
+                except TfError as exc:
+                    raise ValueError(f"{where}: {src.topic}: {exc} (the task's /tf)") from None
+                continue
             if src.topic not in published:
                 raise ValueError(
                     f"{where}: observation topic {src.topic} is not published by the task "
@@ -518,7 +527,21 @@ class TaskBase:
             out[e.topic] = _message(
                 e.read(self._extras_source), header=SimpleNamespace(stamp=stamp, frame_id=e.frame_id)
             )
+        if self.spec.tf_entries:
+            out.update(self._frame_messages(stamp))
         return out
+
+    def _frame_messages(self, stamp: SimpleNamespace) -> dict[str, SimpleNamespace]:
+        """The spec's frame entries (``tf:``), composed from this step's /tf as the policy
+        server composes what it hears, so that in-process and over ROS see the same pose."""
+        tree = self._tf_tree(stamp.sec * 1_000_000_000 + stamp.nanosec)
+        return {src.topic: pose_message(tree.lookup(*src.frames)[0]) for src in self.spec.tf_entries}
+
+    def _tf_tree(self, stamp_ns: int) -> TfTree:
+        tree = TfTree()
+        for parent, child, pos, (w, x, y, z) in self.tf_transforms():
+            tree.add(parent, child, stamp_ns, pos, (x, y, z, w))
+        return tree
 
     def observation(self) -> np.ndarray:
         """The spec's observation vector, built like the policy server builds it."""
