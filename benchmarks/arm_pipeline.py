@@ -19,7 +19,7 @@ the algorithms' success rates over seeds.
 
 Writes benchmarks/results/arm_pipeline.json and prints it as one JSON line.
 
-    python benchmarks/arm_pipeline.py [--quick] [--scale 5] [--steps 5000] [--seeds 0 1 2] [--episodes 20]
+    python benchmarks/arm_pipeline.py [--quick] [--scale 40] [--steps 10000] [--seeds 0 1 2] [--episodes 20]
 """
 
 from __future__ import annotations
@@ -84,9 +84,9 @@ def offline_ranking(dataset: Path, judge: str, checkpoints: dict[str, str], scor
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="scale 1, tiny budgets, one seed, 3 episodes")
-    ap.add_argument("--scale", type=int, default=5)
+    ap.add_argument("--scale", type=int, default=40, help="the bundled plan times this: 80 labelled expert episodes at 40")
     ap.add_argument("--bags", type=Path, help="recorded corpora (<task>_<corpus>_mcap) instead of recording")
-    ap.add_argument("--steps", type=int, default=5000, help="gradient steps of BC and DWBC")
+    ap.add_argument("--steps", type=int, default=10000, help="gradient steps of BC and DWBC")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--episodes", type=int, default=20, help="closed-loop episodes per checkpoint")
     ap.add_argument("--out", type=Path, default=REPO / "out" / "arm")

@@ -27,6 +27,14 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/JointState
       type_description_hash: 
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
+  - message_count: 260
+    topic_metadata:
+      name: /camera/top/image_raw/compressed
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: sensor_msgs/msg/CompressedImage
+      type_description_hash: 
+        RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
   - message_count: 510
     topic_metadata:
       name: /reacher/commands
@@ -51,14 +59,6 @@ rosbag2_bagfile_information:
       type: oil_msgs/msg/EpisodeEvent
       type_description_hash: 
         RIHS01_74f8672fb6b6c5daa81bd956d89158ea54225899b1b024193154e9517bd7d9bf
-  - message_count: 260
-    topic_metadata:
-      name: /camera/top/image_raw/compressed
-      offered_qos_profiles: []
-      serialization_format: cdr
-      type: sensor_msgs/msg/CompressedImage
-      type_description_hash: 
-        RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
   - message_count: 510
     topic_metadata:
       name: /target

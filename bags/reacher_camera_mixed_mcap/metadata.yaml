@@ -7,11 +7,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 12220000000
-    message_count: 2778
+    message_count: 2772
     path: reacher_camera_mixed_mcap.mcap
     starting_time:
       nanoseconds_since_epoch: 20000000
-  message_count: 2778
+  message_count: 2772
   relative_file_paths:
   - reacher_camera_mixed_mcap.mcap
   ros_distro: rosbags
@@ -19,7 +19,7 @@ rosbag2_bagfile_information:
     nanoseconds_since_epoch: 20000000
   storage_identifier: mcap
   topics_with_message_count:
-  - message_count: 614
+  - message_count: 612
     topic_metadata:
       name: /joint_states
       offered_qos_profiles: []
@@ -27,6 +27,14 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/JointState
       type_description_hash: 
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
+  - message_count: 312
+    topic_metadata:
+      name: /camera/top/image_raw/compressed
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: sensor_msgs/msg/CompressedImage
+      type_description_hash: 
+        RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
   - message_count: 612
     topic_metadata:
       name: /reacher/commands
@@ -51,15 +59,7 @@ rosbag2_bagfile_information:
       type: oil_msgs/msg/EpisodeEvent
       type_description_hash: 
         RIHS01_74f8672fb6b6c5daa81bd956d89158ea54225899b1b024193154e9517bd7d9bf
-  - message_count: 314
-    topic_metadata:
-      name: /camera/top/image_raw/compressed
-      offered_qos_profiles: []
-      serialization_format: cdr
-      type: sensor_msgs/msg/CompressedImage
-      type_description_hash: 
-        RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
-  - message_count: 614
+  - message_count: 612
     topic_metadata:
       name: /target
       offered_qos_profiles: []

@@ -156,6 +156,8 @@ class TaskDef:
     notes: str = ""
     suite: str = "bundled"  # "bundled" or "locomotion" (see the module docstring)
     cameras: tuple[SimCamera, ...] = ()  # what the spec's image entries may name
+    # geom -> (radius m, rgba): a non-colliding marker drawn larger for the cameras (physics unchanged)
+    camera_markers: Mapping[str, tuple[float, tuple[float, float, float, float]]] = field(default_factory=dict)
     # The config whose observation the demonstrators act on, where it is not the task's own:
     # a camera task's expert is privileged (it reads the target its policy must see).
     expert_spec: str = ""
@@ -213,6 +215,8 @@ TASKS: dict[str, TaskDef] = {
         # Straight down on the arena's centre: at MuJoCo's 45 degree field of view
         # 0.56 m up sees +-0.23 m, the arm's reach (0.21 m) and the target disc (0.2 m).
         cameras=(SimCamera("top", lookat=(0.0, 0.0, 0.0), distance=0.56),),
+        # The target sphere (r 9 mm) is a pixel or two at 32x32; 2 cm and full red it is three to four.
+        camera_markers={"target": (0.02, (1.0, 0.0, 0.0, 1.0))},
         expert_spec="reacher",
         notes="the reacher (same model and reward) with a fixed top-down camera; "
         "its spec observes the joints and the image, not the target point.",
@@ -628,6 +632,11 @@ class SimTask(TaskBase):
         self.extra_topics: tuple[ExtraTopic, ...] = definition.extras
         self._extras_source = self.env  # what the ExtraTopic readers get (model, data)
         self.camera_views = definition.cameras
+        for geom, (radius, rgba) in definition.camera_markers.items():
+            g = m.geom(geom).id
+            if m.geom_contype[g] or m.geom_conaffinity[g]:
+                raise ValueError(f"task {self.name}: camera marker {geom!r} collides; only a visual geom may change size")
+            m.geom_size[g, 0], m.geom_rbound[g], m.geom_rgba[g] = radius, radius, rgba
         self.spec = spec if isinstance(spec, TaskSpec) else TaskSpec.load(spec or config_path(self.name))
         self._check_spec()
         # The spec's action order -> the model's actuator order.
