@@ -65,7 +65,10 @@ def main(argv=None) -> int:
     ap.add_argument("--bags", type=Path, help="a recorded corpus (<task>_mixed_mcap) instead of recording")
     ap.add_argument("--size", type=int, default=32, help="the camera's height and width for the pixel policy")
     ap.add_argument("--steps", type=int, default=5000, help="gradient steps of every run")
-    ap.add_argument("--shift-pad", type=int, default=2, help="random-shift augmentation, pixels (4 at 84x84)")
+    # 0: shifting the image moves the target against the joint angles, which are not shifted
+    # (DrQ shifts a pixels-only input). With the old 9 mm target it made little odds (76-79 at
+    # 2, 77-79 at 0); the 2 cm marker is what lifted the pixel policies to 85-91.
+    ap.add_argument("--shift-pad", type=int, default=0, help="random-shift augmentation, pixels (the learners' default: 4)")
     ap.add_argument("--encoder-channels", type=int, nargs="+", default=[16, 16, 16],
                     help="the pixel policy's conv widths (the learners' default: 32 32 32)")
     ap.add_argument("--keypoints", type=int, default=16, help="spatial-softmax keypoints (default 32)")

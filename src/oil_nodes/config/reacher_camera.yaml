@@ -1,6 +1,7 @@
 # Reacher behind a camera: Reacher-v5 as in reacher.yaml, but the target point is
 # not in the vector. A fixed camera looks straight down on the arena (the arm and
-# the red target); a policy must find the target in the image. Served by
+# the target, drawn for the camera as a 2 cm red marker: visual only, the physics is the
+# reacher's); a policy must find the target in the image. Served by
 # `sim_bridge` with task reacher_camera, which renders the camera offscreen and
 # publishes sensor_msgs/Image on /camera/top/image_raw and the JPEG
 # CompressedImage on /camera/top/image_raw/compressed. Its demonstrators act on

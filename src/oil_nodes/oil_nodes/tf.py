@@ -23,6 +23,7 @@ keeps a policy's input continuous).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 
@@ -31,6 +32,62 @@ import numpy as np
 from oil_nodes.spec import POSE_FIELDS  # noqa: F401  (the order of a pose's 7 numbers)
 
 NEVER_STALE = np.iinfo(np.int64).max // 4
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products of [N, 4] quaternions (w x y z, MuJoCo's order), as mju_mulQuat."""
+    aw, ax, ay, az = a.T
+    bw, bx, by, bz = b.T
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
+                     aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw], axis=1)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross's axis handling costs several times the arithmetic on the few rows a lookup has
+    ax, ay, az = a.T
+    bx, by, bz = b.T
+    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=1)
+
+
+def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """[N, 3] vectors rotated by [N, 4] unit quaternions (w x y z)."""
+    u = q[:, 1:]
+    t = 2.0 * _cross(u, v)
+    return v + q[:, :1] * t + _cross(u, t)
+
+
+def _qmul(a, b):
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
+def _qrot(q, v):
+    w, x, y, z = q
+    tx, ty, tz = 2.0 * (y * v[2] - z * v[1]), 2.0 * (z * v[0] - x * v[2]), 2.0 * (x * v[1] - y * v[0])
+    return (v[0] + w * tx + y * tz - z * ty, v[1] + w * ty + z * tx - x * tz, v[2] + w * tz + x * ty - y * tx)
+
+
+def _compose_latest(up: list, down: list) -> tuple[np.ndarray, int]:
+    """``TfTree._compose`` for one pose from each edge's newest transform, in plain floats: a live
+    lookup runs at every control step, where numpy's per-call cost on single rows was most of it."""
+    quat, trans, fresh = (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), NEVER_STALE
+    for k, edge in enumerate(up + down):
+        x, y, z, w = edge.rotations[-1]
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        q, tr = (w / norm, x / norm, y / norm, z / norm), edge.translations[-1]
+        if k < len(up):
+            q = (q[0], -q[1], -q[2], -q[3])
+            tr = tuple(-c for c in _qrot(q, tr))
+        trans = tuple(a + b for a, b in zip(trans, _qrot(quat, tr)))
+        quat = _qmul(quat, q)
+        if not edge.static:
+            fresh = min(fresh, edge.times[-1])
+    sign = -1.0 if next((c for c in quat if c != 0.0), 1.0) < 0 else 1.0
+    return np.array([*trans, sign * quat[1], sign * quat[2], sign * quat[3], sign * quat[0]]), int(fresh)
 
 
 def pose_message(pose: np.ndarray) -> SimpleNamespace:
@@ -126,31 +183,37 @@ class TfTree:
         and its freshness time (for live use)."""
         up, down = self.path(parent, child)
         edges = [self.edges[f] for f in up + down]
+        if self.latest_only:
+            return _compose_latest(edges[:len(up)], edges[len(up):])
         arrays = [e.arrays() for e in edges]
         now = np.array([max(a[0][-1] for a in arrays)], dtype=np.int64)
         return self._compose(up, down, arrays, now)[0], int(self._freshness(edges, arrays, now)[0])
 
     @staticmethod
     def _compose(up, down, arrays, times) -> np.ndarray:
-        from scipy.spatial.transform import Rotation  # here: only specs with frames pay for the import
-
+        # numpy quaternions (w x y z inside), not scipy's Rotation: a live lookup composes a few
+        # edges at every control step, and Rotation's per-call overhead was 1.4 ms of it.
         n = len(times)
-        rot, trans = Rotation.identity(n), np.zeros((n, 3))
+        quat, trans = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), np.zeros((n, 3))
 
         def at(k):
             t, tr, q = arrays[k]
             idx = np.maximum(np.searchsorted(t, times, side="right") - 1, 0)
-            return Rotation.from_quat(q[idx]), tr[idx]
+            q = q[idx][:, [3, 0, 1, 2]]
+            return q / np.linalg.norm(q, axis=1, keepdims=True), tr[idx]
 
         # parent <- ... <- common (inverted edges), then common -> ... -> child
         for k in range(len(up)):
-            r, tr = at(k)
-            inv = r.inv()
-            trans, rot = trans + rot.apply(-inv.apply(tr)), rot * inv
+            q, tr = at(k)
+            inv = q * [1.0, -1.0, -1.0, -1.0]
+            trans, quat = trans - rotate(quat, rotate(inv, tr)), quat_mul(quat, inv)
         for k in range(len(up), len(up) + len(down)):
-            r, tr = at(k)
-            trans, rot = trans + rot.apply(tr), rot * r
-        return np.concatenate([trans, rot.as_quat(canonical=True)], axis=1)  # w >= 0: no sign flips between samples
+            q, tr = at(k)
+            trans, quat = trans + rotate(quat, tr), quat_mul(quat, q)
+        # One of q and -q, the same for every sample (no sign flips): the first nonzero of w, x, y, z positive.
+        first = np.argmax(quat != 0, axis=1)
+        quat = quat * np.where(quat[np.arange(n), first] < 0, -1.0, 1.0)[:, None]
+        return np.concatenate([trans, quat[:, [1, 2, 3, 0]]], axis=1)
 
     @staticmethod
     def _freshness(edges, arrays, times) -> np.ndarray:

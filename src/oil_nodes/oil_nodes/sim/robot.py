@@ -52,6 +52,7 @@ from oil_nodes.sim.plugins import TaskPlugin
 from oil_nodes.sim.render import SimCamera
 from oil_nodes.sim.tasks import StepResult, TaskBase
 from oil_nodes.spec import JOINT_TRAJECTORY, TaskSpec, load_yaml
+from oil_nodes.tf import quat_mul
 
 MODES = ("position", "velocity", "torque")
 FORWARD_TYPE = "std_msgs/msg/Float64MultiArray"
@@ -495,7 +496,7 @@ class RobotSim(TaskBase):
             b, p = self._tf_ids[self._tf_child], self._tf_parents[self._tf_child]
             rot = d.xmat[p].reshape(-1, 3, 3)
             pos[self._tf_child] = np.einsum("nji,nj->ni", rot, d.xpos[b] - d.xpos[p])
-            quat[self._tf_child] = _quat_mul(d.xquat[p] * [1.0, -1.0, -1.0, -1.0], d.xquat[b])
+            quat[self._tf_child] = quat_mul(d.xquat[p] * [1.0, -1.0, -1.0, -1.0], d.xquat[b])
         return [(parent, child, pos[i], quat[i]) for i, (parent, child) in enumerate(self._tf_names)]
 
     @property
@@ -587,11 +588,3 @@ class RobotTask(TaskPlugin):
         return RobotSim(cls(), load_robot(cls.resolve(cls.robot)), spec or cls.spec_path())
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton products of [N, 4] quaternions (w x y z), as mju_mulQuat."""
-    aw, ax, ay, az = a.T
-    bw, bx, by, bz = b.T
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], axis=1)

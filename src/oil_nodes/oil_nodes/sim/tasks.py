@@ -542,7 +542,7 @@ class TaskBase:
         return {src.topic: pose_message(tree.lookup(*src.frames)[0]) for src in self.spec.tf_entries}
 
     def _tf_tree(self, stamp_ns: int) -> TfTree:
-        tree = TfTree()
+        tree = TfTree(latest_only=True)
         for parent, child, pos, (w, x, y, z) in self.tf_transforms():
             tree.add(parent, child, stamp_ns, pos, (x, y, z, w))
         return tree
