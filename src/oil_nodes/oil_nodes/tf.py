@@ -44,20 +44,6 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      aw * bz + ax * by - ay * bx + az * bw], axis=1)
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # np.cross's axis handling costs several times the arithmetic on the few rows a lookup has
-    ax, ay, az = a.T
-    bx, by, bz = b.T
-    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=1)
-
-
-def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """[N, 3] vectors rotated by [N, 4] unit quaternions (w x y z)."""
-    u = q[:, 1:]
-    t = 2.0 * _cross(u, v)
-    return v + q[:, :1] * t + _cross(u, t)
-
-
 def _qmul(a, b):
     aw, ax, ay, az = a
     bw, bx, by, bz = b
@@ -191,29 +177,25 @@ class TfTree:
 
     @staticmethod
     def _compose(up, down, arrays, times) -> np.ndarray:
-        # numpy quaternions (w x y z inside), not scipy's Rotation: a live lookup composes a few
-        # edges at every control step, and Rotation's per-call overhead was 1.4 ms of it.
+        from scipy.spatial.transform import Rotation  # here: only specs with frames pay for the import
+
         n = len(times)
-        quat, trans = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), np.zeros((n, 3))
+        rot, trans = Rotation.identity(n), np.zeros((n, 3))
 
         def at(k):
             t, tr, q = arrays[k]
             idx = np.maximum(np.searchsorted(t, times, side="right") - 1, 0)
-            q = q[idx][:, [3, 0, 1, 2]]
-            return q / np.linalg.norm(q, axis=1, keepdims=True), tr[idx]
+            return Rotation.from_quat(q[idx]), tr[idx]
 
         # parent <- ... <- common (inverted edges), then common -> ... -> child
         for k in range(len(up)):
-            q, tr = at(k)
-            inv = q * [1.0, -1.0, -1.0, -1.0]
-            trans, quat = trans - rotate(quat, rotate(inv, tr)), quat_mul(quat, inv)
+            r, tr = at(k)
+            inv = r.inv()
+            trans, rot = trans + rot.apply(-inv.apply(tr)), rot * inv
         for k in range(len(up), len(up) + len(down)):
-            q, tr = at(k)
-            trans, quat = trans + rotate(quat, tr), quat_mul(quat, q)
-        # One of q and -q, the same for every sample (no sign flips): the first nonzero of w, x, y, z positive.
-        first = np.argmax(quat != 0, axis=1)
-        quat = quat * np.where(quat[np.arange(n), first] < 0, -1.0, 1.0)[:, None]
-        return np.concatenate([trans, quat[:, [1, 2, 3, 0]]], axis=1)
+            r, tr = at(k)
+            trans, rot = trans + rot.apply(tr), rot * r
+        return np.concatenate([trans, rot.as_quat(canonical=True)], axis=1)  # w >= 0: no sign flips between samples
 
     @staticmethod
     def _freshness(edges, arrays, times) -> np.ndarray:
