@@ -165,3 +165,17 @@ def test_paper_bench_quick_resumes(tmp_path):
     assert er["algorithms"]["dwbc"] == before and list(er["variants"]) == ["d_every_1"]
     assert er["variants"]["d_every_1"]["dwbc"]["config"]["d_update_every"] == 1
     assert "d_every_1 / dwbc" in (tmp_path / "paper.md").read_text()
+
+
+def test_camera_pipeline_quick(tmp_path):
+    """Pixels against the state on the bundled camera corpus: recorded bags, two ingests, BC-expert
+    and DWBC on each, all served over ROS (one seed, 3 episodes each)."""
+    results = tmp_path / "camera.json"
+    proc = subprocess.run([sys.executable, REPO / "benchmarks" / "camera_pipeline.py", "--quick", "--bags", REPO / "bags",
+                           "--out", tmp_path / "work", "--results", results], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    line = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert json.loads(results.read_text()) == line
+    assert set(line["checkpoints"]) == {f"{a} {kind} seed 0" for a in ("BC-expert", "DWBC") for kind in ("pixels", "state")}
+    for row in line["algorithms"].values():
+        assert row["pixels_over_state"] == round(row["pixels"]["normalized_mean"] / row["state"]["normalized_mean"], 3)
