@@ -41,6 +41,7 @@ REPO = Path(__file__).resolve().parent.parent
 RESULTS = RESULTS_DIR / "camera_pipeline.json"
 EVAL_SEED0 = 7000  # held out: apart from the corpora's seeds
 TARGET = 0.9
+ALGORITHMS = (("bc_expert", "BC-expert"), ("dwbc", "DWBC"))  # (algorithm, label)
 
 
 def say(text: str) -> None:
@@ -93,8 +94,8 @@ def main(argv=None) -> int:
     datasets = {"pixels": args.out / "pixels.oilds", "state": args.out / "state.oilds"}
     ingest([bag], camera_spec(args.out, args.size), datasets["pixels"])
     ingest([bag], config_path("reacher"), datasets["state"])
-    checkpoints, train_s = {}, {}
-    for algorithm, label in (("bc_expert", "BC-expert"), ("dwbc", "DWBC")):
+    checkpoints, train_s = {kind: {} for kind in datasets}, {}  # kind -> {label: checkpoint}
+    for algorithm, label in ALGORITHMS:
         for kind, dataset in datasets.items():
             config = {"steps": args.steps}
             if kind == "pixels":  # a CPU budget: a quarter of the batch and half the widths of the defaults
@@ -106,14 +107,13 @@ def main(argv=None) -> int:
                            seeds=args.seeds)
             train_s[f"{label} {kind}"] = round(time.perf_counter() - t, 1)
             for seed, checkpoint in zip(result["seeds"], result["checkpoints"]):
-                checkpoints[f"{label} {kind} seed {seed}"] = str(checkpoint)
+                checkpoints[kind][f"{label} {kind} seed {seed}"] = str(checkpoint)
     say(f"closed loop over ROS, {args.episodes} held-out seeds per checkpoint")
     scores = {}
-    for kind in datasets:  # a policy server per observation layout: it swaps only like for like
-        scores.update(closed_loop(TASK, {k: v for k, v in checkpoints.items() if f" {kind} " in k}, args.episodes,
-                                  args.out / "logs", EVAL_SEED0, say))
+    for by_label in checkpoints.values():  # a policy server per observation layout: it swaps only like for like
+        scores.update(closed_loop(TASK, by_label, args.episodes, args.out / "logs", EVAL_SEED0, say))
     algorithms = {}
-    for label in ("BC-expert", "DWBC"):
+    for _, label in ALGORITHMS:
         row = {}
         for kind in datasets:
             per_seed = [scores[f"{label} {kind} seed {s}"]["normalized"] for s in args.seeds]

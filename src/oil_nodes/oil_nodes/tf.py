@@ -34,21 +34,14 @@ from oil_nodes.spec import POSE_FIELDS  # noqa: F401  (the order of a pose's 7 n
 NEVER_STALE = np.iinfo(np.int64).max // 4
 
 
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton products of [N, 4] quaternions (w x y z, MuJoCo's order), as mju_mulQuat."""
-    aw, ax, ay, az = a.T
-    bw, bx, by, bz = b.T
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], axis=1)
-
-
-def _qmul(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
+def _hamilton(aw, ax, ay, az, bw, bx, by, bz):
     return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
             aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products of [N, 4] quaternions (w x y z, MuJoCo's order), as mju_mulQuat."""
+    return np.stack(_hamilton(*a.T, *b.T), axis=1)
 
 
 def _qrot(q, v):
@@ -57,19 +50,20 @@ def _qrot(q, v):
     return (v[0] + w * tx + y * tz - z * ty, v[1] + w * ty + z * tx - x * tz, v[2] + w * tz + x * ty - y * tx)
 
 
-def _compose_latest(up: list, down: list) -> tuple[np.ndarray, int]:
-    """``TfTree._compose`` for one pose from each edge's newest transform, in plain floats: a live
-    lookup runs at every control step, where numpy's per-call cost on single rows was most of it."""
+def _compose_latest(edges: list, ups: int) -> tuple[np.ndarray, int]:
+    """``TfTree._compose`` for one pose from each edge's newest transform (the first ``ups`` walked
+    up, inverted), in plain floats: a live lookup runs at every control step, where numpy's
+    per-call cost on single rows was most of it."""
     quat, trans, fresh = (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), NEVER_STALE
-    for k, edge in enumerate(up + down):
+    for k, edge in enumerate(edges):
         x, y, z, w = edge.rotations[-1]
         norm = math.sqrt(w * w + x * x + y * y + z * z)
         q, tr = (w / norm, x / norm, y / norm, z / norm), edge.translations[-1]
-        if k < len(up):
+        if k < ups:
             q = (q[0], -q[1], -q[2], -q[3])
             tr = tuple(-c for c in _qrot(q, tr))
         trans = tuple(a + b for a, b in zip(trans, _qrot(quat, tr)))
-        quat = _qmul(quat, q)
+        quat = _hamilton(*quat, *q)
         if not edge.static:
             fresh = min(fresh, edge.times[-1])
     sign = -1.0 if next((c for c in quat if c != 0.0), 1.0) < 0 else 1.0
@@ -170,7 +164,7 @@ class TfTree:
         up, down = self.path(parent, child)
         edges = [self.edges[f] for f in up + down]
         if self.latest_only:
-            return _compose_latest(edges[:len(up)], edges[len(up):])
+            return _compose_latest(edges, len(up))
         arrays = [e.arrays() for e in edges]
         now = np.array([max(a[0][-1] for a in arrays)], dtype=np.int64)
         return self._compose(up, down, arrays, now)[0], int(self._freshness(edges, arrays, now)[0])

@@ -586,5 +586,3 @@ class RobotTask(TaskPlugin):
         if not cls.robot:
             raise ValueError(f"task {cls.name}: the plugin class {cls.__qualname__} names no robot description")
         return RobotSim(cls(), load_robot(cls.resolve(cls.robot)), spec or cls.spec_path())
-
-
