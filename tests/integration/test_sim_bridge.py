@@ -110,11 +110,19 @@ def test_a_state_the_policy_missed_is_sent_again_until_answered(tmp_path, ros_do
 
 def test_evaluation_waits_for_a_policy_that_starts_after_it(tmp_path, ros_domain):
     """The evaluation is sent first; the policy node starts afterwards (seconds to import and
-    configure): its first state is answered once it is up, and the episodes are the in-process ones."""
+    configure): its first state is answered once it is up, and the episodes are the in-process ones.
+    Before that, an evaluation canceled mid-episode lets the bridge go at once, for the next goal."""
+    import time
+
     from oil_nodes import procs
 
     with sim_system(tmp_path, ros_domain, "reacher", level="") as (node, executor, client, running):
         action = ActionClient(node, Evaluate, "/sim_bridge/evaluate")
+        waiting = send_goal(executor, action, Evaluate.Goal(num_episodes=2, first_seed=0, command_timeout_s=30.0))
+        wait_future(executor, waiting.cancel_goal_async(), 30, "cancel")
+        t0 = time.monotonic()
+        canceled = wait_future(executor, waiting.get_result_async(), 30, "canceled evaluate").result
+        assert time.monotonic() - t0 < 5.0 and "canceled after 0 episode(s)" in canceled.message, canceled.message
         handle = send_goal(executor, action, Evaluate.Goal(num_episodes=2, first_seed=11, command_timeout_s=30.0))
         result_future = handle.get_result_async()
         running["demonstrator"] = procs.start("demonstrator", {"task": "reacher", "level": "expert"},

@@ -157,12 +157,18 @@ class SimClient:
                 raise TimeoutError(f"{what}: no answer within {timeout_s:g} s")
             if now - last[0] > stall_s:  # given up: a server that is alive after all must not go on with it
                 handle.cancel_goal_async()
+                self._until_done(future, 3.0)  # a live server lets go within ms; a retry then finds it free
                 raise TimeoutError(f"{what}: no episode ended for {stall_s:g} s (is sim_bridge still running?)")
+            self._until_done(future, 0.05)
+        return future.result().result
+
+    def _until_done(self, future, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not future.done() and time.monotonic() < deadline:
             if self.executor is None:
                 time.sleep(0.05)
             else:
                 self.executor.spin_once(timeout_sec=0.05)
-        return future.result().result
 
     def score_checkpoint(self, checkpoint: str, num_episodes: int, first_seed: int = 0,
                          policy_server: str = "/policy_server", stall_s: float = 0.0,

@@ -311,11 +311,11 @@ class SimBridge(Node):
         ends: list[EpisodeEnd] = []
         try:
             for i in range(n):
-                if goal_handle.is_cancel_requested:
+                e = self.evaluate_episode(goal.first_seed + i, f"evaluate:{goal.policy_id}", goal_handle, first=i == 0)
+                if goal_handle.is_cancel_requested:  # an episode it cut short is not counted
                     goal_handle.canceled()
                     return Evaluate.Result(success=False, message=f"canceled after {len(ends)} episode(s)",
                                            result=self.evaluation_result(goal.policy_id, ends))
-                e = self.evaluate_episode(goal.first_seed + i, f"evaluate:{goal.policy_id}", first=i == 0)
                 ends.append(e)
                 goal_handle.publish_feedback(Evaluate.Feedback(
                     episodes_done=len(ends), episodes_total=n, last_seed=e.seed, last_return=e.episode_return,
@@ -332,10 +332,15 @@ class SimBridge(Node):
             message += f" (no policy answered: not one command in {self.start_timeout_s:g} s)"
         return Evaluate.Result(success=timeouts == 0, message=message, result=result)
 
-    def evaluate_episode(self, seed: int, source: str, first: bool = False) -> EpisodeEnd:
+    def evaluate_episode(self, seed: int, source: str, goal_handle, first: bool = False) -> EpisodeEnd:
         self.episode_done.clear()
         self.start_episode(seed, "", source)
         while not self.episode_done.wait(0.005):
+            if goal_handle.is_cancel_requested:  # let go at once: the client's retry must find the bridge free
+                with self.lock:
+                    self.session.unanswered = 0  # given up as unanswered, as a timeout is
+                    self.end_episode("stopped")
+                continue
             # Until the evaluation's first command, the policy may still be starting up.
             timeout = self.start_timeout_s if first and not self.policy_answered else None
             if self.mode == "lockstep" and self.session.command_overdue(timeout):
