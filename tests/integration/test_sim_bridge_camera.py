@@ -38,8 +38,9 @@ def test_lockstep_frames_every_second_step_raw_and_jpeg_and_the_expert_scores(tm
     joints = sorted({stamp(m) for m in got["joints"]})
     raw, jpeg = sorted(got["raw"], key=stamp), sorted(got["compressed"], key=stamp)
     assert len({stamp(m) for m in raw}) == 52 and [stamp(m) for m in raw] == [stamp(m) for m in jpeg]
+    # A state resent to a policy that has not answered yet (a loaded machine) carries its frame again, same stamp.
     for episode in (joints[:51], joints[51:]):
-        assert sorted(s for s in (stamp(m) for m in raw) if episode[0] <= s <= episode[-1]) == episode[::2]
+        assert sorted({s for s in (stamp(m) for m in raw) if episode[0] <= s <= episode[-1]}) == episode[::2]
     cam = make_task("reacher_camera").cameras[0]
     for r, c in zip(raw[::10], jpeg[::10]):
         assert (r.height, r.width, r.encoding, r.step, len(r.data)) == (84, 84, "rgb8", 252, 84 * 84 * 3)

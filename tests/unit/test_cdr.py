@@ -488,3 +488,21 @@ def test_random_types_match_rosbags(seed, monkeypatch):
     monkeypatch.setattr(cdr, "MIN_GROUP", 1)  # every layout group through the vectorized path
     dec = check(ts, top, raws)
     assert dec.stats["slow"] == 0
+
+
+def test_a_filled_template_is_what_rosbags_serializes():
+    """CdrTemplate: a JointState serialized once, then other numbers written in: the bytes
+    rosbags serializes for that message, bit for bit (strings and lengths kept, little and big endian)."""
+    rng = np.random.default_rng(3)
+    for little in (True, False):
+        first = joint_state(0, JOINTS[:5], rng)
+        template = cdr.CdrTemplate(TS, "sensor_msgs/msg/JointState", ser(first, "sensor_msgs/msg/JointState", little=little),
+                                   ["header.stamp.sec", "header.stamp.nanosec", "position", "effort"])
+        for i in range(1, 4):
+            want = joint_state(i, JOINTS[:5], rng)
+            want.velocity = first.velocity  # not a filled field: the template's stays
+            got = template.fill({"position": want.position, "header.stamp.sec": want.header.stamp.sec,
+                                 "effort": want.effort, "header.stamp.nanosec": want.header.stamp.nanosec})
+            assert got == ser(want, "sensor_msgs/msg/JointState", little=little)
+    with pytest.raises(ValueError, match="name"):
+        cdr.CdrTemplate(TS, "sensor_msgs/msg/JointState", ser(first, "sensor_msgs/msg/JointState"), ["name"])

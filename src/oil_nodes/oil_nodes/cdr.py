@@ -59,7 +59,7 @@ import numpy as np
 
 from oil_nodes.cdr_plan import CdrDecodeError, DecodePlan
 
-__all__ = ["BatchDecoder", "CdrDecodeError", "RaggedFieldError"]
+__all__ = ["BatchDecoder", "CdrDecodeError", "CdrTemplate", "RaggedFieldError"]
 
 MIN_GROUP = 8  # smaller same-layout groups are decoded per message (numpy overhead)
 MAX_TEMPLATES = 16  # layouts tried per chunk before the rest go per message
@@ -349,3 +349,39 @@ def _first(idx, j):
 
 def _take(idx, rows):
     return rows + idx.start if isinstance(idx, slice) else idx[rows]
+
+
+class CdrTemplate:
+    """Serialize messages of one fixed layout (the same strings and sequence lengths every time,
+    as a simulator's /tf: the same frames each step) by writing numbers into a copy of one
+    serialized message. The byte offsets are the decoder's own layout walk of ``template``, so
+    writing and reading cannot disagree. ``fill({field: values})`` takes each numeric field's
+    values in wire order (one per occurrence, as BatchDecoder returns them) and gives the bytes.
+
+    Why by hand: rclpy and rosbags serialize from message objects, and for a ten-transform
+    TFMessage building and converting them took over 0.1 ms a control step; this takes a few µs."""
+
+    def __init__(self, typestore: Any, msgtype: str, template: bytes, fields: list[str] | tuple[str, ...]):
+        plan = DecodePlan(typestore, msgtype, fields, keep_dtype=True)
+        layout = plan.layout(bytes(template), 0)
+        self.buf = np.frombuffer(bytearray(template), dtype=np.uint8).copy()
+        self.index: dict[str, tuple[np.ndarray, np.dtype]] = {}
+        for field, _, slot in plan.outputs:
+            if field not in plan.fields or slot not in plan.num_slots:
+                continue  # the header stamp added for a decoder, or a string: fixed in the template
+            size, dtype = plan.wire_size(slot), plan.wire_dtype(slot, layout.little)
+            starts = [o + k * size for o, count in layout.runs[slot] for k in range(count)]
+            self.index[field] = (np.add.outer(np.asarray(starts, dtype=np.intp), np.arange(size)), dtype)
+        self._order, self._where = (), np.empty(0, dtype=np.intp)
+        unknown = set(fields) - set(self.index)
+        if unknown:
+            raise ValueError(f"{msgtype}: {sorted(unknown)} are not numeric fields a template can fill")
+
+    def fill(self, values: dict[str, Any]) -> bytes:
+        fields = tuple(values)
+        if fields != self._order:  # the byte positions of these fields, in this order, made once
+            self._order = fields
+            self._where = np.concatenate([self.index[f][0].ravel() for f in fields])
+        self.buf[self._where] = np.concatenate(
+            [np.ascontiguousarray(v, dtype=self.index[f][1]).reshape(-1).view(np.uint8) for f, v in values.items()])
+        return self.buf.tobytes()

@@ -30,6 +30,9 @@ transform of every edge on its path, as old as the oldest moving edge. A frame
 whose pose has once carried a synchronized step's stamp is a part of every
 step from then on (the step waits for it, as ingest takes the pose stamped at
 the sample time); one stamped otherwise is taken as it is, the latest.
+A /tf message may come serialized (bytes: a node's raw subscription): it is read
+with rosbags, as ingest reads a bag's, a few times faster than rclpy makes its
+objects (a ten-link arm's /tf: about 0.45 ms a message in rclpy).
 """
 
 from __future__ import annotations
@@ -42,7 +45,8 @@ from typing import Any
 import numpy as np
 
 from oil_nodes.camera import FrameError, preprocess
-from oil_nodes.spec import TF_TOPICS, MessageError, TaskSpec
+from oil_nodes.msgtypes import typestore
+from oil_nodes.spec import TF_MESSAGE, TF_TOPICS, MessageError, TaskSpec
 from oil_nodes.tf import NEVER_STALE, TfError, TfTree, pose_message
 
 TRIGGERS = ("synchronized", "latest")
@@ -156,6 +160,12 @@ class ObservationAssembler:
 
     def _add_frames(self, msg: Any, static: bool, receive_ns: int) -> list[str]:
         """Update the frame entries; the names of those whose pose moved (not static-only)."""
+        if isinstance(msg, bytes):
+            try:
+                msg = typestore().deserialize_cdr(msg, TF_MESSAGE)
+            except Exception as exc:  # rosbags raises several types for corrupt messages
+                raise MessageError(f"{'/tf_static' if static else '/tf'}: corrupt message "
+                                   f"({type(exc).__name__}: {exc})") from None
         self.tree.add_message(msg, static)
         moved = []
         for src in self.spec.tf_entries:

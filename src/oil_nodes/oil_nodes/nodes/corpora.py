@@ -111,7 +111,8 @@ class Roller:
         def state(reward=None):
             rel = session.stamp_ns - out.start_ns
             for topic, msg in state_messages(task, session.stamp_ns, reward, self.reward_topic, with_clock=False):
-                out.messages.append((topic, rel, serialize_message(msg), topic != self.reward_topic))
+                raw = msg if isinstance(msg, bytes) else serialize_message(msg)  # /tf comes serialized
+                out.messages.append((topic, rel, raw, topic != self.reward_topic))
 
         def command():
             action = actor.act(task.observation())

@@ -28,7 +28,7 @@ from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import ObservationAssembler
 from oil_nodes.sim.paper_corpora import make_actor
 from oil_nodes.sim.tasks import expert_config
-from oil_nodes.spec import JOINT_TRAJECTORY_POINT, TaskSpec
+from oil_nodes.spec import JOINT_TRAJECTORY_POINT, TF_TOPICS, TaskSpec
 
 
 class DemonstratorNode(Node):
@@ -54,7 +54,8 @@ class DemonstratorNode(Node):
         self.create_subscription(EpisodeEvent, self.spec.episodes.topic or "/episode", self.on_event, reliable)
         for topic, msgtype in self.spec.input_topics().items():  # a frame entry's are /tf and /tf_static
             self.create_subscription(message_class(msgtype), topic, lambda msg, topic=topic: self.on_observation(topic, msg),
-                                     TF_STATIC_QOS if topic == "/tf_static" else reliable)
+                                     TF_STATIC_QOS if topic == "/tf_static" else reliable,
+                                     raw=topic in TF_TOPICS)  # the assembler reads /tf's bytes itself, faster
         # The spec's command type: Float64MultiArray, or a JointTrajectory of one point (the arm's).
         self.command_class = message_class(self.spec.action.type)
         self.point_class = message_class(JOINT_TRAJECTORY_POINT) if self.spec.action.point_field else None

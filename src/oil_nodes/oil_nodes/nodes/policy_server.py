@@ -55,7 +55,7 @@ from oil_nodes.nodes.rosmsg import STATUS_QOS, TF_STATIC_QOS, message_class, rea
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import TRIGGERS, ObservationAssembler
 from oil_nodes.serving import INVALID, MISSING, OK, SAFE_COMMANDS, STALE, ActionComparison, CommandGuard, PolicyMismatch
-from oil_nodes.spec import JOINT_TRAJECTORY_POINT, MessageError, SpecError, TaskSpec
+from oil_nodes.spec import JOINT_TRAJECTORY_POINT, TF_TOPICS, MessageError, SpecError, TaskSpec
 
 MODES = ("observation", "timer")
 # Reliable, and nothing dropped while the node falls behind (the writer is slowed instead).
@@ -191,7 +191,8 @@ class PolicyServer(LifecycleNode):
         for topic, cls in observation_classes.items():
             qos = TF_STATIC_QOS if topic == "/tf_static" else observation_qos
             self.subscriptions_made.append(self.create_subscription(
-                cls, topic, lambda msg, info, topic=topic: self.on_message(topic, msg, info), qos))
+                cls, topic, lambda msg, info, topic=topic: self.on_message(topic, msg, info), qos,
+                raw=topic in TF_TOPICS))  # the assembler reads /tf's bytes itself, faster
         self.comparison = None
         if shadow:  # made last: the executor serves an observation before a command that waits with it
             self.comparison = ActionComparison(spec.action_dim)

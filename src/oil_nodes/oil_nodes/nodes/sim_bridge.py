@@ -126,7 +126,7 @@ class SimBridge(Node):
                             for cam in task.cameras for topic, cls in camera_topics(cam).items()}
         self.reward_pub = self.create_publisher(Float64, self.spec.reward.topic if self.spec.reward else "/reward", reliable)
         self.event_pub = self.create_publisher(EpisodeEvent, self.spec.episodes.topic or "/episode", EVENT_QOS)
-        self.tf_pubs = [self.create_publisher(TFMessage, "/tf", reliable)] if task.tf_transforms() else []
+        self.tf_pubs = [self.create_publisher(TFMessage, "/tf", reliable)] if task.tf_names else []
         self.publishers_by_topic = {pub.topic_name: pub for pub in
                                     (self.clock_pub, self.joint_pub, self.reward_pub, *self.extra_pubs.values(),
                                      *self.camera_pubs.values(), *self.tf_pubs)}

@@ -17,15 +17,20 @@ from __future__ import annotations
 
 import weakref
 
+import numpy as np
 from geometry_msgs.msg import TransformStamped
 from oil_msgs.msg import EpisodeEvent
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Float64
+from rclpy.serialization import serialize_message
 from tf2_msgs.msg import TFMessage
 
+from oil_nodes.cdr import CdrTemplate
+from oil_nodes.msgtypes import typestore
 from oil_nodes.nodes.rosmsg import message_class, set_fields, time_msg
 from oil_nodes.sim.bridge import EpisodeEnd, EpisodeStart
+from oil_nodes.spec import TF_MESSAGE
 
 COMPRESSED = "sensor_msgs/msg/CompressedImage"
 ENCODINGS = {"rgb": "rgb8", "mono": "mono8", "depth": "16UC1"}
@@ -61,29 +66,30 @@ def camera_messages(task, stamp, resend: bool = False) -> list[tuple[str, object
     return out
 
 
-# One TFMessage per task, its transforms made once (their frame names never change) and
-# their numbers set each control step: building ten TransformStamped anew took more than
-# half of the step's message time on the Panda. Valid until the next call for that task.
-_TF_MESSAGES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+# One serialized TFMessage per task: its frame names never change, so it is serialized once
+# and each control step writes only its numbers (cdr.CdrTemplate). Building and converting ten
+# TransformStamped a step took more than half of the Panda's message time over ROS.
+_TF_TEMPLATES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_TF_FIELDS = ("transforms.header.stamp.sec", "transforms.header.stamp.nanosec",
+              *(f"transforms.transform.translation.{c}" for c in "xyz"),
+              *(f"transforms.transform.rotation.{c}" for c in "wxyz"))
 
 
-def tf_message(task, stamp) -> TFMessage | None:
-    """The task's /tf bodies (a robot description's ``tf.bodies``) as one TFMessage; None if it has none."""
-    rows = task.tf_transforms()
-    if not rows:
+def tf_message(task, stamp) -> bytes | None:
+    """The task's /tf bodies (a robot description's ``tf.bodies``) as one serialized TFMessage; None if it has none."""
+    names = task.tf_names
+    if not names:
         return None
-    msg = _TF_MESSAGES.get(task)
-    if msg is None:
-        msg = TFMessage(transforms=[TransformStamped() for _ in rows])
-        for t, (parent, child, _, _) in zip(msg.transforms, rows):
+    template = _TF_TEMPLATES.get(task)
+    if template is None:
+        msg = TFMessage(transforms=[TransformStamped() for _ in names])
+        for t, (parent, child) in zip(msg.transforms, names):
             t.header.frame_id, t.child_frame_id = parent, child
-        _TF_MESSAGES[task] = msg
-    for t, (_, _, pos, quat) in zip(msg.transforms, rows):
-        t.header.stamp = stamp
-        v, r = t.transform.translation, t.transform.rotation
-        v.x, v.y, v.z = pos.tolist()
-        r.w, r.x, r.y, r.z = quat.tolist()
-    return msg
+        template = _TF_TEMPLATES[task] = CdrTemplate(typestore(), TF_MESSAGE, serialize_message(msg), _TF_FIELDS)
+    pos, quat = task.tf_poses()
+    n = len(names)
+    return template.fill(dict(zip(_TF_FIELDS, (np.full(n, stamp.sec), np.full(n, stamp.nanosec),
+                                               *pos.T, *quat.T))))
 
 
 def state_messages(task, stamp_ns: int, reward: float | None = None, reward_topic: str = "/reward",

@@ -487,8 +487,18 @@ class RobotSim(TaskBase):
 
     # ---- /tf ---------------------------------------------------------------------
 
+    @property
+    def tf_names(self) -> list[tuple[str, str]]:
+        """(parent, child) frame names of each tf body, in /tf's order."""
+        return self._tf_names
+
     def tf_transforms(self) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
         """(parent, child, position, quaternion w x y z) of each tf body in its parent's frame."""
+        pos, quat = self.tf_poses()
+        return [(parent, child, pos[i], quat[i]) for i, (parent, child) in enumerate(self._tf_names)]
+
+    def tf_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions [n, 3] and quaternions w x y z [n, 4] of the tf bodies, each in its parent's frame."""
         d = self.data
         pos, quat = d.xpos[self._tf_ids].copy(), d.xquat[self._tf_ids].copy()
         if self._tf_child.any():
@@ -497,7 +507,7 @@ class RobotSim(TaskBase):
             rot = d.xmat[p].reshape(-1, 3, 3)
             pos[self._tf_child] = np.einsum("nji,nj->ni", rot, d.xpos[b] - d.xpos[p])
             quat[self._tf_child] = quat_mul(d.xquat[p] * [1.0, -1.0, -1.0, -1.0], d.xquat[b])
-        return [(parent, child, pos[i], quat[i]) for i, (parent, child) in enumerate(self._tf_names)]
+        return pos, quat
 
     @property
     def origin(self) -> str:

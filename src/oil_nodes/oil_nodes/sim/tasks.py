@@ -508,10 +508,16 @@ class TaskBase:
         """topic -> {field path: value} for the task's extra observation topics."""
         return {e.topic: e.read(self._extras_source) for e in self.extra_topics}
 
+    tf_names: tuple = ()  # (parent, child) of each body the task puts on /tf: none here (robot.py's do)
+
     def tf_transforms(self) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
         """(parent frame, child frame, position, quaternion w x y z) of each body the
         task puts on /tf; none here (the robot description names them, ``robot.py``)."""
         return []
+
+    def tf_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions [n, 3] and quaternions w x y z [n, 4] of ``tf_names``' bodies."""
+        return np.zeros((0, 3)), np.zeros((0, 4))
 
     def latest_messages(self) -> dict[str, SimpleNamespace]:
         """topic -> message-like object, with the attributes of the ROS message
