@@ -156,9 +156,11 @@ class LocalBackend(_Backend):
 # Ray.
 
 
-# For this machine's Ray processes (``ray start``, ``ray.init``): usage statistics off (Ray
-# otherwise reports to its makers over the network).
-RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0"}
+# For the Ray processes oil starts on this machine (``ray start``, ``ray.init``): usage statistics
+# off (Ray otherwise reports to its makers over the network), and workers at the niceness of the
+# command that asked for the work. Ray's default, 15, starves them beside any busy process: the
+# cluster tests (tests/integration/test_cluster.py) took 710 s at 15 against 109 s at 0 beside two CPU-bound processes.
+RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_worker_niceness": "0"}
 
 
 class _StateActor:
