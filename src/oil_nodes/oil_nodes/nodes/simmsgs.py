@@ -20,10 +20,10 @@ import weakref
 import numpy as np
 from geometry_msgs.msg import TransformStamped
 from oil_msgs.msg import EpisodeEvent
+from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Float64
-from rclpy.serialization import serialize_message
 from tf2_msgs.msg import TFMessage
 
 from oil_nodes.cdr import CdrTemplate
