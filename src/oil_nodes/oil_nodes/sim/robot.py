@@ -492,11 +492,6 @@ class RobotSim(TaskBase):
         """(parent, child) frame names of each tf body, in /tf's order."""
         return self._tf_names
 
-    def tf_transforms(self) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
-        """(parent, child, position, quaternion w x y z) of each tf body in its parent's frame."""
-        pos, quat = self.tf_poses()
-        return [(parent, child, pos[i], quat[i]) for i, (parent, child) in enumerate(self._tf_names)]
-
     def tf_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """Positions [n, 3] and quaternions w x y z [n, 4] of the tf bodies, each in its parent's frame."""
         d = self.data

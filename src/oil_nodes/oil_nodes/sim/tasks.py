@@ -512,8 +512,9 @@ class TaskBase:
 
     def tf_transforms(self) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
         """(parent frame, child frame, position, quaternion w x y z) of each body the
-        task puts on /tf; none here (the robot description names them, ``robot.py``)."""
-        return []
+        task puts on /tf, in its parent's frame."""
+        pos, quat = self.tf_poses()
+        return [(parent, child, pos[i], quat[i]) for i, (parent, child) in enumerate(self.tf_names)]
 
     def tf_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """Positions [n, 3] and quaternions w x y z [n, 4] of ``tf_names``' bodies."""
