@@ -21,7 +21,9 @@ if [ -n "${PIP_INDEX_URL:-}" ] && [ -z "${UV_INDEX_URL:-}" ]; then export UV_IND
 pip_install() {  # pip_install VENV ARGS...: `pip install ARGS` into VENV
   local venv="$1"; shift
   if [ -x "$VENV/bin/uv" ]; then
-    "$VENV/bin/uv" pip install -q --python "$venv/bin/python" "$@" && return 0
+    # --compile-bytecode: pip writes the .pyc files at install and uv does not by default; where
+    # PYTHONDONTWRITEBYTECODE is set (CI machines), every process would compile torch's sources anew.
+    "$VENV/bin/uv" pip install -q --compile-bytecode --python "$venv/bin/python" "$@" && return 0
     step "uv could not install into $venv: pip instead"
   fi
   "$venv/bin/python" -m pip install --disable-pip-version-check -q "$@"
