@@ -13,7 +13,8 @@ step() { printf '\033[1m[setup]\033[0m %s\n' "$*"; }
 
 # Installs go through uv (pinned in constraints.txt, put into .venv first by pip): the same
 # pins as pip, several times faster. Measured on this project's 2-core machine with cold
-# caches: .venv 37 s against pip's 5.6 min, .venv-lerobot 47 s against pip's 8 min or more.
+# caches: .venv in 1 min 49 s with its bytecode compiled (37 s without) against pip's 5.6 min;
+# the whole setup, both venvs and the build, 4 min 7 s beside the CI's CPU-bound loop.
 # uv reads no pip.conf: PIP_INDEX_URL carries over, and where uv still fails (another index
 # setting, a proxy), pip installs instead.
 export UV_NATIVE_TLS="${UV_NATIVE_TLS:-1}"
