@@ -358,13 +358,15 @@ class CdrTemplate:
     writing and reading cannot disagree. ``fill({field: values})`` takes each numeric field's
     values in wire order (one per occurrence, as BatchDecoder returns them) and gives the bytes.
 
-    Why by hand: rclpy and rosbags serialize from message objects, and for a ten-transform
-    TFMessage building and converting them took over 0.1 ms a control step; this takes a few µs."""
+    Why by hand: rclpy and rosbags serialize from message objects, and a ten-transform
+    TFMessage's objects cost more to fill and convert each control step than these writes
+    (measured on a loaded 2-core machine: rclpy's serialize 125 µs, this fill 64 µs)."""
 
     def __init__(self, typestore: Any, msgtype: str, template: bytes, fields: list[str] | tuple[str, ...]):
         plan = DecodePlan(typestore, msgtype, fields, keep_dtype=True)
-        layout = plan.layout(bytes(template), 0)
-        self.buf = np.frombuffer(bytearray(template), dtype=np.uint8).copy()
+        template = bytes(template)
+        layout = plan.layout(template, 0)
+        self.buf = np.frombuffer(template, dtype=np.uint8).copy()
         self.index: dict[str, tuple[np.ndarray, np.dtype]] = {}
         for field, _, slot in plan.outputs:
             if field not in plan.fields or slot not in plan.num_slots:
