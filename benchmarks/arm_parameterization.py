@@ -52,8 +52,8 @@ class Features:
         names = task.spec.observation_names()
         self.joints = [a.rsplit("/", 1)[1] for a in task.spec.action.names()]
         self.q_idx = np.array([names.index(f"/joint_states/position/{j}") for j in self.joints])
-        self.block = np.array([names.index("/block/point.x"), names.index("/block/point.y")])
-        self.goal = np.array([names.index("/goal/point.x"), names.index("/goal/point.y")])
+        self.block = np.array([names.index("/tf/world/block/position.x"), names.index("/tf/world/block/position.y")])
+        self.goal = np.array([names.index("/tf/world/goal/position.x"), names.index("/tf/world/goal/position.y")])
         self.data = mujoco.MjData(task.model)
         self.qadr = np.array([task.model.joint(j).qposadr[0] for j in self.joints])
         self.link = task.model.body("panda0_link7").id

@@ -7,11 +7,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 34320000000
-    message_count: 5168
+    message_count: 3446
     path: panda_push_history_mcap.mcap
     starting_time:
       nanoseconds_since_epoch: 40000000
-  message_count: 5168
+  message_count: 3446
   relative_file_paths:
   - panda_push_history_mcap.mcap
   ros_distro: rosbags
@@ -19,7 +19,7 @@ rosbag2_bagfile_information:
     nanoseconds_since_epoch: 40000000
   storage_identifier: mcap
   topics_with_message_count:
-  - message_count: 860
+  - message_count: 859
     topic_metadata:
       name: /joint_states
       offered_qos_profiles: []
@@ -27,23 +27,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/JointState
       type_description_hash: 
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-  - message_count: 860
-    topic_metadata:
-      name: /block
-      offered_qos_profiles: []
-      serialization_format: cdr
-      type: geometry_msgs/msg/PointStamped
-      type_description_hash: 
-        RIHS01_4c0296af86e01e562e9e0405d138a01537247580076c58ea38d7923ac1045897
-  - message_count: 860
-    topic_metadata:
-      name: /goal
-      offered_qos_profiles: []
-      serialization_format: cdr
-      type: geometry_msgs/msg/PointStamped
-      type_description_hash: 
-        RIHS01_4c0296af86e01e562e9e0405d138a01537247580076c58ea38d7923ac1045897
-  - message_count: 860
+  - message_count: 859
     topic_metadata:
       name: /tf
       offered_qos_profiles: []

@@ -506,3 +506,52 @@ def test_a_filled_template_is_what_rosbags_serializes():
             assert got == ser(want, "sensor_msgs/msg/JointState", little=little)
     with pytest.raises(ValueError, match="name"):
         cdr.CdrTemplate(TS, "sensor_msgs/msg/JointState", ser(first, "sensor_msgs/msg/JointState"), ["name"])
+
+
+def test_a_template_ignores_bytes_after_its_message():
+    """rclpy's serialize_message leaves bytes after a JointTrajectory's end; a template made from
+    such bytes is the message alone."""
+    point = TS.types["trajectory_msgs/msg/JointTrajectoryPoint"]
+    empty, duration = np.zeros(0), TS.types["builtin_interfaces/msg/Duration"](0, 40_000_000)
+    msg = TS.types["trajectory_msgs/msg/JointTrajectory"](
+        header=TS.types["std_msgs/msg/Header"](stamp=TS.types["builtin_interfaces/msg/Time"](0, 0), frame_id=""),
+        joint_names=JOINTS[:3], points=[point(np.zeros(3), empty, empty, empty, duration)])
+    exact = ser(msg, "trajectory_msgs/msg/JointTrajectory")
+    template = cdr.CdrTemplate(TS, "trajectory_msgs/msg/JointTrajectory", exact + bytes(12), ["points.positions"])
+    msg.points[0].positions = np.array([0.5, -1.0, 2.0])
+    assert template.fill({"points.positions": [0.5, -1.0, 2.0]}) == ser(msg, "trajectory_msgs/msg/JointTrajectory")
+    with pytest.raises(cdr.CdrDecodeError, match="after the end"):  # a decoder still refuses them
+        cdr.BatchDecoder(TS, "trajectory_msgs/msg/JointTrajectory", ["points.positions"]).decode([exact + bytes(12)])
+
+
+def tf_message(children, rng, stamp_sec=1):
+    T = TS.types
+    transforms = [T["geometry_msgs/msg/TransformStamped"](
+        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](stamp_sec, 5), frame_id="world"),
+        child_frame_id=child,
+        transform=T["geometry_msgs/msg/Transform"](translation=T["geometry_msgs/msg/Vector3"](*rng.normal(size=3)),
+                                                   rotation=T["geometry_msgs/msg/Quaternion"](*rng.normal(size=4))))
+        for child in children]
+    return T["tf2_msgs/msg/TFMessage"](transforms=transforms)
+
+
+def test_a_layout_reader_reads_what_rosbags_does_and_notices_a_changed_layout():
+    """LayoutReader: messages of one layout read by offsets; one of the same length with other
+    frame names, one of another length, and one in the other endian are each read right too."""
+    fields = ["transforms.header.stamp.sec", "transforms.header.frame_id", "transforms.child_frame_id",
+              "transforms.transform.translation.x", "transforms.transform.rotation.w"]
+    reader = cdr.LayoutReader(TS, "tf2_msgs/msg/TFMessage", fields)
+    rng = np.random.default_rng(5)
+    cases = [(["link_a", "link_b"], True)] * 3 + [(["link_c", "link_d"], True), (["link_a"], True),
+                                                 (["link_a", "link_b"], False), (["link_a", "link_b"], True)]
+    for k, (children, little) in enumerate(cases):
+        msg = tf_message(children, rng, stamp_sec=k)
+        got = reader.read(ser(msg, "tf2_msgs/msg/TFMessage", little=little))
+        assert got["transforms.child_frame_id"] == children and got["transforms.header.frame_id"] == ["world"] * len(children)
+        assert got["transforms.header.stamp.sec"].tolist() == [k] * len(children)
+        for field in ("translation.x", "rotation.w"):
+            want = [getattr(getattr(t.transform, field.split(".")[0]), field[-1]) for t in msg.transforms]
+            np.testing.assert_array_equal(got[f"transforms.transform.{field}"], want)
+    good = ser(tf_message(["link_a", "link_b"], rng), "tf2_msgs/msg/TFMessage")
+    with pytest.raises(CdrDecodeError):
+        reader.read(good[:-9])  # a truncated message is walked in full, and refused

@@ -122,6 +122,14 @@ def test_panda_joint_state_follows_the_mjcf_and_the_mjcf_is_the_packages():
     assert [child for _, child, _, _ in task.tf_transforms()][:2] == ["panda0_link0", "panda0_link1"]
 
 
+def test_a_tasks_tf_objects_must_be_bodies_of_its_scene():
+    class Misnamed(PandaPush):
+        tf_objects = ("block", "blocks")
+
+    with pytest.raises(RobotDescriptionError, match=r"tf_objects: \['blocks'\]"):
+        Misnamed.make()
+
+
 def test_panda_expert_pushes_the_block_home_and_the_levels_grade():
     task = make_task("panda_push")
     rows = {}

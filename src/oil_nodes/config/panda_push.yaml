@@ -15,13 +15,11 @@ observation:                    # obs_dim 21
              robot:panda0_joint5, robot:panda0_joint6, robot:panda0_joint7]
     fields: [position, velocity]
     max_age_s: 0.12             # three control periods
-  - topic: /block
-    type: geometry_msgs/msg/PointStamped
-    fields: [point.x, point.y]
+  - tf: {parent: world, child: block}
+    fields: [position.x, position.y]
     max_age_s: 0.12
-  - topic: /goal
-    type: geometry_msgs/msg/PointStamped
-    fields: [point.x, point.y]
+  - tf: {parent: world, child: goal}
+    fields: [position.x, position.y]
     max_age_s: 0.12
   - tf: {parent: world, child: panda0_link7}   # the wrist, from the arm's /tf
     fields: [position.x, position.y, position.z]

@@ -365,6 +365,7 @@ class CdrTemplate:
     def __init__(self, typestore: Any, msgtype: str, template: bytes, fields: list[str] | tuple[str, ...]):
         plan = DecodePlan(typestore, msgtype, fields, keep_dtype=True)
         template = bytes(template)
+        template = template[:plan.end(template)]
         layout = plan.layout(template, 0)
         self.buf = np.frombuffer(template, dtype=np.uint8).copy()
         self.index: dict[str, tuple[np.ndarray, np.dtype]] = {}
@@ -387,3 +388,53 @@ class CdrTemplate:
         self.buf[self._where] = np.concatenate(
             [np.ascontiguousarray(v, dtype=self.index[f][1]).reshape(-1).view(np.uint8) for f, v in values.items()])
         return self.buf.tobytes()
+
+
+class LayoutReader:
+    """Read ``fields`` from messages one at a time (a live subscription's bytes), by byte offsets
+    alone while they keep the layout of one seen before: CdrTemplate's reading twin. A message is
+    walked in full (and checked, as BatchDecoder checks) when its length is new or its structure
+    bytes or string contents differ from the last one of that length; otherwise only its numbers
+    are read. ``read(raw)`` gives {field: values}: each numeric field's values in wire order (one
+    per occurrence, as CdrTemplate.fill takes them), a string field's as a list, a stamp as
+    integer nanoseconds.
+
+    Why: a simulated arm's /tf (the same twelve frames every control step) took 80 µs a message
+    to deserialize with rosbags, in a loop that waits for every step; this reads it in a few."""
+
+    def __init__(self, typestore: Any, msgtype: str, fields: list[str] | tuple[str, ...]):
+        self.plan = DecodePlan(typestore, msgtype, fields)
+        self._known: dict[int, tuple] = {}  # message length -> (checked byte positions, their bytes, reads)
+
+    def _learn(self, raw: bytes) -> tuple:
+        plan = self.plan
+        layout = plan.layout(raw, 0)
+        row = layout.row
+        ranges = [*layout.struct, *(r for s in plan.str_slots for r in layout.strs[s])]
+        checked = np.concatenate([np.arange(a, b, dtype=np.intp) for a, b in ranges]) if ranges else np.empty(0, np.intp)
+        reads: dict[int, Any] = {}
+        for s in plan.num_slots:
+            size = plan.wire_size(s)
+            starts = [o + k * size for o, count in layout.runs[s] for k in range(count)]
+            reads[s] = (np.add.outer(np.asarray(starts, dtype=np.intp), np.arange(size)),
+                        plan.wire_dtype(s, layout.little), plan.out_dtype(s))
+        for s in plan.str_slots:
+            reads[s] = [bytes(row[a:b]).decode() for a, b in layout.strs[s]]
+        known = self._known[len(raw)] = (checked, row[checked].copy(), reads)
+        return known
+
+    def read(self, raw: bytes) -> dict[str, Any]:
+        row = np.frombuffer(raw, dtype=np.uint8)
+        known = self._known.get(len(raw))
+        if known is None or not np.array_equal(row[known[0]], known[1]):
+            known = self._learn(raw)
+        slots = {}
+        for s, how in known[2].items():
+            slots[s] = how if isinstance(how, list) else row[how[0]].view(how[1]).reshape(-1).astype(how[2])
+        out: dict[str, Any] = {}
+        for key, kind, ref in self.plan.outputs:
+            if kind == "leaf":
+                out[key] = slots[ref]
+            else:
+                out[key] = slots[ref[0]].astype(np.int64) * 1_000_000_000 + slots[ref[1]].astype(np.int64)
+        return out

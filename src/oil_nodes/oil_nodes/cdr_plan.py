@@ -295,8 +295,9 @@ class DecodePlan:
         self._walkers[key] = env["walk"]
         return env["walk"]
 
-    def run(self, mode, raw, index, *args):
-        """Run a walker on one message, turning any failure into CdrDecodeError."""
+    def run(self, mode, raw, index, *args, trailing_ok=False):
+        """Run a walker on one message, turning any failure into CdrDecodeError (``trailing_ok``:
+        bytes after the message's end are not one)."""
         n = len(raw)
         if n < 4 or raw[0] != 0 or raw[1] > 1:
             raise CdrDecodeError(self.msgtype, index, "invalid or unsupported CDR encapsulation header")
@@ -311,11 +312,17 @@ class DecodePlan:
         end = res[0] if mode == "layout" else res
         if end > plen:
             raise CdrDecodeError(self.msgtype, index, f"truncated: payload needs {end} bytes, has {plen}")
-        if plen - end > 3:
+        if plen - end > 3 and not trailing_ok:
             raise CdrDecodeError(
                 self.msgtype, index, f"{plen - end} bytes after the end of the message (payload needs {end}, has {plen})"
             )
         return little, res
+
+    def end(self, raw) -> int:
+        """Where one message's bytes end (bytes after it are allowed: rclpy's serialize_message
+        leaves some after a JointTrajectory)."""
+        _, (end, *_) = self.run("layout", raw, 0, trailing_ok=True)
+        return 4 + end
 
     def layout(self, raw, index):
         """Layout of one message (template of the vectorized path)."""

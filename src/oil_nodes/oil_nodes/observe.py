@@ -31,8 +31,9 @@ whose pose has once carried a synchronized step's stamp is a part of every
 step from then on (the step waits for it, as ingest takes the pose stamped at
 the sample time); one stamped otherwise is taken as it is, the latest.
 A /tf message may come serialized (bytes: a node's raw subscription): it is read
-with rosbags, as ingest reads a bag's, a few times faster than rclpy makes its
-objects (a ten-link arm's /tf: about 0.45 ms a message in rclpy).
+by offsets (cdr.LayoutReader) while its frames stay the same, and walked in full
+when they change (a twelve-frame arm's /tf: 0.45 ms a message for rclpy's
+objects, 80 µs with rosbags, 20 µs so).
 """
 
 from __future__ import annotations
@@ -45,9 +46,10 @@ from typing import Any
 import numpy as np
 
 from oil_nodes.camera import FrameError, preprocess
+from oil_nodes.cdr import LayoutReader
 from oil_nodes.msgtypes import typestore
 from oil_nodes.spec import TF_MESSAGE, TF_TOPICS, MessageError, TaskSpec
-from oil_nodes.tf import NEVER_STALE, TfError, TfTree, pose_message
+from oil_nodes.tf import NEVER_STALE, TF_COLUMNS, TfError, TfTree, pose_message
 
 TRIGGERS = ("synchronized", "latest")
 
@@ -90,6 +92,7 @@ class ObservationAssembler:
         self._last_emitted: int | None = None
         self._by_stamp: dict[int, dict[str, Any]] = {}  # synchronized: stamp -> the parts heard so far
         self.tree = TfTree(latest_only=True)
+        self._tf_readers: dict[bool, LayoutReader] = {}  # static -> the reader of serialized /tf(_static)
         self._never_stale: set[str] = set()  # frame entries whose path is static
         self.cameras = {c.topic: c for c in spec.cameras}
         self.frames: dict[str, np.ndarray] = {}  # camera name -> latest frame
@@ -161,12 +164,17 @@ class ObservationAssembler:
     def _add_frames(self, msg: Any, static: bool, receive_ns: int) -> list[str]:
         """Update the frame entries; the names of those whose pose moved (not static-only)."""
         if isinstance(msg, bytes):
+            reader = self._tf_readers.get(static)
+            if reader is None:  # one each for /tf and /tf_static: their layouts differ
+                reader = self._tf_readers[static] = LayoutReader(typestore(), TF_MESSAGE, TF_COLUMNS)
             try:
-                msg = typestore().deserialize_cdr(msg, TF_MESSAGE)
-            except Exception as exc:  # rosbags raises several types for corrupt messages
+                columns = reader.read(msg)
+            except (ValueError, UnicodeDecodeError) as exc:  # CdrDecodeError is a ValueError
                 raise MessageError(f"{'/tf_static' if static else '/tf'}: corrupt message "
                                    f"({type(exc).__name__}: {exc})") from None
-        self.tree.add_message(msg, static)
+            self.tree.add_columns(columns, static)
+        else:
+            self.tree.add_message(msg, static)
         moved = []
         for src in self.spec.tf_entries:
             try:

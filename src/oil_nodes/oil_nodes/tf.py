@@ -32,6 +32,10 @@ import numpy as np
 from oil_nodes.spec import POSE_FIELDS  # noqa: F401  (the order of a pose's 7 numbers)
 
 NEVER_STALE = np.iinfo(np.int64).max // 4
+# A TFMessage's fields as TfTree.add_columns reads them.
+TF_COLUMNS = ("transforms.header.stamp.sec", "transforms.header.stamp.nanosec", "transforms.header.frame_id",
+              "transforms.child_frame_id", *(f"transforms.transform.translation.{c}" for c in "xyz"),
+              *(f"transforms.transform.rotation.{c}" for c in "xyzw"))
 
 
 def _hamilton(aw, ax, ay, az, bw, bx, by, bz):
@@ -125,6 +129,16 @@ class TfTree:
             tr, rot = t.transform.translation, t.transform.rotation
             self.add(t.header.frame_id, t.child_frame_id, int(s.sec) * 1_000_000_000 + int(s.nanosec),
                      (tr.x, tr.y, tr.z), (rot.x, rot.y, rot.z, rot.w), static)
+
+    def add_columns(self, values: dict, static: bool = False) -> None:
+        """A TFMessage read as columns (cdr.LayoutReader with ``TF_COLUMNS``)."""
+        t = "transforms.transform."
+        stamps = values["transforms.header.stamp.sec"] * 1_000_000_000 + values["transforms.header.stamp.nanosec"]
+        translations = np.stack([values[f"{t}translation.{c}"] for c in "xyz"], axis=1).tolist()
+        rotations = np.stack([values[f"{t}rotation.{c}"] for c in "xyzw"], axis=1).tolist()
+        for parent, child, stamp, tr, rot in zip(values["transforms.header.frame_id"], values["transforms.child_frame_id"],
+                                                 stamps.tolist(), translations, rotations):
+            self.add(parent, child, stamp, tr, rot, static)
 
     def _chain(self, frame: str) -> list[str]:
         """``frame`` and its ancestors, up to the root."""

@@ -23,12 +23,12 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from oil_nodes.nodes.rosmsg import TF_STATIC_QOS, message_class, readers_short
+from oil_nodes.nodes.rosmsg import TF_STATIC_QOS, CommandBytes, message_class, readers_short
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import ObservationAssembler
 from oil_nodes.sim.paper_corpora import make_actor
 from oil_nodes.sim.tasks import expert_config
-from oil_nodes.spec import JOINT_TRAJECTORY_POINT, TF_TOPICS, TaskSpec
+from oil_nodes.spec import TF_TOPICS, TaskSpec
 
 
 class DemonstratorNode(Node):
@@ -56,10 +56,9 @@ class DemonstratorNode(Node):
             self.create_subscription(message_class(msgtype), topic, lambda msg, topic=topic: self.on_observation(topic, msg),
                                      TF_STATIC_QOS if topic == "/tf_static" else reliable,
                                      raw=topic in TF_TOPICS)  # the assembler reads /tf's bytes itself, faster
-        # The spec's command type: Float64MultiArray, or a JointTrajectory of one point (the arm's).
-        self.command_class = message_class(self.spec.action.type)
-        self.point_class = message_class(JOINT_TRAJECTORY_POINT) if self.spec.action.point_field else None
-        self.command_pub = self.create_publisher(self.command_class, self.spec.action.topic, reliable)
+        # The spec's command type (Float64MultiArray, or a JointTrajectory of one point: the arm's), serialized.
+        self.command_bytes = CommandBytes(self.spec)
+        self.command_pub = self.create_publisher(self.command_bytes.command_class, self.spec.action.topic, reliable)
         # Before the node spins, so that no reader misses a command; states that come meanwhile wait in the queue.
         short = readers_short({self.command_pub: int(p("wait_for_subscribers"))}, 60.0)
         if short:
@@ -89,7 +88,7 @@ class DemonstratorNode(Node):
         obs = self.assembler.add(topic, msg, self.get_clock().now().nanoseconds)
         if obs is not None:
             action = self.demonstrator.act(obs.vector)
-            self.command_pub.publish(self.spec.action_message(action, self.command_class, self.point_class))
+            self.command_pub.publish(self.command_bytes(action))
             if self.command_pub.get_subscription_count() == 0:
                 self.assembler.emit_again()  # the command is lost: answer the state's resent copy
 

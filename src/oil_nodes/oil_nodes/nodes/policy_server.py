@@ -51,11 +51,11 @@ from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 from oil_nodes.checkpoint import Checkpoint, CheckpointError, allowed_checkpoint
-from oil_nodes.nodes.rosmsg import STATUS_QOS, TF_STATIC_QOS, message_class, readers_short, time_msg
+from oil_nodes.nodes.rosmsg import STATUS_QOS, TF_STATIC_QOS, CommandBytes, message_class, readers_short, time_msg
 from oil_nodes.nodes.runner import run_node
 from oil_nodes.observe import TRIGGERS, ObservationAssembler
 from oil_nodes.serving import INVALID, MISSING, OK, SAFE_COMMANDS, STALE, ActionComparison, CommandGuard, PolicyMismatch
-from oil_nodes.spec import JOINT_TRAJECTORY_POINT, TF_TOPICS, MessageError, SpecError, TaskSpec
+from oil_nodes.spec import TF_TOPICS, MessageError, SpecError, TaskSpec
 
 MODES = ("observation", "timer")
 # Reliable, and nothing dropped while the node falls behind (the writer is slowed instead).
@@ -160,8 +160,8 @@ class PolicyServer(LifecycleNode):
                     if self.param("spec") else checkpoint.spec)
             self.guard = CommandGuard(spec, checkpoint, self.param("safe_command"), float(self.param("stale_periods")))
             # A custom type needs its interface package built and sourced: say which is missing.
-            self.command_class = message_class(spec.action.type)
-            self.point_class = message_class(JOINT_TRAJECTORY_POINT) if spec.action.point_field else None
+            self.command_bytes = CommandBytes(spec)
+            self.command_class = self.command_bytes.command_class
             observation_classes = {topic: message_class(t) for topic, t in spec.input_topics().items()}
             camera_classes = {topic: message_class(t) for topic, t in spec.camera_topics().items()}
         except (CheckpointError, PolicyMismatch, SpecError, ValueError, LookupError) as exc:
@@ -248,13 +248,11 @@ class PolicyServer(LifecycleNode):
         sent = "sent nothing" if decision.command is None else f"sent the safe command ({self.guard.safe_command})"
         self.get_logger().info(f"inactive ({why}): {sent}")
 
-    def command_message(self, command):
-        """The command as the action topic's type: a JointTrajectory's one point a control
-        period ahead (its stamp 0: start now); another stamped type stamped with the time now."""
-        msg = self.spec.action_message(command, self.command_class, self.point_class)
-        if self.spec.action.has_header and not self.spec.action.point_field:
-            msg.header.stamp = self.get_clock().now().to_msg()
-        return msg
+    def command_message(self, command) -> bytes:
+        """The command as the action topic's type, serialized: a JointTrajectory's one point a
+        control period ahead (its stamp 0: start now); another stamped type stamped with the time now."""
+        stamp = self.get_clock().now().to_msg() if self.command_bytes.stamped else None
+        return self.command_bytes(command, stamp)
 
     def release(self) -> None:
         for sub in self.subscriptions_made:

@@ -8,6 +8,7 @@ ROS import.
 import importlib
 import time
 
+import numpy as np
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 # Episode events: reliable and transient local, so that a reader that matches
@@ -65,3 +66,59 @@ def set_fields(msg, fields: dict):
             obj = getattr(obj, name)
         setattr(obj, leaf, value)
     return msg
+
+
+class CommandBytes:
+    """A spec's command, serialized: ``(action, stamp=None) -> bytes`` for ``Publisher.publish``.
+
+    A named or array command (a Float64MultiArray, a one-point JointTrajectory: the same
+    names and lengths every time) is serialized once, and each command writes only its numbers
+    into a copy (cdr.CdrTemplate): a JointTrajectory publish took about 70 µs from its object
+    here, against 9-23 µs for its bytes, in a loop that waits for every command. Other
+    commands (dotted fields such as a Twist's) are serialized from their objects.
+    ``stamp`` (a builtin_interfaces/Time) goes into a stamped command's header, except a
+    JointTrajectory's, whose stamp 0 means "start now"."""
+
+    def __init__(self, spec):
+        from oil_nodes.spec import JOINT_TRAJECTORY_POINT
+
+        self.spec, action = spec, spec.action
+        self.command_class = message_class(action.type)
+        self.point_class = message_class(JOINT_TRAJECTORY_POINT) if action.point_field else None
+        self.stamped = action.has_header and not action.point_field
+        self.template, self.fields = None, ()
+        if (action.is_named or action.is_array) and action.dim == action.raw_dim:
+            from oil_nodes.cdr import CdrTemplate
+            from oil_nodes.msgtypes import typestore
+
+            prefix = f"{action.point_field}." if action.point_field else ""
+            fields = tuple(prefix + f for f in action.fields)
+            stamp_fields = ("header.stamp.sec", "header.stamp.nanosec") if self.stamped else ()
+            zero = self.serialize_object(np.zeros(action.dim), None)
+            try:
+                self.template = CdrTemplate(typestore(), action.type, zero, (*stamp_fields, *fields))
+                self.fields = fields
+            except ValueError:  # a type the store does not know (allow_outside_types): from objects
+                pass
+
+    def message(self, action, stamp=None):
+        """The command as a message object."""
+        msg = self.spec.action_message(action, self.command_class, self.point_class)
+        if self.stamped and stamp is not None:
+            msg.header.stamp = stamp
+        return msg
+
+    def serialize_object(self, action, stamp) -> bytes:
+        from rclpy.serialization import serialize_message
+
+        return serialize_message(self.message(action, stamp))
+
+    def __call__(self, action, stamp=None) -> bytes:
+        action = np.asarray(action, dtype=np.float64)
+        if self.template is None or action.shape != (self.spec.action.dim,):
+            return self.serialize_object(action, stamp)  # a wrong shape raises the spec's MessageError there
+        values = dict(zip(self.fields, action.reshape(len(self.fields), -1)))
+        if self.stamped:
+            values = {"header.stamp.sec": [stamp.sec if stamp else 0],
+                      "header.stamp.nanosec": [stamp.nanosec if stamp else 0], **values}
+        return self.template.fill(values)

@@ -30,7 +30,7 @@ from oil_nodes.cdr import CdrTemplate
 from oil_nodes.msgtypes import typestore
 from oil_nodes.nodes.rosmsg import message_class, set_fields, time_msg
 from oil_nodes.sim.bridge import EpisodeEnd, EpisodeStart
-from oil_nodes.spec import TF_MESSAGE
+from oil_nodes.spec import JOINT_STATE, TF_MESSAGE
 
 COMPRESSED = "sensor_msgs/msg/CompressedImage"
 ENCODINGS = {"rgb": "rgb8", "mono": "mono8", "depth": "16UC1"}
@@ -66,38 +66,65 @@ def camera_messages(task, stamp, resend: bool = False) -> list[tuple[str, object
     return out
 
 
-# One serialized TFMessage per task: its frame names never change, so it is serialized once
-# and each control step writes only its numbers (cdr.CdrTemplate). Building and converting ten
-# TransformStamped a step took more than half of the Panda's message time over ROS.
-_TF_TEMPLATES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+# A task's /tf and /joint_states keep their layout (frame and joint names) from step to step, so
+# each is serialized once per task and a control step writes only its numbers (cdr.CdrTemplate).
+# Building and converting the message objects took more than half of the Panda's message time
+# over ROS (a ten-transform TFMessage 125 µs in rclpy; a JointState 60-75 µs a publish against
+# 22 µs for its bytes).
+_TEMPLATES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # task -> {msgtype: CdrTemplate}
 _TF_FIELDS = ("transforms.header.stamp.sec", "transforms.header.stamp.nanosec",
               *(f"transforms.transform.translation.{c}" for c in "xyz"),
               *(f"transforms.transform.rotation.{c}" for c in "wxyz"))
+_JOINT_STATE_FIELDS = ("header.stamp.sec", "header.stamp.nanosec", "position", "velocity", "effort")
+
+
+def _template(task, msgtype: str, fields: tuple[str, ...], build) -> CdrTemplate:
+    """The task's template for ``msgtype``, made from ``build()`` (a message object) the first time."""
+    templates = _TEMPLATES.setdefault(task, {})
+    if msgtype not in templates:
+        templates[msgtype] = CdrTemplate(typestore(), msgtype, serialize_message(build()), fields)
+    return templates[msgtype]
 
 
 def tf_message(task, stamp) -> bytes | None:
-    """The task's /tf bodies (a robot description's ``tf.bodies``) as one serialized TFMessage; None if it has none."""
+    """The task's /tf bodies (a robot description's ``tf.bodies``, then the task's ``tf_objects``)
+    as one serialized TFMessage; None if it has none."""
     names = task.tf_names
     if not names:
         return None
-    template = _TF_TEMPLATES.get(task)
-    if template is None:
+
+    def build():
         msg = TFMessage(transforms=[TransformStamped() for _ in names])
         for t, (parent, child) in zip(msg.transforms, names):
             t.header.frame_id, t.child_frame_id = parent, child
-        template = _TF_TEMPLATES[task] = CdrTemplate(typestore(), TF_MESSAGE, serialize_message(msg), _TF_FIELDS)
+        return msg
+
     pos, quat = task.tf_poses()
     n = len(names)
-    return template.fill(dict(zip(_TF_FIELDS, (np.full(n, stamp.sec), np.full(n, stamp.nanosec),
-                                               *pos.T, *quat.T))))
+    return _template(task, TF_MESSAGE, _TF_FIELDS, build).fill(
+        dict(zip(_TF_FIELDS, (np.full(n, stamp.sec), np.full(n, stamp.nanosec), *pos.T, *quat.T))))
+
+
+def joint_state_message(task, stamp) -> bytes:
+    """The task's joints as one serialized JointState (the model's names, in its order)."""
+    names, pos, vel, eff = task.joint_state()
+
+    def build():
+        n = len(names)
+        return JointState(name=list(names), position=[0.0] * n, velocity=[0.0] * n, effort=[0.0] * n)
+
+    return _template(task, JOINT_STATE, _JOINT_STATE_FIELDS, build).fill(
+        dict(zip(_JOINT_STATE_FIELDS, ([stamp.sec], [stamp.nanosec], pos, vel, eff))))
 
 
 def state_messages(task, stamp_ns: int, reward: float | None = None, reward_topic: str = "/reward",
                    with_clock: bool = True, with_tf: bool = True) -> list[tuple[str, object]]:
     """(topic, message) of one control step, in publishing order: the clock, the
     reward that step earned (if given), the task's extra observation topics, the
-    camera frames due, /tf (a robot description's bodies), then /joint_states last (a subscriber has a complete step
-    once it arrives). ``with_clock`` False: a resend of the step; ``with_tf`` False: no /tf."""
+    camera frames due, /tf (the robot's bodies and the task's objects), then
+    /joint_states last (a subscriber has a complete step once it arrives). /tf and
+    /joint_states come serialized (bytes), the rest as message objects.
+    ``with_clock`` False: a resend of the step; ``with_tf`` False: no /tf."""
     stamp = time_msg(stamp_ns)
     out: list[tuple[str, object]] = []
     if with_clock:
@@ -113,10 +140,7 @@ def state_messages(task, stamp_ns: int, reward: float | None = None, reward_topi
     tf = tf_message(task, stamp) if with_tf else None
     if tf is not None:
         out.append(("/tf", tf))
-    names, pos, vel, eff = task.joint_state()
-    js = JointState(name=list(names), position=pos.tolist(), velocity=vel.tolist(), effort=eff.tolist())
-    js.header.stamp = stamp
-    out.append(("/joint_states", js))
+    out.append(("/joint_states", joint_state_message(task, stamp)))
     return out
 
 

@@ -16,8 +16,9 @@ does not say:
   (terminated). 100 control steps at 25 Hz (4 s) otherwise (truncated).
 
 Observation (``config/panda_push.yaml``): the seven arm joints' positions and
-velocities (/joint_states), the block's and the goal's x, y (/block, /goal,
-geometry_msgs/PointStamped). Action: the seven joints' position targets
+velocities (/joint_states), the block's and the goal's x, y and the wrist's
+position (frames ``block``, ``goal`` and ``panda0_link7`` on /tf, as a tracker
+and the arm's state publisher would give them). Action: the seven joints' position targets
 (trajectory_msgs/JointTrajectory, one point, as a joint trajectory controller
 takes it).
 
@@ -44,23 +45,13 @@ import numpy as np
 
 from oil_nodes.sim.demonstrators import Flaws
 from oil_nodes.sim.robot import CorpusPlan, RobotTask
-from oil_nodes.sim.tasks import ExtraTopic, config_path
+from oil_nodes.sim.tasks import config_path
 
 ARM_JOINTS = tuple(f"robot:panda0_joint{i}" for i in range(1, 8))
 HOME = np.array([0.103, -0.075, -0.102, -2.543, -0.015, 0.897, -2.34])  # fingertip at (0.45, 0, 0.15), pointing down
 BLOCK_HALF = 0.025  # m: a 5 cm cube
 SUCCESS_RADIUS = 0.03  # m
 TIP = "fingertip"
-
-
-def _point(body: str):
-    """An extra topic publishing a body's world x, y as point.x/y (z: on the table)."""
-
-    def read(sim: Any) -> dict[str, float]:
-        x, y, z = sim.data.body(body).xpos
-        return {"point.x": float(x), "point.y": float(y), "point.z": float(z)}
-
-    return read
 
 
 class PandaPush(RobotTask):
@@ -71,8 +62,7 @@ class PandaPush(RobotTask):
     # (evaluate.random_policy: -14.105) and the expert (-3.152, success 1.0).
     random_return = -14.105
     expert_return = -3.152
-    extras = (ExtraTopic("/block", "geometry_msgs/msg/PointStamped", _point("block")),
-              ExtraTopic("/goal", "geometry_msgs/msg/PointStamped", _point("goal")))
+    tf_objects = ("block", "goal")
     levels = {
         "expert": Flaws(),
         "biased": Flaws(bias=0.06),
@@ -169,8 +159,8 @@ class PushLaw:
         names = task.spec.observation_names()
         pos = [names.index(f"/joint_states/position/{j}") for j in ARM_JOINTS]
         self.q_idx = np.array(pos, dtype=int)
-        self.block_idx = np.array([names.index("/block/point.x"), names.index("/block/point.y")])
-        self.goal_idx = np.array([names.index("/goal/point.x"), names.index("/goal/point.y")])
+        self.block_idx = np.array([names.index(f"/tf/world/block/position.{a}") for a in "xy"])
+        self.goal_idx = np.array([names.index(f"/tf/world/goal/position.{a}") for a in "xy"])
         self.qadr = np.array([self.model.joint(j).qposadr[0] for j in ARM_JOINTS])
         self.dadr = np.array([self.model.joint(j).dofadr[0] for j in ARM_JOINTS])
         self.site = self.model.site(TIP).id
@@ -219,8 +209,10 @@ class PushLaw:
         norm = np.linalg.norm(step)
         if norm > limit:
             step *= limit / norm
-        R = d.site_xmat[self.site].reshape(3, 3)
-        rot_err = 0.5 * np.cross(R.T, self.R_home.T).sum(axis=0)  # small-angle rotation to the home orientation
+        # The small-angle rotation to the home orientation, sum_i R[:, i] x R_home[:, i], written out
+        # (np.cross on the 3x3 took a fifth of this call).
+        R, H = d.site_xmat[self.site].reshape(3, 3), self.R_home
+        rot_err = 0.5 * np.array([R[1] @ H[2] - R[2] @ H[1], R[2] @ H[0] - R[0] @ H[2], R[0] @ H[1] - R[1] @ H[0]])
         mujoco.mj_jacSite(m, d, self.jacp, self.jacr, self.site)
         J = np.vstack([self.jacp[:, self.dadr], self.jacr[:, self.dadr]])
         err = np.concatenate([step, 0.5 * rot_err])

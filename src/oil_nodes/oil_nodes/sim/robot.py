@@ -342,7 +342,11 @@ class RobotSim(TaskBase):
         unknown = [b for b in robot.tf_bodies if b not in body_names]
         if unknown:
             raise RobotDescriptionError(f"{where}: tf.bodies: {unknown} not in the MJCF's bodies")
-        self._tf_ids = np.array([body_names.index(b) for b in robot.tf_bodies], dtype=int)
+        unknown = [b for b in plugin.tf_objects if b not in body_names]
+        if unknown:
+            raise RobotDescriptionError(f"task {plugin.name}: tf_objects: {unknown} not among the scene's bodies")
+        tf_bodies = (*robot.tf_bodies, *plugin.tf_objects)
+        self._tf_ids = np.array([body_names.index(b) for b in tf_bodies], dtype=int)
         # Each body's parent on /tf: its nearest ancestor among the named bodies, else the frame (a tree, as tf2 wants).
         named = {int(b) for b in self._tf_ids}
         self._tf_parents = []
@@ -543,6 +547,10 @@ class RobotTask(TaskPlugin):
     random_return: ClassVar[float] = -1.0
     expert_return: ClassVar[float] = 0.0
     extras: ClassVar[tuple] = ()  # tasks.ExtraTopic rows: the task's observation topics besides /joint_states
+    # Bodies of the task's scene put on /tf after the robot's (in the world frame unless a robot
+    # body is an ancestor), as a perception system names the objects it tracks. In lock-step, a
+    # frame on /tf costs less than a topic of its own: one message fewer to send and to wait for.
+    tf_objects: ClassVar[tuple[str, ...]] = ()
     # Demonstrators (optional): a law class (sim, Flaws) -> see demonstrators.py, the
     # levels' flaws, the skill path, the corpus plan.
     expert_law: ClassVar[Any] = None
