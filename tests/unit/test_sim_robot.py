@@ -83,6 +83,39 @@ def test_trajectory_commands_are_checked_by_joint_name(user_package):
         task.command_vector("/slider/commands", SimpleNamespace(data=[0.0, 0.0, 0.0]))
 
 
+def test_serialized_commands_are_read_and_checked_as_their_messages(user_package):
+    """A raw subscription's bytes: a one-point trajectory read by offsets, a longer one in full, each
+    checked by joint name as a message is; bytes that are no message are refused naming the topic."""
+    from oil_nodes.msgtypes import typestore
+
+    ts, task = typestore(), make_task("slider_reach")
+    T, empty = ts.types, np.zeros(0)
+
+    def trajectory(names, *positions):
+        points = [T["trajectory_msgs/msg/JointTrajectoryPoint"](np.array(p), empty, empty, empty,
+                                                                T["builtin_interfaces/msg/Duration"](k, 0))
+                  for k, p in enumerate(positions)]
+        header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](0, 0), frame_id="")
+        msg = T["trajectory_msgs/msg/JointTrajectory"](header=header, joint_names=names, points=points)
+        return bytes(ts.serialize_cdr(msg, "trajectory_msgs/msg/JointTrajectory"))
+
+    topic = "/slider/joint_trajectory"
+    for k in range(2):  # the second read is by offsets alone
+        np.testing.assert_array_equal(task.command_vector(topic, trajectory(["wrist", "slide"], [0.1, 0.2 + k])),
+                                      [0.2 + k, 0.1])
+    np.testing.assert_array_equal(task.command_vector(topic, trajectory(["slide", "wrist"], [0.1, 0.2])), [0.1, 0.2])
+    np.testing.assert_array_equal(task.command_vector(topic, trajectory(["wrist", "slide"], [0.3, 0.4], [0.0, 0.0])),
+                                  [0.4, 0.3])  # the first of two points
+    with pytest.raises(CommandError, match=r"\['elbow'\] are not joints this robot commands"):
+        task.command_vector(topic, trajectory(["slide", "elbow"], [0.1, 0.2]))
+    with pytest.raises(CommandError, match="/slider/joint_trajectory: not a trajectory_msgs/msg/JointTrajectory"):
+        task.command_vector(topic, trajectory(["wrist", "slide"], [0.1, 0.2])[:-6])
+    forward = bytes(ts.serialize_cdr(T["std_msgs/msg/Float64MultiArray"](
+        layout=T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0), data=np.array([0.3, -1.0])),
+        "std_msgs/msg/Float64MultiArray"))
+    np.testing.assert_array_equal(task.command_vector("/slider/commands", forward), [0.3, -1.0])
+
+
 @pytest.mark.parametrize("edit, match", [
     (lambda t: t.replace("robot: slider", "robot: slider\nspeed: 3"), r"slider.robot.yaml: speed: unknown key"),
     (lambda t: t.replace("[wrist, slide]", "[wrist, slide, elbow]"), r"joints: \['elbow'\] not in the MJCF"),

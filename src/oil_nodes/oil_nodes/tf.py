@@ -43,9 +43,16 @@ def _hamilton(aw, ax, ay, az, bw, bx, by, bz):
             aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
 
 
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton products of [N, 4] quaternions (w x y z, MuJoCo's order), as mju_mulQuat."""
-    return np.stack(_hamilton(*a.T, *b.T), axis=1)
+def _conj_hamilton_tensor() -> np.ndarray:
+    """H with (conj(a) * b)_i = sum_jk H[i, j, k] a_j b_k (quaternions w x y z)."""
+    e = np.eye(4)
+    h = np.array([[_hamilton(*(e[j] * [1.0, -1.0, -1.0, -1.0]), *e[k]) for k in range(4)] for j in range(4)])
+    return h.transpose(2, 0, 1)
+
+
+# conj(a) * b of [N, 4] quaternions (MuJoCo's w x y z) in one call, as mju_negQuat then mju_mulQuat:
+# np.einsum("ijk,nj,nk->ni", CONJ_HAMILTON, a, b).
+CONJ_HAMILTON = _conj_hamilton_tensor()
 
 
 def _qrot(q, v):

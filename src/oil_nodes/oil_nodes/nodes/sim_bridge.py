@@ -131,8 +131,10 @@ class SimBridge(Node):
                                     (self.clock_pub, self.joint_pub, self.reward_pub, *self.extra_pubs.values(),
                                      *self.camera_pubs.values(), *self.tf_pubs)}
 
+        # Raw: the task reads a command's bytes itself (a robot's by offsets, faster than rclpy's objects).
         self.command_subs = [
-            self.create_subscription(message_class(type_), topic, lambda msg, t=topic: self.on_command(t, msg), reliable)
+            self.create_subscription(message_class(type_), topic, lambda msg, t=topic: self.on_command(t, msg), reliable,
+                                     raw=True)
             for topic, type_ in task.command_topics().items()]
         self.create_service(ResetSim, "~/reset", self.on_reset)
         self.create_service(SetBool, "~/pause", self.on_pause)

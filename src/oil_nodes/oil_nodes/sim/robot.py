@@ -44,6 +44,7 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -52,7 +53,7 @@ from oil_nodes.sim.plugins import TaskPlugin
 from oil_nodes.sim.render import SimCamera
 from oil_nodes.sim.tasks import StepResult, TaskBase
 from oil_nodes.spec import JOINT_TRAJECTORY, TaskSpec, load_yaml
-from oil_nodes.tf import quat_mul
+from oil_nodes.tf import CONJ_HAMILTON
 
 MODES = ("position", "velocity", "torque")
 FORWARD_TYPE = "std_msgs/msg/Float64MultiArray"
@@ -359,7 +360,9 @@ class RobotSim(TaskBase):
         # Names fixed once (a body's name lookup per control step cost more than its pose).
         self._tf_names = [(body_names[p] if p >= 0 else robot.tf_frame, body_names[b])
                           for b, p in zip(self._tf_ids, self._tf_parents)]
-        self._tf_child = self._tf_parents >= 0  # those posed in a named parent's frame, not the fixed one
+        # Those posed in a named parent's frame, not the fixed one: their rows, bodies and parents.
+        self._tf_child = np.flatnonzero(self._tf_parents >= 0)
+        self._tf_child_bodies, self._tf_child_parents = self._tf_ids[self._tf_child], self._tf_parents[self._tf_child]
 
         self.extra_topics = tuple(plugin.extras)
         self._extras_source = self
@@ -374,6 +377,10 @@ class RobotSim(TaskBase):
                              f"({', '.join(f'{t} {ty}' for t, ty in topics.items())})")
         order = list(self.spec.action.joints)
         self._ctrl_from_action = np.array([order.index(j) for j in self.actuated_joints], dtype=int)
+        self._forward_order = np.array([self.actuated_joints.index(j) for j in order], dtype=int)
+        self._checked_names: tuple[str, ...] | None = None  # a trajectory's joint names, checked; their order
+        self._names_order = np.empty(0, dtype=int)
+        self._command_readers: dict[str, Any] = {}  # topic -> cdr.LayoutReader
         # The spec's box (inside the ctrlrange, checked above): commands are clipped to it.
         self.action_low = np.array(self.spec.action.low, dtype=np.float64)
         self.action_high = np.array(self.spec.action.high, dtype=np.float64)
@@ -416,18 +423,17 @@ class RobotSim(TaskBase):
         controller reaches first; the policy server sends one point a control period
         ahead), its positions, velocities or effort by the command mode. Every
         commanded joint must be named, and no other: a joint the model lacks is
-        refused by name, and nothing of the message is applied."""
+        refused by name, and nothing of the message is applied. ``msg`` may be the
+        message's bytes (a raw subscription's)."""
         joints = self.actuated_joints
+        if topic not in (self.robot.trajectory_topic, self.robot.forward_topic):
+            raise CommandError(f"{topic} is not one of the robot's command topics")
+        if isinstance(msg, bytes):
+            msg = self._read_command(topic, msg)
         if topic == self.robot.trajectory_topic:
-            names = list(msg.joint_names)
-            unknown = [n for n in names if n not in joints]
-            if unknown:
-                raise CommandError(f"{topic}: joint(s) {unknown} are not joints this robot commands "
-                                   f"({', '.join(joints)}); trajectory refused")
-            missing = [j for j in joints if j not in names]
-            if missing or len(set(names)) != len(names):
-                raise CommandError(f"{topic}: joint_names {names} must name each of {list(joints)} once "
-                                   f"(missing {missing}); trajectory refused")
+            names = tuple(msg.joint_names)
+            if names != self._checked_names:  # checked once for each order of names, then only looked up
+                self._check_trajectory_names(topic, names)
             if not len(msg.points):
                 raise CommandError(f"{topic}: a trajectory with no points; refused")
             field = POINT_FIELD[self.robot.mode]
@@ -435,19 +441,53 @@ class RobotSim(TaskBase):
             if values.shape != (len(names),):
                 raise CommandError(f"{topic}: points[0].{field} has {values.size} values for "
                                    f"{len(names)} joint names; trajectory refused")
-            by_joint = dict(zip(names, values))
-        elif topic == self.robot.forward_topic:
+            action = values[self._names_order]
+        else:
             values = np.asarray(msg.data, dtype=np.float64)
             if values.shape != (len(joints),):
                 raise CommandError(f"{topic}: {values.size} values, the robot's command has {len(joints)} "
                                    f"({', '.join(self.robot.actuators)}); refused")
-            by_joint = dict(zip(joints, values))
-        else:
-            raise CommandError(f"{topic} is not one of the robot's command topics")
-        action = np.array([by_joint[j] for j in self.spec.action.joints], dtype=np.float64)
+            action = values[self._forward_order]
         if not np.all(np.isfinite(action)):
             raise CommandError(f"{topic}: non-finite command {action.tolist()}; refused")
         return action
+
+    def _check_trajectory_names(self, topic: str, names: tuple[str, ...]) -> None:
+        joints = self.actuated_joints
+        unknown = [n for n in names if n not in joints]
+        if unknown:
+            raise CommandError(f"{topic}: joint(s) {unknown} are not joints this robot commands "
+                               f"({', '.join(joints)}); trajectory refused")
+        missing = [j for j in joints if j not in names]
+        if missing or len(set(names)) != len(names):
+            raise CommandError(f"{topic}: joint_names {list(names)} must name each of {list(joints)} once "
+                               f"(missing {missing}); trajectory refused")
+        self._checked_names, self._names_order = names, np.array([names.index(j) for j in self.spec.action.joints])
+
+    def _read_command(self, topic: str, raw: bytes) -> Any:
+        """A serialized command as an object with its message's fields. A one-point trajectory
+        (what policies send) and a forward command are read by offsets (cdr.LayoutReader: in
+        lock-step every command waits on this, and rclpy's objects took 70 µs a JointTrajectory);
+        a longer trajectory is deserialized in full."""
+        from oil_nodes.cdr import LayoutReader
+        from oil_nodes.msgtypes import typestore
+
+        field = POINT_FIELD[self.robot.mode]
+        trajectory = topic == self.robot.trajectory_topic
+        reader = self._command_readers.get(topic)
+        if reader is None:
+            fields = ["joint_names", f"points.{field}", "points.time_from_start.sec"] if trajectory else ["data"]
+            reader = self._command_readers[topic] = LayoutReader(typestore(), self.command_topics()[topic], fields)
+        try:
+            columns = reader.read(raw)
+        except (ValueError, UnicodeDecodeError) as exc:  # CdrDecodeError is a ValueError
+            raise CommandError(f"{topic}: not a {self.command_topics()[topic]} ({exc}); refused") from None
+        if not trajectory:
+            return SimpleNamespace(data=columns["data"])
+        if len(columns["points.time_from_start.sec"]) != 1:
+            return typestore().deserialize_cdr(raw, JOINT_TRAJECTORY)
+        return SimpleNamespace(joint_names=columns["joint_names"],
+                               points=[SimpleNamespace(**{field: columns[f"points.{field}"]})])
 
     # ---- episodes ---------------------------------------------------------------
 
@@ -499,13 +539,13 @@ class RobotSim(TaskBase):
     def tf_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """Positions [n, 3] and quaternions w x y z [n, 4] of the tf bodies, each in its parent's frame."""
         d = self.data
-        pos, quat = d.xpos[self._tf_ids].copy(), d.xquat[self._tf_ids].copy()
-        if self._tf_child.any():
-            # In the parent's frame: p_rel = R_p^T (p - p_p), q_rel = conj(q_p) * q (all at once).
-            b, p = self._tf_ids[self._tf_child], self._tf_parents[self._tf_child]
-            rot = d.xmat[p].reshape(-1, 3, 3)
-            pos[self._tf_child] = np.einsum("nji,nj->ni", rot, d.xpos[b] - d.xpos[p])
-            quat[self._tf_child] = quat_mul(d.xquat[p] * [1.0, -1.0, -1.0, -1.0], d.xquat[b])
+        pos, quat = d.xpos[self._tf_ids], d.xquat[self._tf_ids]  # copies (fancy indexing)
+        if len(self._tf_child):
+            # In the parent's frame, all at once: p_rel = R_p^T (p - p_p), q_rel = conj(q_p) * q
+            # (one einsum each: this runs every control step, and numpy's per-call cost dominates).
+            b, p = self._tf_child_bodies, self._tf_child_parents
+            pos[self._tf_child] = np.einsum("nji,nj->ni", d.xmat[p].reshape(-1, 3, 3), d.xpos[b] - d.xpos[p])
+            quat[self._tf_child] = np.einsum("ijk,nj,nk->ni", CONJ_HAMILTON, d.xquat[p], d.xquat[b])
         return pos, quat
 
     @property

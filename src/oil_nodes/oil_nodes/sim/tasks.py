@@ -59,7 +59,7 @@ import numpy as np
 
 from oil_nodes.sim.plugins import TaskPlugin
 from oil_nodes.sim.render import FrameRenderer, SimCamera
-from oil_nodes.spec import JOINT_STATE, TaskSpec, checked_vector
+from oil_nodes.spec import JOINT_STATE, MessageError, TaskSpec, checked_vector
 from oil_nodes.tf import TfError, TfTree, pose_message
 
 PACKAGE = "oil_nodes"
@@ -120,6 +120,17 @@ def _world_twist(env: Any, joint: str) -> dict[str, float]:
         out[f"twist.linear.{axis}"] = float(lw)
         out[f"twist.angular.{axis}"] = float(aw)
     return out
+
+
+def deserialize(raw: bytes, msgtype: str, topic: str) -> Any:
+    """A serialized message as rosbags' object (the fields by the message's names); MessageError
+    naming the topic if the bytes are not one."""
+    from oil_nodes.msgtypes import typestore
+
+    try:
+        return typestore().deserialize_cdr(raw, msgtype)
+    except Exception as exc:  # rosbags raises several types for corrupt messages
+        raise MessageError(f"{topic}: not a {msgtype} ({type(exc).__name__}: {exc})") from None
 
 
 @dataclass(frozen=True)
@@ -483,7 +494,10 @@ class TaskBase:
         return {self.spec.action.topic: self.spec.action.type}
 
     def command_vector(self, topic: str, msg: Any) -> np.ndarray:
-        """A command message as the action vector (spec order); MessageError if it does not fit."""
+        """A command message (or its bytes, from a raw subscription) as the action vector (spec
+        order); MessageError if it does not fit."""
+        if isinstance(msg, bytes):
+            msg = deserialize(msg, self.spec.action.type, topic)
         return self.spec.action_vector(msg)
 
     def clip_action(self, action: Any) -> np.ndarray:
