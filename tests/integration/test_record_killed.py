@@ -51,4 +51,5 @@ def test_a_killed_recorder_leaves_a_bag_that_recover_reads(tmp_path, ros_domain,
     rec = report["recovered"][0]
     assert rec["messages_read"] == 2 * STEPS, format_report(report)  # every message, reliable and flushed
     data = Dataset.load(tmp_path / "x.oilds")
-    assert len(data) >= STEPS - 10 and data.observations[-1, 0] == pytest.approx(-0.01 * (STEPS - 1), abs=0.05)
+    assert len(data) >= STEPS - 10 and data.observations[-1, 0] == pytest.approx(-0.01 * (STEPS - 1), abs=0.05), \
+        format_report(report)
