@@ -35,8 +35,12 @@ def test_a_killed_recorder_leaves_a_bag_that_recover_reads(tmp_path, ros_domain,
                 js = JointState(name=["elbow", "shoulder"], position=[0.01 * t, -0.01 * t], velocity=[0.5, -0.5])
                 js.header.stamp = node.get_clock().now().to_msg()
                 state.publish(js)
-                command.publish(JointTrajectory(joint_names=["elbow", "shoulder"], points=[JointTrajectoryPoint(
-                    positions=[0.02 * t, -0.01 * t], time_from_start=js.header.stamp.__class__(sec=0, nanosec=20_000_000))]))
+                # Stamped as its state: the samples then align by stamp, not by the receive times that a
+                # loaded recorder jitters (two commands in one 20 ms slot cost a sample each).
+                trajectory = JointTrajectory(joint_names=["elbow", "shoulder"], points=[JointTrajectoryPoint(
+                    positions=[0.02 * t, -0.01 * t], time_from_start=js.header.stamp.__class__(sec=0, nanosec=20_000_000))])
+                trajectory.header.stamp = js.header.stamp
+                command.publish(trajectory)
                 executor.spin_once(timeout_sec=0.02)
             spin_until(executor, lambda: False, 1.5)  # past the recorder's flush period (0.5 s)
         recorder.send_signal(signal.SIGKILL)
