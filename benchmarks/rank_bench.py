@@ -8,7 +8,9 @@ criterion (the judge is DWBC seed 0's discriminator), evaluate it in closed
 loop (in-process MuJoCo, the sim_bridge's physics; the policy_server tests
 show ROS gives the same) on held-out seeds, and report per criterion the
 Spearman and Kendall rank correlation with the closed-loop scores and the
-regret of its top pick.
+regret of its top pick; and rank's answer (``ranking.pick``): the candidate it
+picks by its criterion (d on own actions, with FQE their rank average), the
+pick's confidence and its regret.
 
 Two settings:
 
@@ -26,10 +28,14 @@ Two settings:
   different ``--tasks`` can share the file and the two cores.
 
 Writes benchmarks/results/ranking.json (printed as one JSON line) and
-ranking.md (the tables).
+ranking.md (the tables). ``--recompare`` recomputes the criteria's figures, the
+rank average and the pick from the scores already recorded there, training
+nothing (a pick's confidence needs the per-episode scores of a run: it is
+recorded only by one).
 
     python benchmarks/rank_bench.py [--quick] [--out PATH]
     python benchmarks/rank_bench.py --locomotion [--tasks hopper walker2d ...] [--workers 2]
+    python benchmarks/rank_bench.py --recompare
 """
 
 from __future__ import annotations
@@ -39,6 +45,7 @@ import json
 import sys
 import tempfile
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 from scipy import stats
@@ -48,7 +55,20 @@ from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.compute import CLUSTER_HELP, LocalBackend, connect
 from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import ingest
-from oil_nodes.ranking import FULL_BUDGET, QUICK_BUDGET, criteria_table, rank, table, train_candidates
+from oil_nodes.ranking import (
+    FQE_CRITERION,
+    FULL_BUDGET,
+    QUICK_BUDGET,
+    Candidate,
+    add_rank_average,
+    compare,
+    criteria_table,
+    pick,
+    rank,
+    ranking_criterion,
+    table,
+    train_candidates,
+)
 from oil_nodes.sim import evaluate, make_task
 from oil_nodes.sim.tasks import config_path
 
@@ -101,11 +121,37 @@ def score(task_name: str, dataset_path: Path, candidates: list, judge: str, epis
     # Does d see more than expert NLL does? Its rank agreement with it, per discriminator criterion.
     agreement = {k: float(stats.spearmanr([c.offline[k] for c in candidates], nll).statistic)
                  for k in ("dwbc_discriminator", "dwbc_logit", "dwbc_own_actions")}
+    chosen = asdict(pick(candidates))
     return {"candidates": len(candidates), "episodes": episodes, "judge": "DWBC seed 0 final",
             "scored_on_episodes": scored_on, "fqe": {"steps": fqe_steps, "offline_seconds": round(offline_s[0], 1)},
-            "criteria": criteria, "spearman_with_expert_nll": agreement,
+            "criteria": criteria, "pick": {**chosen, **pick_regret(candidates, chosen["name"])},
+            "spearman_with_expert_nll": agreement,
             "scores": {c.name: {"closed_loop": c.closed_loop, **c.offline} for c in candidates},
             "table": table(candidates)}
+
+
+def pick_regret(candidates: list[Candidate], name: str) -> dict:
+    chosen = next(c for c in candidates if c.name == name)
+    return {"closed_loop": chosen.closed_loop, "regret": max(c.closed_loop for c in candidates) - chosen.closed_loop}
+
+
+def recompare(figures: dict) -> dict:
+    """A recorded task's criteria, rank average and pick, from its recorded scores."""
+    candidates = [Candidate(name, "", {k: v for k, v in s.items() if k != "closed_loop"}, s["closed_loop"])
+                  for name, s in figures["scores"].items()]
+    if FQE_CRITERION in candidates[0].offline:
+        add_rank_average(candidates)
+    criterion = ranking_criterion(candidates)
+    top = max(candidates, key=lambda c: c.offline[criterion])
+    recorded = figures.get("pick", {})
+    if recorded.get("name") == top.name and recorded.get("confidence") is not None:  # from the run itself
+        chosen = recorded
+    else:
+        chosen = {"name": top.name, "criterion": criterion, "confidence": None,
+                  "note": "confidence not recorded: the run before picks had no per-episode scores; rerun the task"}
+    return {**figures, "criteria": compare(candidates), "table": table(candidates),
+            "pick": {**chosen, **pick_regret(candidates, top.name)},
+            "scores": {c.name: {"closed_loop": c.closed_loop, **c.offline} for c in candidates}}
 
 
 def rank_task(task_name: str, quick: bool, work: Path, workers: int, backend=None) -> dict:
@@ -142,8 +188,13 @@ def write_tables(doc: dict, path: Path) -> None:
     parts = []
     for name, f in doc["tasks"].items():
         held = f", episodes {f['holdout_episodes']} held out" if f.get("holdout_episodes") else ""
+        p = f.get("pick")
+        confidence = f"confidence {p['confidence']:.0%}" if p and p.get("confidence") is not None else \
+            "confidence not recorded"
+        answer = (f"\n\nrank's pick, by {p['criterion']}: {p['name']} ({confidence}), closed loop "
+                  f"{p['closed_loop']:.1f}, regret {p['regret']:.1f}") if p else ""
         parts.append(f"## {name} ({f.get('corpus', 'mixed')} corpus{held})\n\n{f.get('table', '(table not kept)')}\n\n"
-                     f"{criteria_table(f['criteria'])}")
+                     f"{criteria_table(f['criteria'])}{answer}")
     path.write_text("\n\n".join(parts) + "\n")
 
 
@@ -157,7 +208,15 @@ def main() -> int:
     ap.add_argument("--corpora-dir", type=Path, default=REPO / "out" / "corpora")
     ap.add_argument("--out", type=Path, default=RESULTS / "ranking.json")
     ap.add_argument("--cluster", help=CLUSTER_HELP)
+    ap.add_argument("--recompare", action="store_true", help="recompute the figures from the recorded scores")
     args = ap.parse_args()
+    if args.recompare:
+        def recompare_all(d: dict) -> None:
+            d["tasks"] = {t: recompare(f) for t, f in d["tasks"].items()}
+            write_tables(d, args.out.with_suffix(".md"))
+
+        print(json.dumps(update_results(args.out, recompare_all, {"tasks": {}})))
+        return 0
     backend = connect(args.cluster, args.workers, ship=[Path(__file__).parent])
     work = Path(tempfile.mkdtemp(prefix="oil_rank_bench_"))
     done = json.loads(args.out.read_text())["tasks"] if args.out.is_file() else {}

@@ -36,13 +36,14 @@ from oil_nodes.dataset import Dataset
 from oil_nodes.ingest import format_report, ingest
 from oil_nodes.nodes.clients import SimClient
 from oil_nodes.ranking import (
-    DEFAULT_CRITERION,
     FULL_BUDGET,
     HEADINGS,
     QUICK_BUDGET,
     OfflineScorer,
     compare,
     criteria_table,
+    pick,
+    ranking_criterion,
     table,
     train_candidates,
 )
@@ -130,7 +131,8 @@ def plots(out: Path, curves: dict, candidates, data: dict) -> list[str]:
     names.append("closed_loop.png")
 
     # The criterion `rank` ranks by first, then the others it is compared with.
-    shown = [(DEFAULT_CRITERION, f"{HEADINGS[DEFAULT_CRITERION]} (rank's criterion)"),
+    ranked_by = ranking_criterion(candidates)
+    shown = [(ranked_by, f"{HEADINGS[ranked_by]} (rank's criterion)"),
              ("dwbc_discriminator", "DWBC discriminator (mean d)"), ("expert_nll", "expert log-likelihood"),
              ("action_mse", "-action MSE")]
     fig, axes = plt.subplots(1, len(shown), figsize=(13, 3.2))
@@ -183,13 +185,17 @@ def main() -> int:
     say("4/5 rank offline (judge: the discriminator of DWBC seed 0) against the closed-loop scores")
     scorer = OfflineScorer(Checkpoint.load(judge), ds)
     for c in candidates:
-        c.offline = scorer.scores(Checkpoint.load(c.checkpoint))
+        c.offline, c.by_episode = scorer.scores_by_episode(Checkpoint.load(c.checkpoint))
     criteria = compare(candidates)
+    chosen = pick(candidates)
+    chosen_closed = next(c.closed_loop for c in candidates if c.name == chosen.name)
 
     say("5/5 report")
     figures = plots(out, curves, candidates, data)
     crit_table = criteria_table(criteria)
     best = max(candidates, key=lambda c: c.closed_loop)
+    answer = (f"{chosen.describe()}. In closed loop it scored {chosen_closed:.1f}, "
+              f"{best.closed_loop - chosen_closed:.1f} below the best.")
     total_s = time.perf_counter() - T0
     summary = table(candidates)
     (out / "report.md").write_text(f"""# oil demo: {TASK}, mixed-quality bags
@@ -202,6 +208,8 @@ mean {data['mean']:.1f}, expert-labelled episodes {data['expert']:.1f}, best epi
 {len(candidates)} candidates trained in {train_s:.0f} s, each scored in closed loop over ROS (sim_bridge and
 policy_server as separate processes, the policy swapped in through `~/load`) on {episodes} held-out seeds.
 Best in closed loop: **{best.name}**, {best.closed_loop:.1f}.
+
+rank's answer, offline: {answer}
 
 ## Candidates
 
@@ -224,6 +232,7 @@ score minus that of the criterion's top pick.
     print(summary)
     print()
     print(crit_table)
+    print("\n" + answer)
     print(f"\nreport: {out / 'report.md'} (plots: {', '.join(figures)}); logs in {out / 'logs'}")
     say(f"done in {total_s / 60:.1f} minutes")
     return 0

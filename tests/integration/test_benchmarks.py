@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from conftest import REPO
 
 
@@ -88,6 +90,13 @@ def test_rank_bench_quick(tmp_path):
         assert -1 <= c["spearman"] <= 1 and -1 <= c["kendall"] <= 1 and c["regret"] >= 0
         assert c["top_pick"] in reacher["scores"]
     assert "| candidate |" in (tmp_path / "result.md").read_text()
+    chosen, closed = reacher["pick"], {n: s["closed_loop"] for n, s in reacher["scores"].items()}
+    assert chosen["criterion"] == "rank_average" and chosen["name"] == reacher["criteria"]["rank_average"]["top_pick"]
+    assert 0 < chosen["confidence"] <= 1 and chosen["regret"] == pytest.approx(max(closed.values()) - closed[chosen["name"]])
+    # Recomputed from the recorded scores alone: the same figures, the run's confidence kept.
+    again = run_bench("rank_bench.py", tmp_path, "--recompare")["tasks"]["reacher"]
+    assert again["pick"] == chosen and again["criteria"] == reacher["criteria"]
+    assert "rank's pick, by rank_average" in (tmp_path / "result.md").read_text()
 
 
 def test_train_bench_quick(tmp_path):

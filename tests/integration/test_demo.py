@@ -18,5 +18,8 @@ def test_demo_quick_writes_the_report(tmp_path, ros_domain):
     assert len(scores) >= 12 and len(set(scores)) > 1  # every candidate scored, and they differ
     report = (out / "report.md").read_text()
     assert "| dwbc_discriminator |" in report and "| candidate |" in report
+    # rank's one answer, with its confidence and what it cost in closed loop.
+    assert re.search(r"rank's answer, offline: pick: .+ by d on own actions; confidence \d+% of 1000 resamples.*"
+                     r"In closed loop it scored -?[\d.]+, -?[\d.]+ below the best", report)
     for png in ("training_curves.png", "closed_loop.png", "ranking.png"):
         assert (out / png).stat().st_size > 5000

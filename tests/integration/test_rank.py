@@ -55,8 +55,12 @@ def test_rank_job_scores_offline_and_in_closed_loop(tmp_path, ros_domain, traine
         assert abs(c["closed_loop"] - local) <= 5.0, (c, local)
         assert 0 < c["dwbc_discriminator"] < 1 and c["action_mse"] <= 0
     assert set(record["criteria"]) == ALL_CRITERIA and record["holdout_episodes"] == [HELD_OUT]
+    chosen = record["pick"]  # the answer: one candidate, by d on its own actions, and how sure
+    best = max(record["candidates"], key=lambda c: c["dwbc_own_actions"])
+    assert chosen["criterion"] == "dwbc_own_actions" and chosen["checkpoint"] == best["checkpoint"]
+    assert 0 < chosen["confidence"] <= 1 and chosen["draws"] == 1000
     text = (tmp_path / "rank.log").read_text()
-    assert "| candidate |" in text and "| dwbc_discriminator |" in text
+    assert "| candidate |" in text and "| dwbc_discriminator |" in text and f"pick: {best['name']}" in text
     # A candidate that was trained on the held-out expert episode is refused by name.
     job = procs.start("rank", {"dataset": str(ds), "judge": paths["judge"], "candidates": [paths["saw_it"]],
                                "output": str(tmp_path / "refused.json")}, tmp_path / "refused.log")
@@ -83,9 +87,14 @@ def test_rank_action_offline_and_a_judge_without_discriminator(tmp_path, ros_dom
             # Feedback and result are separate topics: the last feedback may arrive after the result.
             spin_until(executor, lambda: len(feedback) >= 2, 10.0)
             assert [f.feedback.candidates_done for f in feedback] == [1, 2]
-            assert len(result.scores) == 12 and {s.criterion for s in result.scores} == ALL_CRITERIA | {"fqe"}
+            assert len(result.scores) == 14
+            assert {s.criterion for s in result.scores} == ALL_CRITERIA | {"fqe", "rank_average"}
             assert all(s.offline_rank in (1, 2) and math.isnan(s.closed_loop_score) for s in result.scores)
             assert not result.criteria  # nothing evaluated, nothing to correlate
+            # With FQE, the pick is the top candidate by the rank average of d on own actions and FQE.
+            top = next(s for s in result.scores if s.criterion == "rank_average" and s.offline_rank == 1)
+            assert (result.pick_checkpoint, result.pick_criterion) == (top.checkpoint, "rank_average")
+            assert 0 < result.pick_confidence <= 1 and "confidence" in result.message
             bad, _ = run(paths["bc"])
             assert not bad.success and "no discriminator" in bad.message
     finally:

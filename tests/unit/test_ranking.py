@@ -11,7 +11,19 @@ from oil_nodes.dataset import Dataset, DatasetError, statistics
 from oil_nodes.fqe import fqe
 from oil_nodes.ingest import ingest
 from oil_nodes.learn.dwbc import Discriminator
-from oil_nodes.ranking import CRITERIA, OfflineScorer, RankingError, rank
+from oil_nodes.ranking import (
+    COMBINED,
+    CRITERIA,
+    DEFAULT_CRITERION,
+    RANK_AVERAGE,
+    Candidate,
+    EpisodeValues,
+    OfflineScorer,
+    RankingError,
+    add_rank_average,
+    pick,
+    rank,
+)
 from oil_nodes.train import TrainError, resumable_path, train
 
 
@@ -81,7 +93,61 @@ def test_rank_scores_held_out_experts_and_refuses_candidates_that_saw_them(reach
     assert OfflineScorer(Checkpoint.load(open_judge), ds).episodes == experts
     candidates, _, scored_on = rank(path, judge, [fair, judge], fqe_steps=50)
     assert [c.name for c in candidates] == ["fair", "judge"] and scored_on == held
-    assert all(set(c.offline) == set(CRITERIA) | {"fqe"} for c in candidates)
+    assert all(set(c.offline) == set(CRITERIA) | {"fqe", RANK_AVERAGE} for c in candidates)
+    for c in candidates:  # the per-episode values add up to the criteria they resample
+        for k in COMBINED:
+            e = c.by_episode[k]
+            assert len(e.counts) == ds.num_episodes
+            assert e.totals.sum() / e.counts.sum() == pytest.approx(c.offline[k], rel=1e-5, abs=1e-6)
+    chosen = pick(candidates)
+    assert chosen.criterion == RANK_AVERAGE and 0 < chosen.confidence <= 1
+    assert chosen.name == max(candidates, key=lambda c: c.offline[RANK_AVERAGE]).name
+    assert chosen.confidence + sum(chosen.contenders.values()) == pytest.approx(1.0)
+    without_fqe, _, _ = rank(path, judge, [fair, judge])
+    assert pick(without_fqe).criterion == DEFAULT_CRITERION
+
+
+def synthetic(name: str, per_episode: list[float], fqe_per_episode: list[float] | None = None) -> Candidate:
+    """A candidate whose d on own actions is per_episode (one sample per episode); FQE likewise."""
+    ones = np.ones(len(per_episode))
+    c = Candidate(name, f"{name}.safetensors", {DEFAULT_CRITERION: float(np.mean(per_episode))},
+                  by_episode={DEFAULT_CRITERION: EpisodeValues(np.array(per_episode, dtype=float), ones)})
+    if fqe_per_episode is not None:
+        c.offline["fqe"] = float(np.mean(fqe_per_episode))
+        c.by_episode["fqe"] = EpisodeValues(np.array(fqe_per_episode, dtype=float), ones)
+    return c
+
+
+def test_pick_confidence_is_how_often_the_pick_stays_first_when_episodes_are_resampled():
+    rng = np.random.default_rng(0)
+    noise = rng.normal(size=(3, 40))
+    clear = [synthetic("best", 2 + noise[0]), synthetic("worse", noise[1]), synthetic("worst", -2 + noise[2])]
+    chosen = pick(clear)
+    assert (chosen.name, chosen.criterion, chosen.confidence, chosen.contenders) == ("best", DEFAULT_CRITERION, 1.0, {})
+    # a leads b by 0.01 on average, where episode by episode they differ by +-1: a coin toss, and the
+    # pick says so (a normal approximation gives a 52 % chance that a stays first).
+    swing = np.where(np.arange(40) % 2 == 0, 1.0, -1.0)
+    close = [synthetic("a", noise[0] + swing + 0.01), synthetic("b", noise[0]), synthetic("c", noise[0] - 5)]
+    chosen = pick(close)
+    assert chosen.name == "a" and 0.35 < chosen.confidence < 0.7 and list(chosen.contenders) == ["b"]
+    assert chosen.confidence + chosen.contenders["b"] == pytest.approx(1.0)
+    assert "confidence" in chosen.describe() and chosen.name in chosen.describe()
+    with pytest.raises(RankingError, match="no per-episode scores"):
+        pick([Candidate("bare", "bare.safetensors", {DEFAULT_CRITERION: 1.0})])
+
+
+def test_rank_average_is_the_mean_rank_ties_broken_by_d_on_own_actions():
+    # own ranks a > b > c; FQE ranks c > b > a: every mean rank is 2, so d on own actions decides.
+    tied = [synthetic("a", [3.0] * 4, [1.0] * 4), synthetic("b", [2.0] * 4, [2.0] * 4),
+            synthetic("c", [1.0] * 4, [3.0] * 4)]
+    add_rank_average(tied)
+    assert [round(c.offline[RANK_AVERAGE]) for c in tied] == [2, 2, 2]
+    assert pick(tied).name == "a" and pick(tied).criterion == RANK_AVERAGE
+    # FQE's first and own's second beats own's first and FQE's last.
+    mixed = [synthetic("a", [3.0] * 4, [1.0] * 4), synthetic("b", [2.0] * 4, [3.0] * 4),
+             synthetic("c", [1.0] * 4, [2.0] * 4)]
+    add_rank_average(mixed)
+    assert pick(mixed).name == "b" and pick(mixed).confidence == 1.0
 
 
 def test_discriminator_logit_is_d_before_the_sigmoid_and_clip():

@@ -62,11 +62,17 @@ def transitions(dataset: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return rows_all, np.concatenate(nxt), terminals[rows_all]
 
 
-def fqe(dataset: Any, candidates: Sequence[Any], steps: int = 20_000, gamma: float = 0.99, batch_size: int = 256,
-        lr: float = 1e-4, target_every: int = 100, hidden: Sequence[int] = (256, 256), seed: int = 0,
-        device: str = "cpu", progress: Callable[[int, int], None] | None = None) -> np.ndarray:
+def fqe(dataset: Any, candidates: Sequence[Any], **options: Any) -> np.ndarray:
     """FQE estimates [K] of ``candidates`` (checkpoints: ``act_batch`` on raw observations)
-    on ``dataset``: the mean of Q(s0, pi(s0)) over its episode starts."""
+    on ``dataset``: the mean of Q(s0, pi(s0)) over its episode starts (options: ``fqe_start_values``')."""
+    return fqe_start_values(dataset, candidates, **options).mean(-1)
+
+
+def fqe_start_values(dataset: Any, candidates: Sequence[Any], steps: int = 20_000, gamma: float = 0.99,
+                     batch_size: int = 256, lr: float = 1e-4, target_every: int = 100,
+                     hidden: Sequence[int] = (256, 256), seed: int = 0, device: str = "cpu",
+                     progress: Callable[[int, int], None] | None = None) -> np.ndarray:
+    """Q(s0, pi(s0)) [K, starts] of each candidate at each non-empty episode's start, in episode order."""
     if dataset.spec.cameras:
         # Its Q network reads the vector alone, and a camera task's vector leaves out what the camera shows.
         raise ValueError(f"FQE scores vector observations only; dataset {dataset.path} has cameras "
@@ -112,5 +118,5 @@ def fqe(dataset: Any, candidates: Sequence[Any], steps: int = 20_000, gamma: flo
             progress(step, steps)
     with torch.no_grad():
         s0 = torch.as_tensor(starts, device=dev)
-        values = q.module(q_in(obs[s0], pi[:, s0])).squeeze(-1).mean(-1)
+        values = q.module(q_in(obs[s0], pi[:, s0])).squeeze(-1)
     return values.cpu().numpy().astype(np.float64)

@@ -20,7 +20,14 @@ With closed-loop scores (the sim_bridge's normalized score, or in-process
 evaluation, which the policy_server tests show to be the same), ``compare``
 gives each criterion's Spearman and Kendall correlation with them and the
 regret of trusting it: the best closed-loop score minus that of the
-criterion's top pick. A candidate whose evaluation fails (``closed_loop``
+criterion's top pick.
+
+``pick`` is rank's answer to "which checkpoint do I put on the robot?": one
+candidate, by d on its own actions, or where FQE ran by the rank average of
+the two (``RANK_AVERAGE``), and a confidence: the share of bootstrap
+resamples of the dataset's episodes in which that candidate still comes first.
+
+A candidate whose evaluation fails (``closed_loop``
 raises ``EvaluationFailed``: the simulator died) keeps its offline scores,
 says why under ``closed_loop_error``, ranks last in closed loop and is left
 out of the correlations; the other candidates are evaluated as usual.
@@ -45,7 +52,7 @@ from scipy import stats
 
 from oil_nodes.checkpoint import Checkpoint, CheckpointError
 from oil_nodes.dataset import Dataset
-from oil_nodes.fqe import fqe
+from oil_nodes.fqe import fqe_start_values
 from oil_nodes.learn.dwbc import Discriminator
 from oil_nodes.learn.vision import flat_observation
 from oil_nodes.train import resumable_path, seed_output, train
@@ -57,6 +64,13 @@ FQE_CRITERION = "fqe"
 # What rank sorts by without closed-loop scores: at scale (benchmarks/results/ranking.md, held-out
 # experts) it predicted the closed loop best of the criteria, at no cost beyond the judge.
 DEFAULT_CRITERION = "dwbc_own_actions"
+# Where FQE ran, rank ranks by the mean of a candidate's ranks under the two. Over the four locomotion
+# corpora of benchmarks/results/ranking.json it raised the mean Spearman from 0.69 to 0.70 and cut the
+# mean top-pick regret from 23.6 to 14.1 normalized points (ant 55 -> 37, halfcheetah 37 -> 17; hopper the
+# same, walker2d 0 -> 0.6); FQE alone did worse than d on own actions on halfcheetah (0.19 against 0.55).
+RANK_AVERAGE = "rank_average"
+COMBINED = (DEFAULT_CRITERION, FQE_CRITERION)
+PICK_DRAWS = 1000  # bootstrap resamples behind a pick's confidence
 OWN_ACTION_STATES = 20_000  # dataset states d judges a candidate's own actions in (an even subsample)
 # Camera tasks: fewer such states, and the networks run CAMERA_BATCH rows at a time (a conv encoder
 # over 20k frames at once would take gigabytes).
@@ -94,6 +108,15 @@ def _check_spec(what: str, checkpoint: Checkpoint, dataset: Dataset) -> None:
     diffs = dataset.spec.differences(checkpoint.spec)
     if diffs:
         raise RankingError(f"{what} {checkpoint.path} does not fit dataset {dataset.path}: " + "; ".join(diffs))
+
+
+@dataclass
+class EpisodeValues:
+    """A criterion as a sum over the dataset's episodes: its value is totals.sum() / counts.sum(),
+    and a resample of the episodes weights both alike."""
+
+    totals: np.ndarray  # [episodes]
+    counts: np.ndarray  # [episodes]: how many of the criterion's samples each episode holds
 
 
 class OfflineScorer:
@@ -135,6 +158,10 @@ class OfflineScorer:
         n_states = min(len(dataset), CAMERA_OWN_ACTION_STATES if cameras else OWN_ACTION_STATES)
         every = np.linspace(0, len(dataset) - 1, n_states).astype(np.int64)
         self.states = np.asarray(dataset.observations[every], dtype=np.float64)
+        # The episode of each of those states, so that a pick's confidence can resample episodes.
+        starts = np.array([e.start for e in dataset.episodes])
+        self.state_episodes = np.searchsorted(starts, every, side="right") - 1
+        self.state_counts = np.bincount(self.state_episodes, minlength=len(starts)).astype(np.float64)
         # Camera tasks: the frames of those rows, read from the memory-mapped store once.
         self.obs_frames = {c.name: np.asarray(dataset.frames(c.name)[rows]) for c in cameras}
         self.state_frames = {c.name: np.asarray(dataset.frames(c.name)[every]) for c in cameras}
@@ -163,8 +190,12 @@ class OfflineScorer:
     def _tensor(x: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(x, dtype=torch.float32)
 
-    @torch.no_grad()
     def scores(self, candidate: Checkpoint) -> dict[str, float]:
+        return self.scores_by_episode(candidate)[0]
+
+    @torch.no_grad()
+    def scores_by_episode(self, candidate: Checkpoint) -> tuple[dict[str, float], dict[str, EpisodeValues]]:
+        """The criteria, and d on own actions per dataset episode (for ``pick``'s resampling)."""
         _check_spec("candidate", candidate, self.dataset)
         self._check_unseen("candidate", candidate)
         policy = candidate.policy
@@ -184,12 +215,14 @@ class OfflineScorer:
                                                  unit(candidate.scaler, own_action, self.states[rows]).to(candidate.device)).cpu()
             own_d.append(self.discriminator.logit(self._judge_input(self.states[rows], frames),
                                                   unit(self.judge.scaler, own_action, self.states[rows]), own_log_pi))
-        log_pi, error = torch.cat(log_pi), np.concatenate(error)
-        return {"dwbc_discriminator": float(torch.cat(d).mean()),
-                "dwbc_logit": float(torch.cat(d_logit).mean()),
-                "dwbc_own_actions": float(torch.cat(own_d).mean()),
-                "expert_nll": float(log_pi.sum(-1).mean()),  # mean log-likelihood, i.e. -NLL
-                "action_mse": -float((error ** 2).sum(-1).mean())}
+        log_pi, error, own_d = torch.cat(log_pi), np.concatenate(error), torch.cat(own_d).double().numpy()
+        own_totals = np.bincount(self.state_episodes, weights=own_d, minlength=len(self.state_counts))
+        return ({"dwbc_discriminator": float(torch.cat(d).mean()),
+                 "dwbc_logit": float(torch.cat(d_logit).mean()),
+                 "dwbc_own_actions": float(own_d.mean()),
+                 "expert_nll": float(log_pi.sum(-1).mean()),  # mean log-likelihood, i.e. -NLL
+                 "action_mse": -float((error ** 2).sum(-1).mean())},
+                {DEFAULT_CRITERION: EpisodeValues(own_totals, self.state_counts)})
 
 
 class EvaluationFailed(RuntimeError):
@@ -204,6 +237,7 @@ class Candidate:
     offline: dict[str, float] = field(default_factory=dict)
     closed_loop: float = math.nan
     closed_loop_error: str = ""  # why its closed-loop evaluation failed (closed_loop is then NaN)
+    by_episode: dict[str, EpisodeValues] = field(default_factory=dict, repr=False)  # for pick's confidence
 
 
 def rank_order(values: Sequence[float]) -> list[int]:
@@ -215,8 +249,76 @@ def rank_order(values: Sequence[float]) -> list[int]:
 
 
 def criteria_of(candidates: Sequence[Candidate]) -> list[str]:
-    """The criteria the candidates were scored by, in ``CRITERIA`` order (FQE last, where it ran)."""
-    return [k for k in CRITERIA + (FQE_CRITERION,) if candidates and k in candidates[0].offline]
+    """The criteria the candidates were scored by, in ``CRITERIA`` order (FQE and the rank average last,
+    where FQE ran)."""
+    return [k for k in CRITERIA + (FQE_CRITERION, RANK_AVERAGE) if candidates and k in candidates[0].offline]
+
+
+def ranking_criterion(candidates: Sequence[Candidate]) -> str:
+    """What rank ranks by: the rank average where FQE ran, else d on own actions."""
+    return RANK_AVERAGE if candidates and RANK_AVERAGE in candidates[0].offline else DEFAULT_CRITERION
+
+
+def _rank_average(values: np.ndarray) -> np.ndarray:
+    """[criteria, ..., K] values -> [..., K]: the mean rank, 1 the lowest (higher is better, as for every
+    criterion), ties broken by the first criterion. Mean ranks step by halves, so a fraction of a step
+    orders the ties and nothing else."""
+    ranks = stats.rankdata(values, axis=-1)
+    return ranks.mean(0) + ranks[0] / (4 * (values.shape[-1] + 1))
+
+
+def add_rank_average(candidates: Sequence[Candidate]) -> None:
+    """Each candidate's ``RANK_AVERAGE`` over ``COMBINED`` (both must be there)."""
+    average = _rank_average(np.array([[c.offline[k] for c in candidates] for k in COMBINED]))
+    for c, value in zip(candidates, average):
+        c.offline[RANK_AVERAGE] = float(value)
+
+
+@dataclass
+class Pick:
+    """rank's answer: the candidate to put on the robot first, by ``criterion``; ``confidence`` is the
+    share of ``draws`` bootstrap resamples of the dataset's episodes in which it still comes first, and
+    ``contenders`` the others that come first in some, with their shares. It covers which episodes the
+    log happens to hold, not the training noise of the judge or of FQE's networks."""
+
+    name: str
+    checkpoint: str
+    criterion: str
+    confidence: float
+    contenders: dict[str, float]
+    draws: int
+
+    def describe(self) -> str:
+        others = ", ".join(f"{name} {share:.0%}" for name, share in self.contenders.items())
+        return (f"pick: {self.name} ({self.checkpoint}), by {HEADINGS[self.criterion]}; confidence "
+                f"{self.confidence:.0%} of {self.draws} resamples" + (f"; also first: {others}" if others else ""))
+
+
+def pick(candidates: Sequence[Candidate], draws: int = PICK_DRAWS, seed: int = 0) -> Pick:
+    """The top candidate by ``ranking_criterion`` and its confidence (``Pick``). Every candidate needs
+    ``by_episode`` for the criteria it combines (``rank`` fills it)."""
+    if not candidates:
+        raise RankingError("no candidates to pick from")
+    criterion = ranking_criterion(candidates)
+    parts = COMBINED if criterion == RANK_AVERAGE else (criterion,)
+    best = int(np.argmax([c.offline[criterion] for c in candidates]))
+    missing = [c.name for c in candidates if any(k not in c.by_episode for k in parts)]
+    if missing:
+        raise RankingError(f"candidates {missing}: no per-episode scores to resample (score them with rank)")
+    n_episodes = len(candidates[0].by_episode[parts[0]].counts)
+    weights = np.random.default_rng(seed).multinomial(n_episodes, np.full(n_episodes, 1 / n_episodes), size=draws)
+    resampled = []
+    for k in parts:
+        totals = np.stack([c.by_episode[k].totals for c in candidates])  # [K, episodes]
+        counts = weights @ candidates[0].by_episode[k].counts  # [draws]
+        full = np.array([c.offline[k] for c in candidates])
+        # A draw without any of the criterion's samples keeps the full data's value.
+        resampled.append(np.where(counts[:, None] > 0, weights @ totals.T / np.maximum(counts, 1e-12)[:, None], full))
+    values = _rank_average(np.stack(resampled)) if criterion == RANK_AVERAGE else resampled[0]
+    shares = np.bincount(np.argmax(values, axis=1), minlength=len(candidates)) / draws
+    contenders = {candidates[i].name: float(shares[i]) for i in np.argsort(-shares, kind="stable")
+                  if i != best and shares[i] > 0}
+    return Pick(candidates[best].name, candidates[best].checkpoint, criterion, float(shares[best]), contenders, draws)
 
 
 def compare(candidates: Sequence[Candidate]) -> dict[str, dict[str, float]]:
@@ -236,18 +338,19 @@ def compare(candidates: Sequence[Candidate]) -> dict[str, dict[str, float]]:
 
 
 HEADINGS = {"dwbc_discriminator": "discriminator", "dwbc_logit": "d logit", "dwbc_own_actions": "d on own actions",
-            "expert_nll": "expert log-lik", "action_mse": "-action MSE", "fqe": "FQE"}
+            "expert_nll": "expert log-lik", "action_mse": "-action MSE", "fqe": "FQE",
+            "rank_average": "rank average (d on own actions, FQE)"}
 
 
 def table(candidates: Sequence[Candidate]) -> str:
     """Markdown: each candidate's scores and ranks, best closed-loop first (best by
-    ``DEFAULT_CRITERION`` first where there are no closed-loop scores)."""
+    ``ranking_criterion`` first where there are no closed-loop scores)."""
     criteria = criteria_of(candidates)
     ranks = {k: rank_order([c.offline[k] for c in candidates]) for k in criteria}
     evaluated = not any(math.isnan(c.closed_loop) and not c.closed_loop_error for c in candidates)
     # A failed evaluation ranks last (NaN would sort anywhere).
     closed_rank = (rank_order([-math.inf if c.closed_loop_error else c.closed_loop for c in candidates])
-                   if evaluated else ranks[DEFAULT_CRITERION])
+                   if evaluated else ranks[ranking_criterion(candidates)])
     lines = ["| candidate | closed loop (rank) | " + " | ".join(f"{HEADINGS[k]} (rank)" for k in criteria) + " |",
              "|---|---|" + "---|" * len(criteria)]
     for i in sorted(range(len(candidates)), key=lambda i: closed_rank[i]):
@@ -273,22 +376,32 @@ def rank(dataset: str | Path, judge: str | Path, checkpoints: Sequence[str | Pat
          fqe_progress: Callable[[int, int], None] | None = None,
          backend=None) -> tuple[list[Candidate], dict | None, list[int]]:
     """Score each checkpoint offline (on the held-out expert episodes: ``holdout``, default the
-    judge's; with ``fqe_steps``, by FQE too), and with ``closed_loop`` in closed loop; returns the
-    candidates (named ``names``, default the files' stems), ``compare``'s figures where
-    evaluated, and the episodes it scored on. ``backend`` (``oil_nodes.compute``) scores the
+    judge's; with ``fqe_steps``, by FQE and the rank average too), and with ``closed_loop`` in closed
+    loop; returns the candidates (named ``names``, default the files' stems; ``pick`` picks from
+    them), ``compare``'s figures where evaluated, and the episodes it scored on. ``backend`` (``oil_nodes.compute``) scores the
     candidates offline there, one scorer per worker (the judge and the dataset loaded once each)."""
     scorer = OfflineScorer(Checkpoint.load(judge), Dataset.load(dataset), holdout)
     loaded = [Checkpoint.load(path) for path in checkpoints]
     names = [Path(path).stem for path in checkpoints] if names is None else list(names)
     if backend is None:
-        offline = [scorer.scores(ck) for ck in loaded]
+        offline = [scorer.scores_by_episode(ck) for ck in loaded]
     else:
         offline = backend.map_with(_scorer, (str(judge), str(dataset), holdout), _offline_scores,
                                    [str(path) for path in checkpoints])
-    candidates = [Candidate(name, str(path), scores) for name, path, scores in zip(names, checkpoints, offline)]
+    candidates = [Candidate(name, str(path), scores, by_episode=by_episode)
+                  for name, path, (scores, by_episode) in zip(names, checkpoints, offline)]
     if fqe_steps > 0:
-        for c, value in zip(candidates, fqe(scorer.dataset, loaded, steps=fqe_steps, progress=fqe_progress)):
-            c.offline[FQE_CRITERION] = float(value)
+        values = fqe_start_values(scorer.dataset, loaded, steps=fqe_steps, progress=fqe_progress)  # [K, starts]
+        episodes = scorer.dataset.episodes
+        started = np.array([i for i, e in enumerate(episodes) if e.length > 0])
+        counts = np.zeros(len(episodes))
+        counts[started] = 1.0
+        for c, starts in zip(candidates, values):
+            c.offline[FQE_CRITERION] = float(starts.mean())
+            totals = np.zeros(len(episodes))
+            totals[started] = starts
+            c.by_episode[FQE_CRITERION] = EpisodeValues(totals, counts)
+        add_rank_average(candidates)
     for i, c in enumerate(candidates, start=1):
         if closed_loop is not None:
             try:
@@ -305,8 +418,8 @@ def _scorer(judge: str, dataset: str, holdout: Sequence[int] | None) -> OfflineS
     return OfflineScorer(Checkpoint.load(judge), Dataset.load(dataset), holdout)
 
 
-def _offline_scores(scorer: OfflineScorer, checkpoint: str) -> dict[str, float]:
-    return scorer.scores(Checkpoint.load(checkpoint))
+def _offline_scores(scorer: OfflineScorer, checkpoint: str) -> tuple[dict[str, float], dict[str, EpisodeValues]]:
+    return scorer.scores_by_episode(Checkpoint.load(checkpoint))
 
 
 def train_snapshots(dataset: str | Path, algorithm: str, output: str | Path, config: dict, seeds: int | Sequence[int],

@@ -12,7 +12,11 @@ and its logit before the clip), d on the candidate's own actions in every
 dataset state, the expert data's log-likelihood, action MSE, and with
 ``fqe_steps`` > 0 fitted Q evaluation (minutes per candidate set: it fits one
 Q network per candidate). A candidate trained on a held-out episode is
-refused by name. With ``evaluate_episodes``
+refused by name. The answer is one pick: the top candidate by d on its own
+actions, or with FQE by the rank average of the two, with a confidence (the
+share of 1000 bootstrap resamples of the dataset's episodes in which it stays
+first) and the others that come first in some resamples; a low confidence
+says to evaluate those in the simulator too. With ``evaluate_episodes``
 > 0 each is also scored in closed loop: swapped into a running policy_server
 (~/load) while a running sim_bridge evaluates it (~/evaluate), and the table
 says how well each offline criterion predicted the closed-loop ranking
@@ -34,6 +38,7 @@ import math
 import sys
 import threading
 import traceback
+from dataclasses import asdict
 
 import rclpy
 from oil_msgs.action import Rank
@@ -55,6 +60,7 @@ from oil_nodes.ranking import (
     RankingError,
     criteria_of,
     criteria_table,
+    pick,
     rank,
     rank_order,
     table,
@@ -133,11 +139,13 @@ class Ranker(Node):
                                                        self.closed_loop(job["episodes"], job["first_seed"]), progress,
                                                        job["holdout"], job["fqe_steps"],
                                                        backend=backend if backend.name != "local" else None)
+            chosen = pick(candidates)
             print(table(candidates), flush=True)
             if criteria:
                 print("\n" + criteria_table(criteria), flush=True)
+            print("\n" + chosen.describe(), flush=True)
             record = {"dataset": job["dataset"], "judge": job["judge"], "holdout_episodes": scored_on,
-                      "criteria": criteria,
+                      "pick": asdict(chosen), "criteria": criteria,
                       "candidates": [{"name": c.name, "checkpoint": c.checkpoint, "closed_loop": c.closed_loop,
                                       **({"closed_loop_error": c.closed_loop_error} if c.closed_loop_error else {}),
                                       **c.offline} for c in candidates]}
@@ -166,6 +174,7 @@ class Ranker(Node):
             candidates, criteria, _ = rank(goal.dataset, goal.judge_checkpoint, list(goal.candidate_checkpoints),
                                         self.closed_loop(int(goal.evaluate_episodes), int(goal.first_seed)), progress,
                                         list(goal.holdout_episodes) or None, int(goal.fqe_steps))
+            chosen = pick(candidates)
         except (RankingError, CheckpointError, DatasetError, RuntimeError, TimeoutError) as exc:
             goal_handle.abort()
             result.success, result.message = False, str(exc)
@@ -186,7 +195,9 @@ class Ranker(Node):
             result.regret = [v["regret"] for v in criteria.values()]
         goal_handle.succeed()
         failed = [c.name for c in candidates if c.closed_loop_error]
-        result.success, result.message = True, f"ranked {len(candidates)} candidates" + (
+        result.pick_checkpoint, result.pick_criterion = chosen.checkpoint, chosen.criterion
+        result.pick_confidence = chosen.confidence
+        result.success, result.message = True, f"ranked {len(candidates)} candidates; {chosen.describe()}" + (
             f"; closed-loop evaluation failed for {', '.join(failed)}" if failed else "")
         return result
 
