@@ -346,6 +346,27 @@ def test_dwbc_discriminator_separates_expert_from_random():
     assert algo.policy_score() == pytest.approx(m["mean_d_expert"])
 
 
+def test_dwbc_stability_options_bound_the_weights():
+    ds = synthetic(n_expert=4, n_random=8, length=50, labelled=2, obs_dim=4)
+    base = {"steps": 60, "d_update_every": 1, "batch_size": 64, "hidden": (32,), "d_lr": 1e-2}
+    plain = dwbc.DWBC(ds, base, seed=0)
+    for _ in range(60):
+        losses = plain.train_step()
+    assert float(losses["weight_unlabelled"]) > 1.0 and float(losses["weight_expert"]) < 3.0  # d separates the sets
+    capped = dwbc.DWBC(ds, {**base, "unlabelled_weight_cap": 1.0, "labelled_weight_floor": 3.0}, seed=0)
+    for _ in range(60):
+        losses = capped.train_step()
+    assert float(losses["weight_unlabelled"]) <= 1.0 and float(losses["weight_expert"]) >= 3.0
+    # d's clip on D_o only: the discriminator itself runs free, D_o's d stays inside the clip.
+    free = dwbc.DWBC(ds, {**base, "d_clip_on": "unlabelled"}, seed=0)
+    assert free.discriminator.clip == (1e-6, 1 - 1e-6)
+    for _ in range(60):
+        losses = free.train_step()
+    assert 0.1 - 1e-6 <= float(losses["d_unlabelled"]) <= 0.9 + 1e-6 < float(losses["d_expert"])
+    with pytest.raises(ValueError, match="d_clip_on unlabelled needs a d_clip"):
+        dwbc.DWBC(ds, {**base, "d_clip_on": "unlabelled", "d_clip": None})
+
+
 def test_dwbc_discriminator_updates_every_n_steps():
     ds = synthetic()
     algo = dwbc.DWBC(ds, {"steps": 99, "d_update_every": 100, "hidden": (8,)})

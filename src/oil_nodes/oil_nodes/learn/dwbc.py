@@ -119,6 +119,10 @@ class Config(VisionConfig):
     zero_low_d: bool = True  # code: d_o < 0.5 -> 0 in the D_o weight
     d_update_every: int = 10  # code: 100 (over 5e5 steps); 1: every step (paper). See DEFAULTS_NOTE
     pu_divide_by_eta: bool = False  # released code divides L_d by eta
+    # Fixes tried for the spread between seeds (none in the paper or the code; see DEFAULTS_NOTE):
+    unlabelled_weight_cap: float | None = None  # D_o's weights at most this (code weights: up to 9 at d's clip)
+    labelled_weight_floor: float | None = None  # D_e's weights at least this (code weights: 0.94 at d's clip)
+    d_clip_on: str = "both"  # "unlabelled": d_clip on D_o only; D_e's d runs free in the loss and the weights
     logpi_per_dim: bool = True  # code: log pi per action dimension into d; False: the summed log pi
     logpi_normalize: bool = True  # code: clip to [-20, 10] and rescale to [0, 1]
     hidden: tuple[int, ...] = (256, 256)
@@ -136,6 +140,10 @@ class Config(VisionConfig):
             check(len(self.d_clip) == 2 and 0.0 <= self.d_clip[0] < self.d_clip[1] <= 1.0,
                   f"dwbc.d_clip must be (low, high) with 0 <= low < high <= 1, or null; got {self.d_clip}")
         check(self.d_update_every >= 1, f"dwbc.d_update_every must be >= 1, got {self.d_update_every}")
+        check(self.unlabelled_weight_cap is None or self.unlabelled_weight_cap > 0,
+              f"dwbc.unlabelled_weight_cap must be > 0 or null, got {self.unlabelled_weight_cap}")
+        check_choice("dwbc.d_clip_on", self.d_clip_on, ("both", "unlabelled"))
+        check(self.d_clip_on == "both" or self.d_clip is not None, "dwbc.d_clip_on unlabelled needs a d_clip")
         check(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), f"dwbc.hidden: bad layer sizes {self.hidden}")
         check(self.log_every >= 1, f"dwbc.log_every must be >= 1, got {self.log_every}")
 
@@ -240,7 +248,8 @@ class DWBC(AlgorithmBase):
         self.index_o = d.index(self.unlabelled_episodes)
         self.policies = self._stack(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std,
                                                                   encoder=self.encoder), salt=1)
-        self.discriminators = self._stack(lambda: Discriminator(d.obs_dim, d.act_dim, c.d_clip, c.logpi_per_dim,
+        clip = c.d_clip if c.d_clip_on == "both" else None  # else clipped on D_o in train_step
+        self.discriminators = self._stack(lambda: Discriminator(d.obs_dim, d.act_dim, clip, c.logpi_per_dim,
                                                                 c.logpi_normalize, self.encoder), salt=2)
         self.policy_optimizer = self._adam(self.policies, c.lr, c.betas, c.weight_decay)
         self.discriminator_optimizer = self._adam(self.discriminators, c.d_lr, c.betas)
@@ -269,6 +278,8 @@ class DWBC(AlgorithmBase):
         with torch.set_grad_enabled(update_d):
             d = self.discriminators.module(s, a, log_pi)  # log pi enters detached
         d_e, d_o = d[:, :B], d[:, B:]
+        if c.d_clip_on == "unlabelled":
+            d_o = d_o.clamp(*c.d_clip)
         losses: dict[str, Tensor] = {}
         if update_d:
             d_loss = discriminator_loss(d_e, d_o, c.eta, c.pu)
@@ -279,6 +290,10 @@ class DWBC(AlgorithmBase):
             self.discriminator_optimizer.step()
             losses["discriminator"] = d_loss.detach()
         w_e, w_o = bc_weights(d_e, d_o, c.alpha, c.eta, c.weights, c.zero_low_d)
+        if c.unlabelled_weight_cap is not None:
+            w_o = w_o.clamp(max=c.unlabelled_weight_cap)
+        if c.labelled_weight_floor is not None:
+            w_e = w_e.clamp(min=c.labelled_weight_floor)
         lp = log_pi.sum(-1)
         p_loss = policy_loss(lp[:, :B], lp[:, B:], w_e, w_o)
         self.policy_optimizer.zero_grad()
