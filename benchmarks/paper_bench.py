@@ -5,14 +5,15 @@ COIL, DWBC and BCND, each trained with several seeds and scored in closed loop.
 The corpora come from ``make corpora`` (``out/corpora/<task>_<corpus>.oilds``).
 Which algorithms run on which corpus (``PLAN``): the COIL setting (``final``,
 the recorded learning history, and ``final_snapshots``, the one regenerated
-from snapshots; and the D4RL-manner ``random``, ``medium``, ``medium_expert``) gets BC-all,
+from snapshots; and the D4RL-manner ``random``, ``medium``, ``medium_replay``,
+``medium_expert``) gets BC-all,
 BC top-10%, COIL and BCND; the DWBC setting (``expert_random_K``,
 ``expert_medium_K``) gets BC-all, BC-expert, DWBC and BCND.
 
 Budgets (``budget``) follow the papers where they say: COIL's curriculum per
 dataset (N, alpha, L, lr, pre-training of the COIL code's spec for the D4RL
 dataset of that kind: ``final`` is a learning history, so it takes the
-medium-replay spec; ant has no COIL spec and takes walker2d's), BC 100k
+medium-replay spec, as ``medium_replay`` does; ant has no COIL spec and takes walker2d's), BC 100k
 gradient steps (the COIL code's BC baseline), DWBC ``--dwbc-steps`` (the
 code's 5e5 by default; less is allowed and recorded), BCND 5 members x 2
 iterations. Each final policy is scored on 10 held-out episodes (seeds 5000..)
@@ -57,7 +58,7 @@ from oil_nodes.train import train
 REPO = Path(__file__).resolve().parents[1]
 TASKS = ("hopper", "walker2d", "halfcheetah", "ant")
 ALGOS = ("bc", "bc_expert", "bc_topk", "coil", "dwbc", "bcnd")
-COIL_SETTING = ("final", "final_snapshots", "random", "medium", "medium_expert")
+COIL_SETTING = ("final", "final_snapshots", "random", "medium", "medium_replay", "medium_expert")
 DWBC_SETTING = tuple(f"expert_{o}_{k}" for o in ("random", "medium") for k in (1, 4, 7))
 PLAN = {**{c: ("bc", "bc_topk", "coil", "bcnd") for c in COIL_SETTING},
         **{c: ("bc", "bc_expert", "dwbc", "bcnd") for c in DWBC_SETTING}}
@@ -73,7 +74,8 @@ COIL_SPECS = {
     ("halfcheetah", "rd"): (1, 0.15, 100, 3e-5, 0), ("halfcheetah", "md"): (1, 0.15, 200, 1e-4, 40000),
     ("halfcheetah", "mr"): (1, 0.15, 400, 1e-4, 0), ("halfcheetah", "me"): (4, 0.20, 800, 1e-4, 20000),
 }
-COIL_KIND = {"final": "mr", "final_snapshots": "mr", "random": "rd", "medium": "md", "medium_expert": "me"}
+COIL_KIND = {"final": "mr", "final_snapshots": "mr", "random": "rd", "medium": "md", "medium_replay": "mr",
+             "medium_expert": "me"}
 
 # The papers' numbers, raw returns, mean (std) over 5 seeds: the COIL poster's Tables 1
 # and 2 (NIPS-Poster-COIL.png in apexrl/COIL, read by eye). Table 2 is on D4RL v0, whose
@@ -100,6 +102,7 @@ _TABLE_1 = {  # COIL's final buffers; ours are final (recorded) and final_snapsh
     "halfcheetah": {"source": "COIL poster, Table 1", "expert": 9739.1, "behaviour": 7122.4,
                     "bc": [6125.6, 3910.9], "coil": [9328.5, 1940.6]},
 }
+NOT_IN_PAPER = {"medium_replay": "not in the COIL poster (its Table 2 has D4RL's random, medium and medium-expert)"}
 PAPER = {
     **{f"{task}/{corpus}": row for task, row in _TABLE_1.items() for corpus in ("final", "final_snapshots")},
     **{f"{task}/{corpus}": {"source": "COIL poster, Table 2 (D4RL v0)", "expert": TASK_DEFS[task].expert_return,
@@ -232,7 +235,7 @@ def write_table(doc: dict, path: Path) -> None:
         ref = (f"{paper['source']}: BC {paper['bc'][0]:.0f}, COIL {paper['coil'][0]:.0f}, "
                f"behaviour {paper['behaviour']:.0f}"
                + (f", best 1% {paper['best_1pct']:.0f}" if "best_1pct" in paper else "")
-               + f", expert {paper['expert']:.0f}") if paper else ""
+               + f", expert {paper['expert']:.0f}") if paper else NOT_IN_PAPER.get(name.partition("/")[2], "")
         rows.append(f"| {name} | {b['return_mean']:.0f} ({b['normalized_mean']:.1f}) | "
                     f"{b['return_best_1pct']:.0f} ({b['normalized_best_1pct']:.1f}) | " + " | ".join(cells) + f" | {ref} |")
     rows += ["", "Raw return, mean ± std over seeds (D4RL-normalized mean in brackets), each seed scored on "

@@ -4,7 +4,17 @@ import numpy as np
 import pytest
 
 from conftest import REPO
-from oil_nodes.sim.paper_corpora import CORPORA, DE_SIZES, LEARNER, Pools, Take, choose_snapshots, compositions, make_actor
+from oil_nodes.sim.paper_corpora import (
+    CORPORA,
+    DE_SIZES,
+    LEARNER,
+    Pools,
+    Take,
+    choose_snapshots,
+    compositions,
+    make_actor,
+    medium_replay_length,
+)
 from oil_nodes.sim.tasks import make_task
 from oil_nodes.spec import TaskSpec
 
@@ -19,6 +29,15 @@ def test_the_compositions_are_the_papers():
             assert comp[f"expert_{other}_{k}"] == (Take("expert", 10, labelled=k), Take(other, 1000))
         assert comp[other] == (Take(other, 1000, 5000),)
     assert comp["medium_expert"] == (Take("medium", 1000, 5000), Take("expert", 0, 5000))
+    assert comp["medium_replay"] == (Take("medium_replay", episodes=-1),)
+
+
+def test_medium_replay_ends_where_the_history_first_acts_at_the_medium_level():
+    returns = [0.0] * 10 + [10.0, 30.0, 50.0, 70.0] + [0.0] * 5  # windows of 3: 30 (11-13), 50 (12-14), ...
+    assert medium_replay_length(returns, 49.9, window=3) == 14  # the window of episodes 11..13 reaches 50
+    assert medium_replay_length(returns, 29.9, window=3) == 13
+    with pytest.raises(ValueError, match=r"never reaches the medium level 60.0: its best mean over 3 episodes is 50.0"):
+        medium_replay_length(returns, 60.0, window=3)
 
 
 def test_a_take_wants_episodes_until_both_counts_are_reached():

@@ -17,7 +17,10 @@ Every corpus is drawn from five seeded pools of episodes per task:
 * ``medium``: the snapshot after the untrained one and before the expert
   whose return is nearest a third of the expert's held-out return,
   stochastic actions;
-* ``random``: uniform random actions in the actuator box.
+* ``random``: uniform random actions in the actuator box;
+* ``medium_replay``: the recorded history's first episodes, up to the first at
+  which the mean return of the last ``REPLAY_WINDOW`` reaches the medium
+  snapshot's held-out return (``medium_replay_length``).
 
 Episode i of a pool always has seed ``SEED_BASE[pool] + i`` (the recorded
 pool: the seed the learner reset it with, ``learning_history.SEED0 + i``;
@@ -38,7 +41,9 @@ A corpus takes the first episodes of one or more pools (``Take``):
 * ``random``, ``medium``, ``medium_expert`` in the manner of D4RL: episodes of
   the pool until ``transitions`` (default 200k; D4RL has 1M) transitions, and
   for ``medium_expert`` that many of medium and of expert. Random and medium
-  hold at least the 1000 episodes the DWBC corpora use, so they contain them.
+  hold at least the 1000 episodes the DWBC corpora use, so they contain them;
+* ``medium_replay``, shaped as D4RL's (the replay buffer of an SAC run stopped
+  once it reached the medium level): the whole ``medium_replay`` pool, unlabelled.
 
 Levels (what acts in an episode), shared with the ``demonstrator`` node so a
 corpus recorded over DDS acts the same: ``snapshot:<learner>/<file>`` (a
@@ -65,12 +70,13 @@ from oil_nodes.sim.evaluate import EpisodeResult, random_policy, run_episode
 
 LEARNER = {"hopper": "hopper_sac", "walker2d": "walker2d_sac", "halfcheetah": "halfcheetah_sac", "ant": "ant"}
 HISTORY_LEARNER = {task: f"{task}_history" for task in LEARNER}  # benchmarks/learners.py's recording learners
-POOLS = ("recorded", "history", "expert", "medium", "random")
+POOLS = ("recorded", "medium_replay", "history", "expert", "medium", "random")
 SEED_BASE = {"history": 30_000, "expert": 40_000, "medium": 50_000, "random": 60_000}
 EXPERT_EPISODES = 10  # DWBC's Setting 1: the first 10 expert trajectories ...
 DE_SIZES = (1, 4, 7)  # ... of which these many form D_e (X = 90, 60, 30 % into D_o)
 OTHER_EPISODES = 1000  # ... and the first 1000 random (or medium) ones in D_o
 TRANSITIONS = 200_000  # the D4RL-manner corpora, per pool (D4RL: 1M)
+REPLAY_WINDOW = 50  # medium_replay's cut: the mean return of this many consecutive history episodes
 
 
 @dataclass(frozen=True)
@@ -94,7 +100,8 @@ def compositions(transitions: int = TRANSITIONS, other_episodes: int = OTHER_EPI
     """Corpus name -> what it takes from which pool (``other_episodes``: the random or medium
     episodes of D_o, the papers' 1000; fewer only for quick runs)."""
     out: dict[str, tuple[Take, ...]] = {"final": (Take("recorded", episodes=-1),),
-                                        "final_snapshots": (Take("history", episodes=-1),)}
+                                        "final_snapshots": (Take("history", episodes=-1),),
+                                        "medium_replay": (Take("medium_replay", episodes=-1),)}
     for other in ("random", "medium"):
         for k in DE_SIZES:
             out[f"expert_{other}_{k}"] = (Take("expert", EXPERT_EPISODES, labelled=k), Take(other, other_episodes))
@@ -155,8 +162,27 @@ def real_history(log: dict[str, Any]) -> list[float]:
     return [float(r) for s in log["snapshots"][1:] for r in s["returns_since_previous"]]
 
 
+def medium_replay_length(returns: Sequence[float], level: float, window: int = REPLAY_WINDOW) -> int:
+    """How many of a learning history's first episodes form ``medium_replay``: up to and with the first
+    at which the mean return of the last ``window`` reaches ``level`` (the medium snapshot's return)."""
+    r = np.asarray(returns, dtype=np.float64)
+    if len(r) >= window:
+        means = np.convolve(r, np.ones(window) / window, mode="valid")  # means[j]: episodes j .. j + window - 1
+        reached = np.flatnonzero(means >= level)
+        if reached.size:
+            return int(reached[0]) + window
+    best = np.convolve(r, np.ones(window) / window, mode="valid").max() if len(r) >= window else float("nan")
+    raise ValueError(f"the recorded history ({len(r)} episodes) never reaches the medium level {level:.1f}: its best "
+                     f"mean over {window} episodes is {best:.1f}; run its learner on (benchmarks/learners.py)")
+
+
 def recorded_plan(snapshots: Path, learner: str) -> list[PlannedEpisode]:
     """The recorded history of ``learner`` (``learners/<learner>/history/``) as planned episodes."""
+    return [PlannedEpisode(e.seed, f"recorded:{learner}/{i}", "unlabelled")
+            for i, e in enumerate(recorded_episodes(snapshots, learner))]
+
+
+def recorded_episodes(snapshots: Path, learner: str) -> Iterator:
     from oil_nodes.sim.learning_history import chunk_files, read_history
 
     folder = Path(snapshots) / learner
@@ -164,11 +190,11 @@ def recorded_plan(snapshots: Path, learner: str) -> list[PlannedEpisode]:
         raise FileNotFoundError(
             f"no recorded learning history in {folder}/history/: `python benchmarks/learners.py {learner}` "
             f"records it (the `final` corpus); `final_snapshots` is regenerated from the snapshots instead")
-    return [PlannedEpisode(e.seed, f"recorded:{learner}/{i}", "unlabelled") for i, e in enumerate(read_history(folder))]
+    return read_history(folder)
 
 
 class Pools:
-    """The five pools of one task, as planned episodes (finite: the two histories;
+    """The six pools of one task, as planned episodes (finite: the histories and medium_replay;
     endless: the others). The recorded history is read when a corpus first takes from it."""
 
     def __init__(self, task_name: str, snapshots: Path, scores: dict[str, Any]):
@@ -179,6 +205,8 @@ class Pools:
         self.history = history_plan(self.log, self.learner)
         self.history_learner = HISTORY_LEARNER[task_name]
         self._recorded: list[PlannedEpisode] | None = None
+        self._medium_replay: int | None = None
+        self.medium_return = float(next(s["return"] for s in scores["snapshots"] if s["index"] == self.chosen["medium"]))
         self.levels = {pool: snapshot_level(self.learner, self.log, i) for pool, i in self.chosen.items()}
         self.levels["random"] = "random"
 
@@ -188,13 +216,24 @@ class Pools:
             self._recorded = recorded_plan(self.snapshots, self.history_learner)
         return self._recorded
 
+    @property
+    def medium_replay_size(self) -> int:
+        if self._medium_replay is None:
+            returns = [e.episode_return for e in recorded_episodes(self.snapshots, self.history_learner)]
+            try:
+                self._medium_replay = medium_replay_length(returns, self.medium_return)
+            except ValueError as exc:
+                raise ValueError(f"{self.history_learner}: medium_replay: {exc}") from None
+        return self._medium_replay
+
     def size(self, pool: str) -> int | None:
-        return {"history": lambda: len(self.history), "recorded": lambda: len(self.recorded)}.get(pool, lambda: None)()
+        return {"history": lambda: len(self.history), "recorded": lambda: len(self.recorded),
+                "medium_replay": lambda: self.medium_replay_size}.get(pool, lambda: None)()
 
     def episode(self, pool: str, i: int) -> PlannedEpisode:
         if pool == "history":
             return self.history[i]
-        if pool == "recorded":
+        if pool in ("recorded", "medium_replay"):
             return self.recorded[i]
         return PlannedEpisode(SEED_BASE[pool] + i, self.levels[pool], "unlabelled")
 
