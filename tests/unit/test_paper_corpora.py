@@ -117,6 +117,10 @@ def test_the_final_corpus_is_the_recorded_history_replayed_to_the_learners_own_r
     scores = json.loads((REPO / "benchmarks/results/learners.json").read_text())["hopper_sac"]
     pools = Pools("hopper", snapshots, scores)
     assert pools.size("recorded") == 4
+    # Random actions never act at the medium level: medium_replay says so, with the figures.
+    with pytest.raises(ValueError, match=r"hopper_history: medium_replay: the recorded history \(4 episodes\) never "
+                                         r"reaches the medium level 769.5"):
+        pools.size("medium_replay")
     manifest = write_task_corpora("hopper", ["final"], tmp_path / "corpora", snapshots, pools, log=lambda _: None)["final"]
     assert [(e["seed"], e["steps"], e["return"]) for e in manifest["episodes"]] == \
         [(e.seed, e.length, e.episode_return) for e in episodes]

@@ -171,9 +171,10 @@ def medium_replay_length(returns: Sequence[float], level: float, window: int = R
         reached = np.flatnonzero(means >= level)
         if reached.size:
             return int(reached[0]) + window
-    best = np.convolve(r, np.ones(window) / window, mode="valid").max() if len(r) >= window else float("nan")
-    raise ValueError(f"the recorded history ({len(r)} episodes) never reaches the medium level {level:.1f}: its best "
-                     f"mean over {window} episodes is {best:.1f}; run its learner on (benchmarks/learners.py)")
+    best = (f"its best mean over {window} episodes is {means.max():.1f}" if len(r) >= window
+            else f"it has fewer than the {window} episodes of a mean")
+    raise ValueError(f"the recorded history ({len(r)} episodes) never reaches the medium level {level:.1f}: {best}; "
+                     f"run its learner on (benchmarks/learners.py)")
 
 
 def recorded_plan(snapshots: Path, learner: str) -> list[PlannedEpisode]:
