@@ -378,8 +378,9 @@ def rank(dataset: str | Path, judge: str | Path, checkpoints: Sequence[str | Pat
     """Score each checkpoint offline (on the held-out expert episodes: ``holdout``, default the
     judge's; with ``fqe_steps``, by FQE and the rank average too), and with ``closed_loop`` in closed
     loop; returns the candidates (named ``names``, default the files' stems; ``pick`` picks from
-    them), ``compare``'s figures where evaluated, and the episodes it scored on. ``backend`` (``oil_nodes.compute``) scores the
-    candidates offline there, one scorer per worker (the judge and the dataset loaded once each)."""
+    them), ``compare``'s figures where evaluated, and the episodes it scored on. ``backend``
+    (``oil_nodes.compute``) scores the candidates offline there, one scorer per worker (the judge
+    and the dataset loaded once each)."""
     scorer = OfflineScorer(Checkpoint.load(judge), Dataset.load(dataset), holdout)
     loaded = [Checkpoint.load(path) for path in checkpoints]
     names = [Path(path).stem for path in checkpoints] if names is None else list(names)
