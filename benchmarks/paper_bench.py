@@ -63,6 +63,20 @@ DWBC_SETTING = tuple(f"expert_{o}_{k}" for o in ("random", "medium") for k in (1
 PLAN = {**{c: ("bc", "bc_topk", "coil", "bcnd") for c in COIL_SETTING},
         **{c: ("bc", "bc_expert", "dwbc", "bcnd") for c in DWBC_SETTING}}
 EVAL_SEED0, EVAL_EPISODES = 5000, 10
+D4RL_MANNER = ("random", "medium", "medium_replay", "medium_expert")
+# The rows the tables are to hold (paper.md lists every one, run or not): each task's recorded history and
+# the DWBC setting with their PLAN, and the D4RL-manner corpora with COIL and its two BC baselines.
+TABLE_ROWS = {**{(t, c): PLAN[c] for t in TASKS for c in ("final",) + DWBC_SETTING},
+              **{(t, c): ("bc", "bc_topk", "coil") for t in ("hopper", "walker2d", "halfcheetah") for c in D4RL_MANNER}}
+# Why a row of TABLE_ROWS is not there, where it is not simply waiting for CPU time.
+NOT_RUN_WHY = {
+    ("walker2d", "final"): "the recorded history is short of its target (mean within 25 % of the poster's 2685); "
+                           "`python benchmarks/learners.py walker2d_history` goes on",
+    ("halfcheetah", "final"): "the recorded history is short of its target (within 25 % of 7122) at 200k steps; "
+                              "`python benchmarks/learners.py halfcheetah_history` goes on",
+    ("ant", "final"): "the ant's recording learner (`benchmarks/learners.py ant_history`) has not been run",
+}
+WAITING = "waiting for CPU time (a part takes 20 to 90 minutes of one core here)"
 
 # The COIL code's specs (N = bc_traj_limit, alpha = 1 - filter_tau, L, lr, pre-training steps):
 # rd/md/mr/me are D4RL's random / medium / medium-replay / medium-expert.
@@ -225,22 +239,37 @@ def record_part(path: Path, key: str, behaviour: dict, sha256: str, algo: str, r
 def write_table(doc: dict, path: Path) -> None:
     rows = ["| task / corpus | data mean | data best 1% | " + " | ".join(ALGOS) + " | paper |",
             "|---|---|---|" + "---|" * len(ALGOS) + "---|"]
-    for name, row in sorted(doc["corpora"].items()):
-        b = row["behaviour"]
+    missing: dict[str, list[str]] = {}  # why -> the parts it holds back
+    names = sorted(set(doc["corpora"]) | {f"{t}/{c}" for t, c in TABLE_ROWS})
+    for name in names:
+        row = doc["corpora"].get(name, {"algorithms": {}})
+        called_for = TABLE_ROWS.get(tuple(name.split("/")), ())
         cells = []
         for algo in ALGOS:
             r = row["algorithms"].get(algo)
-            cells.append(f"{r['return_mean']:.0f} ± {r['return_std']:.0f} ({r['normalized_mean']:.1f})" if r else "")
+            if r:
+                n = len(r["seeds"])
+                few = f", {n} seed{'s' if n > 1 else ''}" if n < 5 else ""
+                cells.append(f"{r['return_mean']:.0f} ± {r['return_std']:.0f} ({r['normalized_mean']:.1f}{few})")
+            else:
+                cells.append("not run" if algo in called_for else "")
+                if algo in called_for:
+                    missing.setdefault(NOT_RUN_WHY.get(tuple(name.split("/")), WAITING), []).append(f"{name} {algo}")
         paper = PAPER.get(name)
         ref = (f"{paper['source']}: BC {paper['bc'][0]:.0f}, COIL {paper['coil'][0]:.0f}, "
                f"behaviour {paper['behaviour']:.0f}"
                + (f", best 1% {paper['best_1pct']:.0f}" if "best_1pct" in paper else "")
                + f", expert {paper['expert']:.0f}") if paper else NOT_IN_PAPER.get(name.partition("/")[2], "")
-        rows.append(f"| {name} | {b['return_mean']:.0f} ({b['normalized_mean']:.1f}) | "
-                    f"{b['return_best_1pct']:.0f} ({b['normalized_best_1pct']:.1f}) | " + " | ".join(cells) + f" | {ref} |")
-    rows += ["", "Raw return, mean ± std over seeds (D4RL-normalized mean in brackets), each seed scored on "
-             f"{EVAL_EPISODES} held-out episodes. Budgets and per-seed scores: paper.json. "
+        b = row.get("behaviour")
+        data = (f"{b['return_mean']:.0f} ({b['normalized_mean']:.1f}) | "
+                f"{b['return_best_1pct']:.0f} ({b['normalized_best_1pct']:.1f})") if b else "not built | not built"
+        rows.append(f"| {name} | {data} | " + " | ".join(cells) + f" | {ref} |")
+    rows += ["", "Raw return, mean ± std over 5 seeds unless marked (D4RL-normalized mean in brackets), each seed "
+             f"scored on {EVAL_EPISODES} held-out episodes. Budgets and per-seed scores: paper.json. "
              "DWBC's own Setting-1 numbers are in its paper (arXiv 2207.10050, Table 1) only."]
+    if missing:
+        rows += ["", "Not run, and why:", ""] + [f"- {why} ({len(parts)} parts): {', '.join(parts)}"
+                                              for why, parts in missing.items()]
     variants = [(name, f"{variant} / {algo}", r) for name, row in sorted(doc["corpora"].items())
                 for variant, parts in sorted(row.get("variants", {}).items()) for algo, r in parts.items()]
     if variants:
@@ -268,12 +297,16 @@ def main(argv=None) -> int:
     ap.add_argument("--config", type=json.loads, default={}, help="JSON options over every algorithm's budget")
     ap.add_argument("--device", default="cpu", help="training device (cuda: each part asks its cluster for a GPU)")
     ap.add_argument("--cluster", help=CLUSTER_HELP)
+    ap.add_argument("--table", action="store_true", help="rewrite the table (paper.md) from --out only")
     ap.add_argument("--seeds-per-task", type=int, default=0,
                     help="split each part's seeds into tasks of this many (0: one batched task per part); on a "
                          "cluster, 1 lets one part's seeds train on as many nodes")
     args = ap.parse_args(argv)
     if bool(args.variant) != bool(args.config):
         ap.error("--variant and --config go together: a run with other options is recorded apart, by name")
+    if args.table:
+        write_table(json.loads(args.out.read_text()), args.out.with_suffix(".md"))
+        return 0
     seeds = [0] if args.quick else list(range(args.seeds))
     episodes = 2 if args.quick else EVAL_EPISODES
     doc = json.loads(args.out.read_text()) if args.out.is_file() else {"benchmark": "paper", "corpora": {}}

@@ -163,7 +163,14 @@ def test_paper_bench_quick_resumes(tmp_path):
         e["length"] for e in json.loads((corpora / "hopper_expert_random_4.oilds" / "meta.json").read_text())["episodes"]
         if e["label"] == "expert")
     assert abs(sum(g["unlabelled_weight_share"] for g in list(weights.values())[1:]) - 1) < 1e-3
-    assert "hopper/final" in (tmp_path / "paper.md").read_text()
+    table = (tmp_path / "paper.md").read_text()
+    assert "| hopper/final |" in table and ", 1 seed)" in table  # fewer than 5 seeds: said in the cell
+    # Every row the tables call for is there, run or not, and the ones not run say why.
+    assert "| walker2d/final | not built | not built | not run |" in table
+    assert "walker2d_history` goes on (4 parts): walker2d/final bc, walker2d/final bc_topk" in table
+    (tmp_path / "paper.md").unlink()
+    proc = subprocess.run(command[:2] + ["--table", "--out", out], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and (tmp_path / "paper.md").read_text() == table, proc.stderr
     # A variant (other options) is recorded apart and leaves the defaults' table as it was.
     before = er["algorithms"]["dwbc"]
     proc = subprocess.run(command[:6] + ["expert_random_4", "--corpora-dir", corpora, "--out", out, "--algos", "dwbc",
