@@ -60,7 +60,6 @@ from oil_nodes.sim.bridge import BridgeSession, EpisodeEnd, EpisodeStart
 from oil_nodes.sim.corpora import PlannedEpisode
 from oil_nodes.sim.paper_corpora import (
     CORPORA,
-    HISTORY_LEARNER,
     LEARNER,
     OTHER_EPISODES,
     POOLS,
@@ -287,12 +286,13 @@ def summarize(manifest: dict, dataset) -> dict:
     }
 
 
-def replayed_exactly(pools: Pools, manifest: dict) -> bool:
-    """Every episode of the ``final`` bag has the return the recording learner saw (a replay that
-    drifted, say on another MuJoCo version, is refused rather than passed off as the history)."""
+def replayed_exactly(pools: Pools, manifest: dict, pool: str = "recorded") -> bool:
+    """Every episode of a bag of the recorded history (``final``; ``medium_replay``, its first
+    episodes) has the return the recording learner saw (a replay that drifted, say on another
+    MuJoCo version, is refused rather than passed off as the history)."""
     from oil_nodes.sim.learning_history import read_history
 
-    recorded = [e.episode_return for e in read_history(pools.snapshots / pools.history_learner)]
+    recorded = [e.episode_return for e in read_history(pools.snapshots / pools.history_learner)][:pools.size(pool)]
     written = [e["return"] for e in manifest["episodes"]]
     drifted = [i for i, (a, b) in enumerate(zip(recorded, written)) if not np.isclose(a, b, rtol=1e-9, atol=1e-6)]
     if drifted or len(recorded) != len(written):
@@ -373,9 +373,10 @@ def make_task_corpora(task_name: str, names: list[str], out_dir: Path, snapshots
         regenerated = [e["return"] for e in manifests["final_snapshots"]["episodes"]]
         rows["final_snapshots"]["history_comparison"] = compare_histories(real_history(pools.log)[:len(regenerated)],
                                                                          regenerated)
-    if "final" in manifests:  # the recorded history, replayed: each return is the learner's own, exactly
-        rows["final"]["learner"] = pools.history_learner
-        rows["final"]["replayed_exactly"] = replayed_exactly(pools, manifests["final"])
+    for n, pool in (("final", "recorded"), ("medium_replay", "medium_replay")):
+        if n in manifests:  # the recorded history, replayed: each return is the learner's own, exactly
+            rows[n]["learner"] = pools.history_learner
+            rows[n]["replayed_exactly"] = replayed_exactly(pools, manifests[n], pool)
     return {"task": task_name, "learner": LEARNER[task_name], "snapshots_used": pools.chosen,
             "write_s": round(written_s, 1), "total_s": round(time.monotonic() - t0, 1), "corpora": rows,
             "resumed": [n for n in names if states[n] != "write"]}
@@ -409,14 +410,16 @@ def main(argv=None) -> int:
         print(f"error: learner scores {args.scores}: {exc!r} (run benchmarks/learners.py --evaluate)", file=sys.stderr)
         return 1
     per_task = {t: names for t in tasks}
-    if not args.corpus:  # all of them: `final` only where the task's learner has recorded its history
-        from oil_nodes.sim.learning_history import chunk_files
-
+    if not args.corpus:  # all of them: those of the recorded history only where it is there and long enough
         for t in tasks:
-            if not chunk_files(args.snapshots / HISTORY_LEARNER[t]):
-                per_task[t] = [n for n in names if n != "final"]
-                print(f"{t}: no `final` (no recorded history in {args.snapshots / HISTORY_LEARNER[t]}/history/; "
-                      f"benchmarks/learners.py {HISTORY_LEARNER[t]} records it)", flush=True)
+            try:
+                Pools(t, args.snapshots, scores[t]).size("medium_replay")
+            except FileNotFoundError as exc:
+                per_task[t] = [n for n in names if n not in ("final", "medium_replay")]
+                print(f"{t}: no `final` or `medium_replay`: {exc}", flush=True)
+            except ValueError as exc:
+                per_task[t] = [n for n in names if n != "medium_replay"]
+                print(f"{t}: no `medium_replay`: {exc}", flush=True)
     t0 = time.monotonic()
     print(f"corpora {', '.join(names)} of {', '.join(tasks)} into {args.out}/ ({args.jobs} job(s))", flush=True)
     try:
