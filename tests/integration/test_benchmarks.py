@@ -151,6 +151,7 @@ def test_paper_bench_quick_resumes(tmp_path):
     for row in (final, er):
         for r in row["algorithms"].values():
             assert len(r["per_seed"]) == 1 and len(r["per_seed"][0]["returns"]) == 2 and r["train_s"] > 0
+            assert r["dataset_sha256"] == row["dataset_sha256"]  # each part names the dataset it read
     assert doc["paper"]["hopper/final"]["coil"][0] == 2872.5
     assert doc["paper"]["hopper/medium"]["source"].startswith("COIL poster, Table 2")
     assert doc["paper"]["hopper/medium"]["best_1pct"] == 3076.4
