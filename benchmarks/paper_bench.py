@@ -222,9 +222,9 @@ def record_part(path: Path, key: str, behaviour: dict, sha256: str, algo: str, r
                 variant: str | None = None) -> dict:
     """Add one finished part to the results file (two runs may write to it); a variant's
     part goes under the corpus's ``variants[variant][algo]``. Each part keeps the sha256 of
-    the dataset it read: a corpus rebuilt on another machine differs in the last digits of
-    MuJoCo's floats (hopper expert_random_4: a best-1 % return 0.01 apart), so the row's
-    sha256 is only that of its latest part."""
+    the dataset it read: a snapshot policy's episodes rebuilt on another machine may differ in
+    their floats' last digits (hopper expert_random_4: a best-1 % return 0.01 apart), so the
+    row's sha256 is only that of its latest part."""
     result = {**result, "dataset_sha256": sha256}
 
     def change(doc: dict) -> None:
