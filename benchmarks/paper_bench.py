@@ -69,14 +69,30 @@ D4RL_MANNER = ("random", "medium", "medium_replay", "medium_expert")
 TABLE_ROWS = {**{(t, c): PLAN[c] for t in TASKS for c in ("final",) + DWBC_SETTING},
               **{(t, c): ("bc", "bc_topk", "coil") for t in ("hopper", "walker2d", "halfcheetah") for c in D4RL_MANNER}}
 # Why a row of TABLE_ROWS is not there, where it is not simply waiting for CPU time.
+# {progress}: where the task's recording learner stands (its committed resume state).
 NOT_RUN_WHY = {
-    ("walker2d", "final"): "the recorded history is short of its target (mean within 25 % of the poster's 2685); "
-                           "`python benchmarks/learners.py walker2d_history` goes on",
-    ("halfcheetah", "final"): "the recorded history is short of its target (within 25 % of 7122) at 200k steps; "
-                              "`python benchmarks/learners.py halfcheetah_history` goes on",
+    ("walker2d", "final"): "the recorded history is short of its target (mean within 25 % of the poster's 2685) "
+                           "{progress}; `python benchmarks/learners.py walker2d_history` goes on",
+    ("halfcheetah", "final"): "the recorded history is short of its target (mean within 25 % of the poster's 7122) "
+                              "{progress}; `python benchmarks/learners.py halfcheetah_history` goes on",
+    ("walker2d", "medium_replay"): "the recorded history has not yet reached the medium snapshot's return in a "
+                                   "50-episode mean {progress}, so it has no medium-replay part",
     ("ant", "final"): "the ant's recording learner (`benchmarks/learners.py ant_history`) has not been run",
 }
-WAITING = "waiting for CPU time (a part takes 20 to 90 minutes of one core here)"
+
+
+def history_progress(task: str) -> str:
+    """'at N of its M env steps', from the recording learner's committed state."""
+    learner = REPO / "learners" / f"{task}_history"
+    try:
+        steps = json.loads((learner / "resume" / "state.json").read_text())["num_timesteps"]
+        budget = json.loads((learner / "log.json").read_text())["budget_steps"]
+    except (OSError, KeyError, ValueError):
+        return "(no resume state found)"
+    return f"at {steps:,} of its {budget:,} env steps"
+PART_MINUTES = (20, 90)  # one part's 5 seeds on one core of the 2-core machine these ran on (train_s in paper.json)
+WAITING = "waiting for CPU time"
+FEWER_SEEDS = "run on fewer than the 5 seeds called for, the rest waiting for CPU time"
 
 # The COIL code's specs (N = bc_traj_limit, alpha = 1 - filter_tau, L, lr, pre-training steps):
 # rd/md/mr/me are D4RL's random / medium / medium-replay / medium-expert.
@@ -255,11 +271,15 @@ def write_table(doc: dict, path: Path) -> None:
             if r:
                 n = len(r["seeds"])
                 few = f", {n} seed{'s' if n > 1 else ''}" if n < 5 else ""
+                if few and algo in called_for:
+                    missing.setdefault(FEWER_SEEDS, []).append(f"{name} {algo}")
                 cells.append(f"{r['return_mean']:.0f} ± {r['return_std']:.0f} ({r['normalized_mean']:.1f}{few})")
             else:
                 cells.append("not run" if algo in called_for else "")
                 if algo in called_for:
-                    missing.setdefault(NOT_RUN_WHY.get(tuple(name.split("/")), WAITING), []).append(f"{name} {algo}")
+                    why = NOT_RUN_WHY.get(tuple(name.split("/")), WAITING)
+                    missing.setdefault(why.format(progress=history_progress(name.partition("/")[0])), []).append(
+                        f"{name} {algo}")
         paper = PAPER.get(name)
         ref = (f"{paper['source']}: BC {paper['bc'][0]:.0f}, COIL {paper['coil'][0]:.0f}, "
                f"behaviour {paper['behaviour']:.0f}"
@@ -273,8 +293,12 @@ def write_table(doc: dict, path: Path) -> None:
              f"scored on {EVAL_EPISODES} held-out episodes. Budgets and per-seed scores: paper.json. "
              "DWBC's own Setting-1 numbers are in its paper (arXiv 2207.10050, Table 1) only."]
     if missing:
-        rows += ["", "Not run, and why:", ""] + [f"- {why} ({len(parts)} parts): {', '.join(parts)}"
-                                              for why, parts in missing.items()]
+        def hours(n: int) -> str:  # what the waiting parts cost at PART_MINUTES each
+            return f"; at {PART_MINUTES[0]} to {PART_MINUTES[1]} minutes of one core a part, " \
+                   f"{n * PART_MINUTES[0] / 60:.0f} to {n * PART_MINUTES[1] / 60:.0f} core-hours"
+        rows += ["", "Not run, and why:", ""] + [
+            f"- {why} ({len(parts)} parts{hours(len(parts)) if why in (WAITING, FEWER_SEEDS) else ''}): {', '.join(parts)}"
+            for why, parts in missing.items()]
     variants = [(name, f"{variant} / {algo}", r) for name, row in sorted(doc["corpora"].items())
                 for variant, parts in sorted(row.get("variants", {}).items()) for algo, r in parts.items()]
     if variants:

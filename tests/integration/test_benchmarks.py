@@ -169,6 +169,10 @@ def test_paper_bench_quick_resumes(tmp_path):
     # Every row the tables call for is there, run or not, and the ones not run say why.
     assert "| walker2d/final | not built | not built | not run |" in table
     assert "walker2d_history` goes on (4 parts): walker2d/final bc, walker2d/final bc_topk" in table
+    assert "of its 1,000,000 env steps; `python benchmarks/learners.py walker2d_history`" in table  # its committed state
+    # The quick run's single seed is short of the 5 called for; the waiting parts' cost is said.
+    assert "- run on fewer than the 5 seeds called for" in table and "hopper/final bc" in table
+    assert "- waiting for CPU time (" in table and " core-hours): " in table
     (tmp_path / "paper.md").unlink()
     proc = subprocess.run(command[:2] + ["--table", "--out", out], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and (tmp_path / "paper.md").read_text() == table, proc.stderr
