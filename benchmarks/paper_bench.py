@@ -14,8 +14,8 @@ Budgets (``budget``) follow the papers where they say: COIL's curriculum per
 dataset (N, alpha, L, lr, pre-training of the COIL code's spec for the D4RL
 dataset of that kind: ``final`` is a learning history, so it takes the
 medium-replay spec, as ``medium_replay`` does; ant has no COIL spec and takes walker2d's), BC 100k
-gradient steps (the COIL code's BC baseline), DWBC ``--dwbc-steps`` (the
-code's 5e5 by default; less is allowed and recorded), BCND 5 members x 2
+gradient steps (the COIL code's BC baseline), DWBC ``--dwbc-steps`` (1e5,
+as every recorded part ran; the code's is 5e5), BCND 5 members x 2
 iterations. Each final policy is scored on 10 held-out episodes (seeds 5000..)
 of up to 1000 steps, D4RL-normalized, beside the behaviour in the data.
 
@@ -26,12 +26,13 @@ run, so the benchmark resumes where it was stopped: run it again with the
 same arguments. ``paper.md`` is the table, with the papers' numbers beside.
 
     python benchmarks/paper_bench.py [--tasks hopper ...] [--corpora final ...] [--algos coil ...]
-                                     [--seeds 5] [--jobs 1] [--dwbc-steps 500000] [--quick]
+                                     [--seeds 5] [--jobs 1] [--dwbc-steps 100000] [--quick]
 
 A variant (``--variant NAME --config '{"d_update_every": 100}'``) trains the
 algorithms with those options over their budget and is recorded apart, under
 the corpus's ``variants`` (and paper.md's second table), so the main table
-keeps the defaults: that is how the evidence for a default is kept.
+keeps the defaults: that is how the evidence for a default is kept. It runs at
+its defaults' budget, or is refused: a variant's other steps go in --config.
 """
 
 from __future__ import annotations
@@ -153,6 +154,13 @@ def budget(task: str, corpus: str, algo: str, dwbc_steps: int, quick: bool) -> d
     return {"bc": {"steps": 100_000}, "bc_expert": {"steps": 100_000},
             "bc_topk": {"steps": 100_000, "top_percent": 10.0}, "dwbc": {"steps": dwbc_steps},
             "bcnd": {"members": 5, "iterations": 2, "steps_per_iteration": 20_000}}[algo]
+
+
+def defaults_budget_matches(defaults: dict, base: dict, options: dict) -> bool:
+    """Whether a variant with ``options`` over ``base`` differs from the recorded defaults'
+    part only in those options."""
+    recorded = {k: v for k, v in defaults["config"].items() if k not in options}
+    return recorded == {k: v for k, v in base.items() if k not in options}
 
 
 def behaviour(task, ds: Dataset) -> dict:
@@ -317,7 +325,8 @@ def main(argv=None) -> int:
     ap.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--jobs", type=int, default=1, help="parts trained in parallel (one torch thread each)")
-    ap.add_argument("--dwbc-steps", type=int, default=500_000, help="DWBC's gradient steps (the code's 5e5)")
+    ap.add_argument("--dwbc-steps", type=int, default=100_000,
+                    help="DWBC's gradient steps (every recorded part's 1e5; the code's is 5e5)")
     ap.add_argument("--corpora-dir", type=Path, default=REPO / "out" / "corpora", help="where make corpora wrote them")
     ap.add_argument("--out", type=Path, default=RESULTS / "paper.json")
     ap.add_argument("--quick", action="store_true", help="tiny budgets, one seed, two episodes (what the tests run)")
@@ -361,8 +370,13 @@ def main(argv=None) -> int:
                 if done and done["seeds"] == seeds and not args.force:
                     skipped += 1
                     continue
+                base = budget(task_name, corpus, algo, args.dwbc_steps, args.quick)
+                defaults = row["algorithms"].get(algo)
+                if args.variant and defaults and not defaults_budget_matches(defaults, base, args.config):
+                    ap.error(f"{name} {algo}: the defaults' part ran on {defaults['config']}, this variant's budget is "
+                             f"{base}: a variant is compared at the same budget (or name the budget in --config)")
                 parts.append({**about, "key": name, "task": task_name, "algo": algo, "seeds": seeds, "episodes": episodes,
-                              "config": {**budget(task_name, corpus, algo, args.dwbc_steps, args.quick), **args.config},
+                              "config": {**base, **args.config},
                               "options": args.config, "device": args.device,
                               "dataset": str(path), "out": str(work / f"{task_name}_{corpus}_{algo}_{{seed}}.safetensors")})
     print(f"paper_bench: {len(parts)} part(s) to run, {skipped} done before", file=sys.stderr, flush=True)

@@ -186,6 +186,12 @@ def test_paper_bench_quick_resumes(tmp_path):
     assert er["algorithms"]["dwbc"] == before and list(er["variants"]) == ["d_every_1"]
     assert er["variants"]["d_every_1"]["dwbc"]["config"]["d_update_every"] == 1
     assert "d_every_1 / dwbc" in (tmp_path / "paper.md").read_text()
+    # A variant at another budget than its defaults' part is refused before anything trains.
+    proc = subprocess.run([sys.executable, REPO / "benchmarks" / "paper_bench.py", "--tasks", "hopper", "--corpora",
+                           "expert_random_4", "--corpora-dir", corpora, "--out", out, "--algos", "dwbc",
+                           "--variant", "d_every_5", "--config", '{"d_update_every": 5}'],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "the defaults' part ran on {'steps': 100}" in proc.stderr, proc.stderr
 
 
 def test_camera_pipeline_quick(tmp_path):
