@@ -6,8 +6,8 @@ the labelled expert weighs about 0.94, an unlabelled sample with d near 0.9
 weighs up to 9, so misjudged unlabelled samples could outweigh the labelled
 set. Whether they do is a question of data, answered here: for each DWBC
 checkpoint, over every transition of its dataset, d under the final policy's
-log pi, and the weight the method gives it (``learn.dwbc.bc_weights`` with the
-checkpoint's own options), grouped into the labelled set and the unlabelled
+log pi, and the weight the method gives it (``learn.dwbc.policy_weights`` with the
+checkpoint's own options: its cap and floor too), grouped into the labelled set and the unlabelled
 episodes by their ``source`` (the episode marker: for the paper corpora, the
 expert snapshot or ``random``). Beside them, how well the policy fits each
 group (its deterministic action's squared error and log pi, in unit actions).
@@ -33,7 +33,7 @@ import torch
 from common import RESULTS, update_results
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
-from oil_nodes.learn.dwbc import Discriminator, bc_weights
+from oil_nodes.learn.dwbc import Config, Discriminator, policy_weights, unlabelled_d
 
 LABELLED = "labelled expert (D_e)"
 
@@ -51,7 +51,7 @@ def groups_of(dataset: Dataset) -> dict[str, np.ndarray]:
 def weights_by_source(dataset: Dataset, checkpoint: Checkpoint) -> dict[str, dict]:
     """Per group: transitions, mean d, the share of d >= 0.5, mean weight, the group's share
     of all unlabelled weight (D_o rows only), and the policy's fit there."""
-    c = checkpoint.meta["config"]
+    c = Config.from_dict(checkpoint.meta["config"])
     discriminator = Discriminator(**checkpoint.meta["discriminator_config"])
     discriminator.load_state_dict(checkpoint.discriminator_tensors())
     discriminator.eval()
@@ -59,17 +59,19 @@ def weights_by_source(dataset: Dataset, checkpoint: Checkpoint) -> dict[str, dic
     obs = torch.as_tensor(checkpoint.normalizer.normalize(np.asarray(dataset.observations)), dtype=torch.float32)
     act = torch.as_tensor(checkpoint.scaler.to_unit(np.asarray(dataset.actions)), dtype=torch.float32)
     log_pi = policy.log_prob_per_dim(obs, act)
-    d = discriminator(obs, act, log_pi)
-    w_e, w_o = bc_weights(d, d, c["alpha"], c["eta"], c["weights"], c["zero_low_d"])
+    d_e = discriminator(obs, act, log_pi)
+    d_o = unlabelled_d(d_e, c)
+    w_e, w_o = policy_weights(d_e, d_o, c)
     squared_error = ((policy.act(obs) - act) ** 2).mean(-1)
     log_pi = log_pi.sum(-1)
     groups = groups_of(dataset)
     unlabelled_total = float(sum(w_o[rows].sum() for key, rows in groups.items() if key != LABELLED))
     out = {}
     for key, rows in groups.items():
-        w = (w_e if key == LABELLED else w_o)[rows]
-        out[key] = {"transitions": int(rows.size), "d_mean": round(float(d[rows].mean()), 4),
-                    "d_at_least_half": round(float((d[rows] >= 0.5).float().mean()), 4),
+        d, w = (d_e, w_e) if key == LABELLED else (d_o, w_o)
+        d, w = d[rows], w[rows]
+        out[key] = {"transitions": int(rows.size), "d_mean": round(float(d.mean()), 4),
+                    "d_at_least_half": round(float((d >= 0.5).float().mean()), 4),
                     "weight_mean": round(float(w.mean()), 4),
                     "action_mse": round(float(squared_error[rows].mean()), 5),
                     "log_pi_mean": round(float(log_pi[rows].mean()), 3)}

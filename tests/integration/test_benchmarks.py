@@ -179,13 +179,15 @@ def test_paper_bench_quick_resumes(tmp_path):
     # A variant (other options) is recorded apart and leaves the defaults' table as it was.
     before = er["algorithms"]["dwbc"]
     proc = subprocess.run(command[:6] + ["expert_random_4", "--corpora-dir", corpora, "--out", out, "--algos", "dwbc",
-                                         "--variant", "d_every_1", "--config", '{"d_update_every": 1}'],
+                                         "--variant", "floor_5", "--config", '{"labelled_weight_floor": 5.0}'],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     er = json.loads(out.read_text())["corpora"]["hopper/expert_random_4"]
-    assert er["algorithms"]["dwbc"] == before and list(er["variants"]) == ["d_every_1"]
-    assert er["variants"]["d_every_1"]["dwbc"]["config"]["d_update_every"] == 1
-    assert "d_every_1 / dwbc" in (tmp_path / "paper.md").read_text()
+    assert er["algorithms"]["dwbc"] == before and list(er["variants"]) == ["floor_5"]
+    floored = er["variants"]["floor_5"]["dwbc"]
+    assert floored["config"]["labelled_weight_floor"] == 5.0
+    assert floored["per_seed"][0]["weights_by_source"]["labelled expert (D_e)"]["weight_mean"] >= 5.0  # as trained
+    assert "floor_5 / dwbc" in (tmp_path / "paper.md").read_text()
     # A variant at another budget than its defaults' part is refused before anything trains.
     proc = subprocess.run([sys.executable, REPO / "benchmarks" / "paper_bench.py", "--tasks", "hopper", "--corpora",
                            "expert_random_4", "--corpora-dir", corpora, "--out", out, "--algos", "dwbc",

@@ -100,7 +100,18 @@ expert_random_4 / expert_medium_4 (59.6 / 84.7 against 50.3 / 56.3; 3 seeds
 each), with d as right there (0.10 on the random or medium episodes). On
 hopper expert_medium_7 BC-expert wins (98.3 against 73.3), though the same 7
 labelled episodes give it 66.5 on expert_random_7; DWBC's weakest seed scores
-like the 3 labelled episodes that fall."""
+like the 3 labelled episodes that fall.
+
+The fixes for that spread (hopper expert_random_4, 1e5 steps, 5 seeds, paper.json's
+variants; the target: no seed under 80 % of the best, a mean at least dwbc's and
+BC-expert's 2879) did not meet it, so none is a default or has a name of its own:
+unlabelled_weight_cap 1.0 scored 2242 +- 852 (weakest seed 35 % of the best),
+labelled_weight_floor 9.0 2233 +- 385 (58 %: half the defaults' spread, the same
+mean), d_update_every 100 2088 +- 796 (29 %), the defaults 2235 +- 820 (40 %).
+Under the cap and the floor d stays right (0.89-0.90 on D_e, 0.10 on random
+transitions, 0.62-0.72 on the unlabelled experts) and 99 % of D_o's weight falls on
+the unlabelled experts. d_clip_on unlabelled, and the fixes on walker2d
+expert_random_4 and hopper expert_medium_7, are not run yet."""
 
 
 @dataclass
@@ -224,6 +235,23 @@ def bc_weights(d_e: Tensor, d_o: Tensor, alpha: float, eta: float, form: str = "
     return alpha - 1.0 - eta / (d_e * (1.0 - d_e)), 1.0 / (1.0 - d_o) - 1.0
 
 
+def unlabelled_d(d_o: Tensor, c: Config) -> Tensor:
+    """D_o's d as the losses see it: clipped here when ``d_clip_on`` is ``unlabelled`` (the
+    discriminator then leaves D_e's unclipped)."""
+    return d_o.clamp(*c.d_clip) if c.d_clip_on == "unlabelled" else d_o
+
+
+def policy_weights(d_e: Tensor, d_o: Tensor, c: Config) -> tuple[Tensor, Tensor]:
+    """The weights the policy's loss takes: ``bc_weights`` under ``c``, then its unlabelled
+    cap and labelled floor where set (``d_o`` from ``unlabelled_d``)."""
+    w_e, w_o = bc_weights(d_e, d_o, c.alpha, c.eta, c.weights, c.zero_low_d)
+    if c.unlabelled_weight_cap is not None:
+        w_o = w_o.clamp(max=c.unlabelled_weight_cap)
+    if c.labelled_weight_floor is not None:
+        w_e = w_e.clamp(min=c.labelled_weight_floor)
+    return w_e, w_o
+
+
 def policy_loss(log_pi_e: Tensor, log_pi_o: Tensor, w_e: Tensor, w_o: Tensor) -> Tensor:
     """L_pi = E_{D_e}[-log pi . w_e] + E_{D_o}[-log pi . w_o] (log pi summed over dims;
     expectations over the last dimension)."""
@@ -277,9 +305,7 @@ class DWBC(AlgorithmBase):
         update_d = (self.state["step"] + 1) % c.d_update_every == 0  # code: total_it % 100 == 0, counted from 1
         with torch.set_grad_enabled(update_d):
             d = self.discriminators.module(s, a, log_pi)  # log pi enters detached
-        d_e, d_o = d[:, :B], d[:, B:]
-        if c.d_clip_on == "unlabelled":
-            d_o = d_o.clamp(*c.d_clip)
+        d_e, d_o = d[:, :B], unlabelled_d(d[:, B:], c)
         losses: dict[str, Tensor] = {}
         if update_d:
             d_loss = discriminator_loss(d_e, d_o, c.eta, c.pu)
@@ -289,11 +315,7 @@ class DWBC(AlgorithmBase):
             d_loss.sum().backward()  # seeds are independent: the sum gives each its own gradient
             self.discriminator_optimizer.step()
             losses["discriminator"] = d_loss.detach()
-        w_e, w_o = bc_weights(d_e, d_o, c.alpha, c.eta, c.weights, c.zero_low_d)
-        if c.unlabelled_weight_cap is not None:
-            w_o = w_o.clamp(max=c.unlabelled_weight_cap)
-        if c.labelled_weight_floor is not None:
-            w_e = w_e.clamp(min=c.labelled_weight_floor)
+        w_e, w_o = policy_weights(d_e, d_o, c)
         lp = log_pi.sum(-1)
         p_loss = policy_loss(lp[:, :B], lp[:, B:], w_e, w_o)
         self.policy_optimizer.zero_grad()
