@@ -81,6 +81,10 @@ NOT_RUN_WHY = {
     ("ant", "final"): "the ant's recording learner (`benchmarks/learners.py ant_history`) has not been run",
 }
 
+PART_MINUTES = (20, 90)  # one part's 5 seeds on one core of the 2-core machine these ran on (train_s in paper.json)
+WAITING = "waiting for CPU time"
+FEWER_SEEDS = "run on fewer than the 5 seeds called for, the rest waiting for CPU time"
+
 
 def history_progress(task: str) -> str:
     """'at N of its M env steps', from the recording learner's committed state."""
@@ -91,9 +95,7 @@ def history_progress(task: str) -> str:
     except (OSError, KeyError, ValueError):
         return "(no resume state found)"
     return f"at {steps:,} of its {budget:,} env steps"
-PART_MINUTES = (20, 90)  # one part's 5 seeds on one core of the 2-core machine these ran on (train_s in paper.json)
-WAITING = "waiting for CPU time"
-FEWER_SEEDS = "run on fewer than the 5 seeds called for, the rest waiting for CPU time"
+
 
 # The COIL code's specs (N = bc_traj_limit, alpha = 1 - filter_tau, L, lr, pre-training steps):
 # rd/md/mr/me are D4RL's random / medium / medium-replay / medium-expert.
