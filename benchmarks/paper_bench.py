@@ -350,7 +350,6 @@ def main(argv=None) -> int:
     seeds = [0] if args.quick else list(range(args.seeds))
     episodes = 2 if args.quick else EVAL_EPISODES
     doc = json.loads(args.out.read_text()) if args.out.is_file() else {"benchmark": "paper", "corpora": {}}
-    work = Path(tempfile.mkdtemp(prefix="oil_paper_bench_"))
     parts, skipped = [], 0
     for task_name in args.tasks:
         task = make_task(task_name)
@@ -380,8 +379,12 @@ def main(argv=None) -> int:
                 parts.append({**about, "key": name, "task": task_name, "algo": algo, "seeds": seeds, "episodes": episodes,
                               "config": {**base, **args.config},
                               "options": args.config, "device": args.device,
-                              "dataset": str(path), "out": str(work / f"{task_name}_{corpus}_{algo}_{{seed}}.safetensors")})
+                              "dataset": str(path), "out": f"{task_name}_{corpus}_{algo}_{{seed}}.safetensors"})
     print(f"paper_bench: {len(parts)} part(s) to run, {skipped} done before", file=sys.stderr, flush=True)
+    # The trained checkpoints stay there (a few MB a part), for dwbc_weights.py and the like.
+    work = Path(tempfile.mkdtemp(prefix="oil_paper_bench_")) if parts else None
+    for p in parts:
+        p["out"] = str(work / p["out"])
     t0 = time.monotonic()
     # --jobs 1 trains in a worker process too (it dies with this run: die_with_parent).
     with connect(args.cluster if parts else "local", max(1, args.jobs), initializer=die_with_parent,
@@ -407,7 +410,8 @@ def main(argv=None) -> int:
                   f"{r['return_std']:.1f} (normalized {r['normalized_mean']:.1f}), {r['train_s']:.0f} s",
                   file=sys.stderr, flush=True)
     print(json.dumps({"benchmark": "paper", "parts_run": len(parts), "parts_skipped": skipped,
-                      "wall_s": round(time.monotonic() - t0, 1), "out": str(args.out)}))
+                      "wall_s": round(time.monotonic() - t0, 1), "out": str(args.out),
+                      **({"checkpoints": str(work)} if parts else {})}))
     return 0
 
 

@@ -1,8 +1,10 @@
 """The benchmarks run (quick mode) and print the figures they promise."""
 
 import json
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -142,6 +144,9 @@ def test_paper_bench_quick_resumes(tmp_path):
         assert proc.returncode == 0, proc.stdout + proc.stderr
         runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
     assert (runs[0]["parts_run"], runs[1]["parts_run"], runs[1]["parts_skipped"]) == (8, 0, 8)
+    checkpoints = Path(runs[0]["checkpoints"])  # kept for dwbc_weights.py and the like
+    assert len(list(checkpoints.glob("hopper_*.safetensors"))) == 8 and "checkpoints" not in runs[1]
+    shutil.rmtree(checkpoints)
     doc = json.loads(out.read_text())
     final, er = doc["corpora"]["hopper/final"], doc["corpora"]["hopper/expert_random_4"]
     assert set(final["algorithms"]) == {"bc", "bc_topk", "coil", "bcnd"}
@@ -182,6 +187,7 @@ def test_paper_bench_quick_resumes(tmp_path):
                                          "--variant", "floor_5", "--config", '{"labelled_weight_floor": 5.0}'],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+    shutil.rmtree(json.loads(proc.stdout.strip().splitlines()[-1])["checkpoints"])
     er = json.loads(out.read_text())["corpora"]["hopper/expert_random_4"]
     assert er["algorithms"]["dwbc"] == before and list(er["variants"]) == ["floor_5"]
     floored = er["variants"]["floor_5"]["dwbc"]
