@@ -288,8 +288,9 @@ def write_table(doc: dict, path: Path) -> None:
                 cells.append("not run" if algo in called_for else "")
                 if algo in called_for:
                     why = NOT_RUN_WHY.get(tuple(name.split("/")), WAITING)
-                    missing.setdefault(why.format(progress=history_progress(name.partition("/")[0])), []).append(
-                        f"{name} {algo}")
+                    if "{progress}" in why:  # the learner's state is read only where a reason names it
+                        why = why.format(progress=history_progress(name.partition("/")[0]))
+                    missing.setdefault(why, []).append(f"{name} {algo}")
         paper = PAPER.get(name)
         ref = (f"{paper['source']}: BC {paper['bc'][0]:.0f}, COIL {paper['coil'][0]:.0f}, "
                f"behaviour {paper['behaviour']:.0f}"
