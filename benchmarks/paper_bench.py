@@ -191,10 +191,16 @@ def run_part(part: dict) -> dict:
     """Train one part's seeds (batched) and score each seed's policy in closed loop (a worker process)."""
     t0 = time.perf_counter()
     curves: list[list[dict]] = [[] for _ in part["seeds"]]
+    said = [t0]  # when a progress line last went out
 
     def progress(p: dict) -> None:  # each seed's losses at every log (DWBC: d and the weights' means)
         for curve, losses in zip(curves, p.get("member_losses", [p["losses"]])):
             curve.append({"step": p["step"], **{k: round(v, 5) for k, v in losses.items()}})
+        if time.perf_counter() - said[0] >= part["progress_every_s"]:  # a part may train for an hour
+            said[0] = time.perf_counter()
+            of = f" of {p['total_steps']:,}" if p["total_steps"] else ""
+            print(f"    {part['key']} {part['algo']} seeds {part['seeds']}: step {p['step']:,}{of} ({p['stage']}), "
+                  f"{p['elapsed_s'] / 60:.1f} min", file=sys.stderr, flush=True)
 
     out = train(part["dataset"], part["algo"], part["out"], part["config"], seeds=part["seeds"], progress=progress,
                 device=part.get("device", "cpu"))
@@ -339,6 +345,8 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu", help="training device (cuda: each part asks its cluster for a GPU)")
     ap.add_argument("--cluster", help=CLUSTER_HELP)
     ap.add_argument("--table", action="store_true", help="rewrite the table (paper.md) from --out only")
+    ap.add_argument("--progress-every", type=float, default=300.0,
+                    help="seconds between a training part's progress lines on stderr")
     ap.add_argument("--seeds-per-task", type=int, default=0,
                     help="split each part's seeds into tasks of this many (0: one batched task per part); on a "
                          "cluster, 1 lets one part's seeds train on as many nodes")
@@ -379,7 +387,7 @@ def main(argv=None) -> int:
                              f"{base}: a variant is compared at the same budget (or name the budget in --config)")
                 parts.append({**about, "key": name, "task": task_name, "algo": algo, "seeds": seeds, "episodes": episodes,
                               "config": {**base, **args.config},
-                              "options": args.config, "device": args.device,
+                              "options": args.config, "device": args.device, "progress_every_s": args.progress_every,
                               "dataset": str(path), "out": f"{task_name}_{corpus}_{algo}_{{seed}}.safetensors"})
     print(f"paper_bench: {len(parts)} part(s) to run, {skipped} done before", file=sys.stderr, flush=True)
     # The trained checkpoints stay there (a few MB a part), for dwbc_weights.py and the like.

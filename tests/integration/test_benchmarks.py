@@ -137,11 +137,13 @@ def test_paper_bench_quick_resumes(tmp_path):
         ingest([corpora / f"hopper_{corpus}_mcap"], config_path("hopper"), corpora / f"hopper_{corpus}.oilds")
     out = tmp_path / "paper.json"
     command = [sys.executable, REPO / "benchmarks" / "paper_bench.py", "--quick", "--tasks", "hopper", "--corpora",
-               "final", "expert_random_4", "--corpora-dir", corpora, "--out", out]
+               "final", "expert_random_4", "--corpora-dir", corpora, "--out", out, "--progress-every", "0"]
     runs = []
     for _ in range(2):
         proc = subprocess.run(command, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stdout + proc.stderr
+        # a part's progress while it trains (the second run has nothing to train)
+        assert ("    hopper/expert_random_4 dwbc seeds [0]: step " in proc.stderr) == (not runs), proc.stderr
         runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
     assert (runs[0]["parts_run"], runs[1]["parts_run"], runs[1]["parts_skipped"]) == (8, 0, 8)
     checkpoints = Path(runs[0]["checkpoints"])  # kept for dwbc_weights.py and the like
