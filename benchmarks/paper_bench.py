@@ -76,8 +76,6 @@ NOT_RUN_WHY = {
                            "{progress}; `python benchmarks/learners.py walker2d_history` goes on",
     ("halfcheetah", "final"): "the recorded history is short of its target (mean within 25 % of the poster's 7122) "
                               "{progress}; `python benchmarks/learners.py halfcheetah_history` goes on",
-    ("walker2d", "medium_replay"): "the recorded history has not yet reached the medium snapshot's return in a "
-                                   "50-episode mean {progress}, so it has no medium-replay part",
     ("ant", "final"): "the ant's recording learner (`benchmarks/learners.py ant_history`) has not been run",
 }
 
