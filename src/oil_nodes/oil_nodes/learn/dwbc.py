@@ -110,7 +110,7 @@ labelled_weight_floor 9.0 2233 +- 385 (58 %: half the defaults' spread, the same
 mean), d_update_every 100 2088 +- 796 (29 %), the defaults 2235 +- 820 (40 %).
 Under the cap and the floor d stays right (0.89-0.90 on D_e, 0.10 on random
 transitions, 0.62-0.72 on the unlabelled experts) and 99 % of D_o's weight falls on
-the unlabelled experts. d_clip_on unlabelled collapses it: 6 +- 6 on every seed. D_e's
+the unlabelled experts. d_clip_on unlabelled wrecks the policy: 6 +- 6 (seeds -1 to 16). D_e's
 d, free of the clip, runs to 1.0, so its weight alpha - eta / (d (1 - d)) falls to
 -4.9e5 and the policy is driven away from the labelled actions (log pi on D_e
 -2.7e6). The clip on D_e is what keeps the released weights sane. The fixes on
