@@ -23,7 +23,9 @@ A run is a list of parts, one per (task, corpus, algorithm), all seeds of a
 part trained as one batched model. Every finished part is written to
 ``--out`` (``benchmarks/results/paper.json``) at once and skipped by the next
 run, so the benchmark resumes where it was stopped: run it again with the
-same arguments. ``paper.md`` is the table, with the papers' numbers beside.
+same arguments. A part recorded on fewer seeds at the same budget and on the
+same dataset (``--seeds 3`` before, ``--seeds 5`` now) trains only the missing
+seeds and keeps the others. ``paper.md`` is the table, with the papers' numbers beside.
 
     python benchmarks/paper_bench.py [--tasks hopper ...] [--corpora final ...] [--algos coil ...]
                                      [--seeds 5] [--jobs 1] [--dwbc-steps 100000] [--quick]
@@ -230,6 +232,16 @@ def summary(part: dict, per_seed: list[dict], train_s: float) -> dict:
             "train_s": round(train_s, 1), "eval_episodes": part["episodes"]}
 
 
+def topped_up(done: dict | None, seeds: list[int], config: dict, sha256: str) -> list[dict]:
+    """The seeds of a recorded part that a run over more seeds keeps (their per-seed records):
+    those of a part at the same budget on the same dataset whose seeds begin ``seeds``. A seed
+    trains alike alone or in any batch (see ``split``), so only the missing seeds train."""
+    if not done or done.get("dataset_sha256") != sha256 or done["config"] != config:
+        return []
+    n = len(done["seeds"])
+    return done["per_seed"] if n < len(seeds) and done["seeds"] == seeds[:n] else []
+
+
 def split(part: dict, seeds_per_task: int) -> list[dict]:
     """A part as tasks of at most ``seeds_per_task`` seeds each (0: one task); each seed trains as
     it would in the whole batch (oil_nodes.train), so the merged part is the batched one's."""
@@ -330,7 +342,7 @@ def main(argv=None) -> int:
     ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     ap.add_argument("--corpora", nargs="+", default=list(PLAN), choices=list(PLAN))
     ap.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
-    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--seeds", type=int, help="seeds 0..N-1 of each part (default 5; --quick: 1)")
     ap.add_argument("--jobs", type=int, default=1, help="parts trained in parallel (one torch thread each)")
     ap.add_argument("--dwbc-steps", type=int, default=100_000,
                     help="DWBC's gradient steps (every recorded part's 1e5; the code's is 5e5)")
@@ -354,7 +366,7 @@ def main(argv=None) -> int:
     if args.table:
         write_table(json.loads(args.out.read_text()), args.out.with_suffix(".md"))
         return 0
-    seeds = [0] if args.quick else list(range(args.seeds))
+    seeds = list(range(args.seeds or (1 if args.quick else 5)))
     episodes = 2 if args.quick else EVAL_EPISODES
     doc = json.loads(args.out.read_text()) if args.out.is_file() else {"benchmark": "paper", "corpora": {}}
     parts, skipped = [], 0
@@ -379,11 +391,17 @@ def main(argv=None) -> int:
                     skipped += 1
                     continue
                 base = budget(task_name, corpus, algo, args.dwbc_steps, args.quick)
+                earlier = topped_up(done, seeds, {**base, **args.config}, dataset.sha256) if not args.force else []
                 defaults = row["algorithms"].get(algo)
                 if args.variant and defaults and not defaults_budget_matches(defaults, base, args.config):
                     ap.error(f"{name} {algo}: the defaults' part ran on {defaults['config']}, this variant's budget is "
                              f"{base}: a variant is compared at the same budget (or name the budget in --config)")
-                parts.append({**about, "key": name, "task": task_name, "algo": algo, "seeds": seeds, "episodes": episodes,
+                if earlier:
+                    print(f"  {name} {algo}: seeds {done['seeds']} done before at this budget on this dataset; "
+                          f"training seeds {seeds[len(earlier):]} beside them", file=sys.stderr)
+                parts.append({**about, "key": name, "task": task_name, "algo": algo, "earlier": earlier,
+                              "earlier_train_s": done["train_s"] if earlier else 0.0,
+                              "seeds": seeds[len(earlier):], "episodes": episodes,
                               "config": {**base, **args.config},
                               "options": args.config, "device": args.device, "progress_every_s": args.progress_every,
                               "dataset": str(path), "out": f"{task_name}_{corpus}_{algo}_{{seed}}.safetensors"})
@@ -407,7 +425,8 @@ def main(argv=None) -> int:
             if sum(len(c["seeds"]) for c in chunks[k]) < len(p["seeds"]):
                 continue  # the part's other seeds are still training
             done = sorted(chunks.pop(k), key=lambda c: p["seeds"].index(c["seeds"][0]))
-            r = summary(p, [s for c in done for s in c["per_seed"]], sum(c["train_s"] for c in done))
+            r = summary(p, p["earlier"] + [s for c in done for s in c["per_seed"]],
+                        sum(c["train_s"] for c in done) + p["earlier_train_s"])
             i += 1
             # every finished part at once: a stopped run loses at most the parts running
             record_part(args.out, p["key"], p["behaviour"], p["dataset_sha256"], p["algo"], r,

@@ -196,6 +196,13 @@ def test_paper_bench_quick_resumes(tmp_path):
     assert floored["config"]["labelled_weight_floor"] == 5.0
     assert floored["per_seed"][0]["weights_by_source"]["labelled expert (D_e)"]["weight_mean"] >= 5.0  # as trained
     assert "floor_5 / dwbc" in (tmp_path / "paper.md").read_text()
+    # Asked for more seeds, a part trains only the missing ones and keeps those recorded.
+    proc = subprocess.run(command + ["--algos", "bc_expert", "--seeds", "2"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and "bc_expert: seeds [0] done before" in proc.stderr, proc.stdout + proc.stderr
+    assert "bc_expert seeds [1]: step " in proc.stderr and "seeds [0]: step" not in proc.stderr, proc.stderr
+    shutil.rmtree(json.loads(proc.stdout.strip().splitlines()[-1])["checkpoints"])
+    topped = json.loads(out.read_text())["corpora"]["hopper/expert_random_4"]["algorithms"]["bc_expert"]
+    assert topped["seeds"] == [0, 1] and topped["per_seed"][0] == er["algorithms"]["bc_expert"]["per_seed"][0]
     # A variant at another budget than its defaults' part is refused before anything trains.
     proc = subprocess.run([sys.executable, REPO / "benchmarks" / "paper_bench.py", "--tasks", "hopper", "--corpora",
                            "expert_random_4", "--corpora-dir", corpora, "--out", out, "--algos", "dwbc",
