@@ -24,8 +24,8 @@ part trained as one batched model. Every finished part is written to
 ``--out`` (``benchmarks/results/paper.json``) at once and skipped by the next
 run, so the benchmark resumes where it was stopped: run it again with the
 same arguments. A part recorded on fewer seeds at the same budget and on the
-same dataset (``--seeds 3`` before, ``--seeds 5`` now) trains only the missing
-seeds and keeps the others. ``paper.md`` is the table, with the papers' numbers beside.
+same corpus (``--seeds 3`` before, ``--seeds 5`` now) trains only the missing
+seeds and keeps the others, each seed naming the dataset it read. ``paper.md`` is the table, with the papers' numbers beside.
 
     python benchmarks/paper_bench.py [--tasks hopper ...] [--corpora final ...] [--algos coil ...]
                                      [--seeds 5] [--jobs 1] [--dwbc-steps 100000] [--quick]
@@ -232,14 +232,20 @@ def summary(part: dict, per_seed: list[dict], train_s: float) -> dict:
             "train_s": round(train_s, 1), "eval_episodes": part["episodes"]}
 
 
-def topped_up(done: dict | None, seeds: list[int], config: dict, sha256: str) -> list[dict]:
-    """The seeds of a recorded part that a run over more seeds keeps (their per-seed records):
-    those of a part at the same budget on the same dataset whose seeds begin ``seeds``. A seed
-    trains alike alone or in any batch (see ``split``), so only the missing seeds train."""
-    if not done or done.get("dataset_sha256") != sha256 or done["config"] != config:
+def topped_up(done: dict | None, seeds: list[int], config: dict, recorded: dict, about: dict) -> list[dict]:
+    """The seeds of a recorded part that a run over more seeds keeps (their per-seed records,
+    each naming the dataset it read): those of a part at the same budget whose seeds begin
+    ``seeds``, on the same dataset or on a rebuild of it (``record_part``: the same episodes and
+    returns, floats' last digits apart). A seed trains alike alone or in any batch (see
+    ``split``), so only the missing seeds train."""
+    if not done or done["config"] != config:
+        return []
+    if done.get("dataset_sha256") != about["dataset_sha256"] and recorded.get("behaviour") != about["behaviour"]:
         return []
     n = len(done["seeds"])
-    return done["per_seed"] if n < len(seeds) and done["seeds"] == seeds[:n] else []
+    if n >= len(seeds) or done["seeds"] != seeds[:n]:
+        return []
+    return [{"dataset_sha256": done.get("dataset_sha256"), **s} for s in done["per_seed"]]
 
 
 def split(part: dict, seeds_per_task: int) -> list[dict]:
@@ -391,13 +397,13 @@ def main(argv=None) -> int:
                     skipped += 1
                     continue
                 base = budget(task_name, corpus, algo, args.dwbc_steps, args.quick)
-                earlier = topped_up(done, seeds, {**base, **args.config}, dataset.sha256) if not args.force else []
+                earlier = [] if args.force else topped_up(done, seeds, {**base, **args.config}, row, about)
                 defaults = row["algorithms"].get(algo)
                 if args.variant and defaults and not defaults_budget_matches(defaults, base, args.config):
                     ap.error(f"{name} {algo}: the defaults' part ran on {defaults['config']}, this variant's budget is "
                              f"{base}: a variant is compared at the same budget (or name the budget in --config)")
                 if earlier:
-                    print(f"  {name} {algo}: seeds {done['seeds']} done before at this budget on this dataset; "
+                    print(f"  {name} {algo}: seeds {done['seeds']} done before at this budget on this corpus; "
                           f"training seeds {seeds[len(earlier):]} beside them", file=sys.stderr)
                 parts.append({**about, "key": name, "task": task_name, "algo": algo, "earlier": earlier,
                               "earlier_train_s": done["train_s"] if earlier else 0.0,
@@ -425,7 +431,10 @@ def main(argv=None) -> int:
             if sum(len(c["seeds"]) for c in chunks[k]) < len(p["seeds"]):
                 continue  # the part's other seeds are still training
             done = sorted(chunks.pop(k), key=lambda c: p["seeds"].index(c["seeds"][0]))
-            r = summary(p, p["earlier"] + [s for c in done for s in c["per_seed"]],
+            fresh = [s for c in done for s in c["per_seed"]]
+            if p["earlier"]:  # seeds of two runs: each names the dataset it read
+                fresh = [{"dataset_sha256": p["dataset_sha256"], **s} for s in fresh]
+            r = summary(p, p["earlier"] + fresh,
                         sum(c["train_s"] for c in done) + p["earlier_train_s"])
             i += 1
             # every finished part at once: a stopped run loses at most the parts running

@@ -1,5 +1,6 @@
 """The benchmarks run (quick mode) and print the figures they promise."""
 
+import importlib.util
 import json
 import shutil
 import subprocess
@@ -118,7 +119,7 @@ def test_train_bench_quick(tmp_path):
     assert all(f["ms_per_step"] > 0 and f["cpu_ms_per_step"] > 0 for f in images.values())
 
 
-def test_paper_bench_quick_resumes(tmp_path):
+def test_paper_bench_quick_resumes(tmp_path, monkeypatch):
     """On two tiny hopper corpora written like `make corpora`'s: every planned algorithm runs,
     is scored beside the behaviour and the paper's numbers, and a second run has nothing left;
     a variant's run goes beside the defaults."""
@@ -202,7 +203,20 @@ def test_paper_bench_quick_resumes(tmp_path):
     assert "bc_expert seeds [1]: step " in proc.stderr and "seeds [0]: step" not in proc.stderr, proc.stderr
     shutil.rmtree(json.loads(proc.stdout.strip().splitlines()[-1])["checkpoints"])
     topped = json.loads(out.read_text())["corpora"]["hopper/expert_random_4"]["algorithms"]["bc_expert"]
-    assert topped["seeds"] == [0, 1] and topped["per_seed"][0] == er["algorithms"]["bc_expert"]["per_seed"][0]
+    kept = er["algorithms"]["bc_expert"]
+    assert topped["seeds"] == [0, 1] and topped["per_seed"][0] == {"dataset_sha256": kept["dataset_sha256"],
+                                                                     **kept["per_seed"][0]}
+    assert topped["per_seed"][1]["dataset_sha256"] == er["dataset_sha256"]
+    # A rebuild of the corpus (other sha256, the same episodes and returns) keeps seeds too; another corpus does not.
+    monkeypatch.syspath_prepend(REPO / "benchmarks")  # paper_bench imports its neighbours as a script does
+    spec = importlib.util.spec_from_file_location("paper_bench", REPO / "benchmarks" / "paper_bench.py")
+    paper_bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(paper_bench)
+    rebuilt = {"dataset_sha256": "0" * 64, "behaviour": er["behaviour"]}
+    assert len(paper_bench.topped_up(kept, [0, 1, 2], kept["config"], er, rebuilt)) == 1
+    other = {**rebuilt, "behaviour": {**er["behaviour"], "return_mean": er["behaviour"]["return_mean"] + 1}}
+    assert paper_bench.topped_up(kept, [0, 1, 2], kept["config"], er, other) == []
+    assert paper_bench.topped_up(kept, [0, 1, 2], {**kept["config"], "steps": 7}, er, rebuilt) == []
     # A variant at another budget than its defaults' part is refused before anything trains.
     proc = subprocess.run([sys.executable, REPO / "benchmarks" / "paper_bench.py", "--tasks", "hopper", "--corpora",
                            "expert_random_4", "--corpora-dir", corpora, "--out", out, "--algos", "dwbc",
