@@ -28,7 +28,7 @@ def test_offline_and_live_ingest_agree(tmp_path, ros_domain):
     finally:
         procs.stop(replay, live)
     assert live.returncode == 0, out
-    assert f"{offline.num_episodes} episode(s), {len(offline)} transition(s)" in out
+    assert f"{offline.num_episodes} episode(s), {len(offline)} transition(s)" in out, out
     on = Dataset.load(tmp_path / "live.oilds")
     # Timing tolerance: none. Replay carries the bag's time on /clock and live
     # ingest orders what it hears by publication time, so every sample lands

@@ -75,8 +75,17 @@ def test_seed_k_of_a_batched_image_run_is_the_single_run(dataset, cls, cfg):
         if a is None:
             continue
         assert any("encoder" in k for k in a.state_dict())
+        # The last conv's bias (a constant per keypoint map) cannot move the spatial softmax: its gradient is
+        # zero but for rounding, which Adam scales up to steps of lr. Where the batched kernels round otherwise
+        # than the single ones (AMD EPYC, AVX-512: gradients 1e-9 apart), that bias alone walks apart.
+        last = f"encoder.stacks.0.{len(TINY['encoder_channels'])}.bias"
         for key, v in a.state_dict().items():
-            assert torch.equal(v, b.state_dict()[key]), f"{name}.{key}"
+            if key != last:  # float tolerance, as test_learn's vector case
+                torch.testing.assert_close(v, b.state_dict()[key], rtol=1e-6, atol=1e-7, msg=f"{name}.{key}")
+    rows = torch.arange(8)  # ... and the policies still give the same likelihoods
+    obs, act = batched.data.obs[rows], batched.data.act[rows]
+    a, b = batched.member_module("policy", 1), single.member_module("policy", 0)
+    torch.testing.assert_close(a.log_prob(obs, act), b.log_prob(obs, act), rtol=1e-5, atol=1e-5)
 
 
 def test_bc_learns_from_pixels_what_the_vector_does_not_hold(dataset):
