@@ -237,7 +237,7 @@ def topped_up(done: dict | None, seeds: list[int], config: dict, recorded: dict,
     each naming the dataset it read): those of a part at the same budget whose seeds begin
     ``seeds``, on the same dataset or on a rebuild of it (``record_part``: the same episodes and
     returns, floats' last digits apart). A seed trains alike alone or in any batch (see
-    ``split``), so only the missing seeds train."""
+    ``split``; bit for bit on some CPUs, to rounding on others), so only the missing seeds train."""
     if not done or done["config"] != config:
         return []
     if done.get("dataset_sha256") != about["dataset_sha256"] and recorded.get("behaviour") != about["behaviour"]:
