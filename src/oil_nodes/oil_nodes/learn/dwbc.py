@@ -98,9 +98,9 @@ unlabelled weights was adopted. The same defaults beat both baselines on
 hopper expert_medium_4 (91.6 against BC-expert's 40.4) and walker2d
 expert_random_4 / expert_medium_4 (59.6 / 84.7 against 50.3 / 56.3; 3 seeds
 each), with d as right there (0.10 on the random or medium episodes). On
-hopper expert_medium_7 BC-expert wins (98.3 against 73.3), though the same 7
-labelled episodes give it 66.5 on expert_random_7; DWBC's weakest seed scores
-like the 3 labelled episodes that fall.
+hopper expert_medium_7 BC-expert wins (86.2 against 82.5, 5 seeds), though the
+same 7 labelled episodes give it 66.5 on expert_random_7; the weakest seed of
+each scores like the 3 labelled episodes that fall.
 
 The fixes for that spread (hopper expert_random_4, 1e5 steps, 5 seeds, paper.json's
 variants; the target: no seed under 80 % of the best, a mean at least dwbc's and
