@@ -113,8 +113,11 @@ transitions, 0.62-0.72 on the unlabelled experts) and 99 % of D_o's weight falls
 the unlabelled experts. d_clip_on unlabelled wrecks the policy: 6 +- 6 (seeds -1 to 16). D_e's
 d, free of the clip, runs to 1.0, so its weight alpha - eta / (d (1 - d)) falls to
 -4.9e5 and the policy is driven away from the labelled actions (log pi on D_e
--2.7e6). The clip on D_e is what keeps the released weights sane. The fixes on
-walker2d expert_random_4 and hopper expert_medium_7 are not run yet."""
+-2.7e6). The clip on D_e is what keeps the released weights sane. On hopper
+expert_medium_7 the floor of 9 scored 2597 +- 651 (80.4; weakest seed 49 % of the
+best) against the defaults' 2666 +- 586 (82.5) and BC-expert's 2785 +- 778 (86.2),
+d as right as under the defaults (0.90 on D_e, 0.10 on the medium episodes). The
+other fixes there, and all four on walker2d expert_random_4, are not run yet."""
 
 
 @dataclass
