@@ -240,7 +240,10 @@ def topped_up(done: dict | None, seeds: list[int], config: dict, recorded: dict,
     ``split``; bit for bit on some CPUs, to rounding on others), so only the missing seeds train."""
     if not done or done["config"] != config:
         return []
-    if done.get("dataset_sha256") != about["dataset_sha256"] and recorded.get("behaviour") != about["behaviour"]:
+    sha = done.get("dataset_sha256")
+    # the row's behaviour is that of its latest part's dataset: it stands for this part's only if that is this one's
+    rebuilt = recorded.get("dataset_sha256") == sha and recorded.get("behaviour") == about["behaviour"]
+    if sha != about["dataset_sha256"] and not rebuilt:
         return []
     n = len(done["seeds"])
     if n >= len(seeds) or done["seeds"] != seeds[:n]:

@@ -217,6 +217,8 @@ def test_paper_bench_quick_resumes(tmp_path, monkeypatch):
     other = {**rebuilt, "behaviour": {**er["behaviour"], "return_mean": er["behaviour"]["return_mean"] + 1}}
     assert paper_bench.topped_up(kept, [0, 1, 2], kept["config"], er, other) == []
     assert paper_bench.topped_up(kept, [0, 1, 2], {**kept["config"], "steps": 7}, er, rebuilt) == []
+    # The row's behaviour is its latest part's: once another build's part lands, it says nothing of this one's.
+    assert paper_bench.topped_up(kept, [0, 1, 2], kept["config"], {**er, "dataset_sha256": "1" * 64}, rebuilt) == []
     # A variant at another budget than its defaults' part is refused before anything trains.
     proc = subprocess.run([sys.executable, REPO / "benchmarks" / "paper_bench.py", "--tasks", "hopper", "--corpora",
                            "expert_random_4", "--corpora-dir", corpora, "--out", out, "--algos", "dwbc",
