@@ -74,8 +74,6 @@ TABLE_ROWS = {**{(t, c): PLAN[c] for t in TASKS for c in ("final",) + DWBC_SETTI
 # Why a row of TABLE_ROWS is not there, where it is not simply waiting for CPU time.
 # {progress}: where the task's recording learner stands (its committed resume state).
 NOT_RUN_WHY = {
-    ("walker2d", "final"): "the recorded history is short of its target (mean within 25 % of the poster's 2685) "
-                           "{progress}; `python benchmarks/learners.py walker2d_history` goes on",
     ("halfcheetah", "final"): "the recorded history is short of its target (mean within 25 % of the poster's 7122) "
                               "{progress}; `python benchmarks/learners.py halfcheetah_history` goes on",
     ("ant", "final"): "the ant's recording learner (`benchmarks/learners.py ant_history`) has not been run",

@@ -176,8 +176,8 @@ def test_paper_bench_quick_resumes(tmp_path, monkeypatch):
     assert "| hopper/final |" in table and ", 1 seed)" in table  # fewer than 5 seeds: said in the cell
     # Every row the tables call for is there, run or not, and the ones not run say why.
     assert "| walker2d/final | not built | not built | not run |" in table
-    assert "walker2d_history` goes on (4 parts): walker2d/final bc, walker2d/final bc_topk" in table
-    assert "of its 1,000,000 env steps; `python benchmarks/learners.py walker2d_history`" in table  # its committed state
+    assert "halfcheetah_history` goes on (4 parts): halfcheetah/final bc, halfcheetah/final bc_topk" in table
+    assert " env steps; `python benchmarks/learners.py halfcheetah_history`" in table  # its committed state
     # The quick run's single seed is short of the 5 called for; the waiting parts' cost is said.
     assert "- run on fewer than the 5 seeds called for" in table and "hopper/final bc" in table
     assert "- waiting for CPU time (" in table and " core-hours): " in table
