@@ -25,7 +25,8 @@ part trained as one batched model. Every finished part is written to
 run, so the benchmark resumes where it was stopped: run it again with the
 same arguments. A part recorded on fewer seeds at the same budget and on the
 same corpus (``--seeds 3`` before, ``--seeds 5`` now) trains only the missing
-seeds and keeps the others, each seed naming the dataset it read. ``paper.md`` is the table, with the papers' numbers beside.
+seeds and keeps the others, each seed naming the dataset it read. ``paper.md``
+is the table, with the papers' numbers beside.
 
     python benchmarks/paper_bench.py [--tasks hopper ...] [--corpora final ...] [--algos coil ...]
                                      [--seeds 5] [--jobs 1] [--dwbc-steps 100000] [--quick]
