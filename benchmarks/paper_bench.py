@@ -236,7 +236,8 @@ def topped_up(done: dict | None, seeds: list[int], config: dict, recorded: dict,
     each naming the dataset it read): those of a part at the same budget whose seeds begin
     ``seeds``, on the same dataset or on a rebuild of it (``record_part``: the same episodes and
     returns, floats' last digits apart). A seed trains alike alone or in any batch (see
-    ``split``; bit for bit on some CPUs, to rounding on others), so only the missing seeds train."""
+    ``split``; bit for bit for vector observations, to rounding for images on some CPUs), so only the
+    missing seeds train."""
     if not done or done["config"] != config:
         return []
     sha = done.get("dataset_sha256")
@@ -247,7 +248,7 @@ def topped_up(done: dict | None, seeds: list[int], config: dict, recorded: dict,
     n = len(done["seeds"])
     if n >= len(seeds) or done["seeds"] != seeds[:n]:
         return []
-    return [{"dataset_sha256": done.get("dataset_sha256"), **s} for s in done["per_seed"]]
+    return [{"dataset_sha256": sha, **s} for s in done["per_seed"]]
 
 
 def split(part: dict, seeds_per_task: int) -> list[dict]:

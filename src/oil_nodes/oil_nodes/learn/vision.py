@@ -18,7 +18,9 @@ encodes. ``flat_observation`` builds it from a vector and frames (serving).
 
 Batched seeds (``stacked.Stack``) turn each ``nn.Conv2d`` into a
 ``StackedConv2d`` (K convolutions, one per seed, called in turn: each is the
-exact call the single run makes, so seed k matches bit for bit); an
+exact call the single run makes, so seed k matches its single run, bit for bit
+on some CPUs and to rounding on others: on an AMD EPYC with AVX-512 the
+gradients come 1e-9 apart, though forward and loss are equal); an
 ensemble's ``BatchedConv2d`` (BCND's M members) is concatenated to K x M.
 """
 
