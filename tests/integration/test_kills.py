@@ -164,29 +164,37 @@ def test_rank_retries_or_reports_the_candidate_whose_sim_bridge_died(tmp_path, r
     from oil_nodes.sim.tasks import make_task
 
     judge, paths = candidates
+    episodes = 6  # a candidate's evaluation lasts ~0.5 s here: long enough to be killed inside it
     out = tmp_path / "ranking.json"
     rank_log = tmp_path / "rank.log"
     with sim_system(tmp_path, ros_domain, "reacher", level=None) as (node, executor, client, running):
         running["policy_server"] = procs.start("policy_server", {"checkpoint": judge, "use_sim_time": True},
                                                tmp_path / "policy_server.log")
-        job = procs.start("rank", {"dataset": dataset, "judge": judge, "candidates": paths, "evaluate_episodes": 3,
-                                   "first_seed": 40, "output": out, "evaluation_stall_s": 4.0, "bridge_wait_s": 6.0},
-                          rank_log)
+        job = procs.start("rank", {"dataset": dataset, "judge": judge, "candidates": paths,
+                                   "evaluate_episodes": episodes, "first_seed": 40, "output": out,
+                                   "evaluation_stall_s": 4.0, "bridge_wait_s": 6.0}, rank_log)
         running["rank"] = job
-        log = lambda: rank_log.read_text() if rank_log.exists() else ""  # noqa: E731
+
+        def log(path=rank_log):
+            return path.read_text() if path.exists() else ""
 
         def restart(k):
             running["sim_bridge"] = procs.start("sim_bridge", {"task": "reacher", "mode": "lockstep"},
                                                 tmp_path / f"sim_bridge_{k}.log")
 
-        wait_for(lambda: "[1/4]" in log(), 180, job, "the first candidate's evaluation")
-        time.sleep(0.3)  # the second's under way
-        kill(running["sim_bridge"])
+        def kill_once_under_way(bridge_log, what):
+            """SIGKILL once the bridge has ended the next candidate's first episode (its episodes
+            are numbered on from the previous candidate's): a sleep instead let a whole
+            evaluation finish first on a loaded machine."""
+            wait_for(lambda: f"episode {episodes} (" in log(bridge_log), 90, job, what)
+            kill(running["sim_bridge"])
+
+        kill_once_under_way(tmp_path / "sim_bridge.log", "the second candidate's evaluation")
+        assert "[1/4]" in log() and "[2/4]" not in log(), log()
         time.sleep(1.0)
-        restart(1)
-        wait_for(lambda: "[2/4]" in log(), 90, job, "the second candidate, retried")
-        time.sleep(0.3)
-        kill(running["sim_bridge"])
+        restart(1)  # evaluates the second again, from episode 0, then the third
+        kill_once_under_way(tmp_path / "sim_bridge_1.log", "the third candidate's evaluation")
+        assert "[2/4]" in log() and "[3/4]" not in log(), log()
         wait_for(lambda: "[3/4]" in log(), 90, job, "the third candidate given up")
         restart(2)
         assert job.wait(180) == 0, logs(tmp_path)
@@ -205,7 +213,7 @@ def test_rank_retries_or_reports_the_candidate_whose_sim_bridge_died(tmp_path, r
     task = make_task("reacher")
     for i in (0, 1, 3):  # evaluated (the second on its retry) as if nothing had happened
         c = record["candidates"][i]
-        local = evaluate(task, Checkpoint.load(c["checkpoint"]).act, range(40, 43)).normalized_score
+        local = evaluate(task, Checkpoint.load(c["checkpoint"]).act, range(40, 40 + episodes)).normalized_score
         assert "closed_loop_error" not in c and abs(c["closed_loop"] - local) <= 5.0, (c, local)
     assert record["criteria"]  # compared over the three evaluated
 
