@@ -379,6 +379,30 @@ def test_dwbc_discriminator_updates_every_n_steps():
     assert not all(torch.equal(before[k], v) for k, v in weights(algo2.discriminator).items())
 
 
+@pytest.mark.parametrize("cls,cfg", [(bc.BC, {"steps": 6, "hidden": (8,), "batch_size": 16}),
+                                     (dwbc.DWBC, {"steps": 6, "d_update_every": 2, "hidden": (8,), "batch_size": 16})],
+                         ids=["bc", "dwbc"])
+def test_policy_average_is_the_polyak_average_the_checkpoint_holds(cls, cfg):
+    """The checkpoint's policy is avg <- 0.8 avg + 0.2 w after every step, from the initial
+    weights; the training itself (the last step's policy, d) is the plain run's."""
+    ds = synthetic(labelled=2)
+    plain, averaged = cls(ds, cfg, seed=2), cls(ds, {**cfg, "policy_average": 0.8}, seed=2)
+    expected = weights(plain.policy)
+    for step in range(1, cfg["steps"] + 1):
+        plain.run(should_stop=stop_after(plain, step))
+        expected = {k: 0.8 * v + 0.2 * w for (k, v), w in zip(expected.items(), weights(plain.policy).values())}
+    averaged.run()
+    assert_same_weights(plain.policy, averaged.member_module("policy", 0))
+    if cls is dwbc.DWBC:
+        assert_same_weights(plain.discriminator, averaged.discriminator)
+    exported = weights(averaged.member(0).policy)
+    for k, v in expected.items():
+        torch.testing.assert_close(exported[k], v, rtol=1e-5, atol=1e-6, msg=k)
+    assert any(not torch.equal(exported[k], v) for k, v in weights(plain.policy).items())  # not the last step's
+    with pytest.raises(ValueError, match="policy_average must be in"):
+        cls(ds, {**cfg, "policy_average": 1.0})
+
+
 # --------------------------------------------------------------------------
 # BCND.
 
@@ -406,6 +430,7 @@ RESUME_CASES = [
                  "batch_size": 32, "alpha": 0.3, "fixed_std": 1.0}, [3, 11, 21, 30]),  # pretrain, mid-stage, between stages
     (dwbc.DWBC, {"steps": 30, "d_update_every": 7, "hidden": (16,), "batch_size": 32}, [13]),
     (bcnd.BCND, {"members": 2, "iterations": 2, "steps_per_iteration": 8, "hidden": (8,), "batch_size": 16}, [5, 11]),
+    (dwbc.DWBC, {"steps": 20, "d_update_every": 3, "hidden": (16,), "batch_size": 32, "policy_average": 0.9}, [9]),
     # Image observations (a camera beside the vector): the encoder, the random shift's draws, the frame reads
     (bc.BC, {"steps": 12, "hidden": (8,), "batch_size": 8, **IMAGE_OPTIONS}, [5]),
     (coil.COIL, {"num_trajectories": 1, "loops_per_trajectory": 3, "pretrain_steps": 2, "hidden": (8,),
@@ -414,7 +439,8 @@ RESUME_CASES = [
     (bcnd.BCND, {"members": 2, "iterations": 2, "steps_per_iteration": 4, "hidden": (8,), "batch_size": 8,
                  **IMAGE_OPTIONS}, [3, 6]),
 ]
-RESUME_IDS = [c[0].name + ("_images" if "shift_pad" in c[1] else "") for c in RESUME_CASES]
+RESUME_IDS = [c[0].name + ("_images" if "shift_pad" in c[1] else "_average" if "policy_average" in c[1] else "")
+              for c in RESUME_CASES]
 
 
 def case_dataset(cfg, tmp_path):

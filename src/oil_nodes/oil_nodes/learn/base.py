@@ -19,6 +19,7 @@ stopped in a batched run can be resumed alone, or with others
 
 from __future__ import annotations
 
+import copy
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -89,7 +90,7 @@ class Member:
 
     @property
     def policy(self) -> nn.Module:
-        return self.algorithm.member_module("policy", self.k)
+        return self.algorithm.member_policy(self.k)
 
     @property
     def discriminator(self) -> nn.Module | None:
@@ -170,7 +171,7 @@ class AlgorithmBase:
 
     @property
     def policy(self) -> nn.Module:
-        return self.member_module("policy", 0)
+        return self.member_policy(0)
 
     def member(self, k: int) -> Member:
         return Member(self, k)
@@ -178,6 +179,11 @@ class AlgorithmBase:
     def member_module(self, name: str, k: int) -> nn.Module | None:
         stack = self._stacks().get(name)
         return None if stack is None else stack.member(k)
+
+    def member_policy(self, k: int) -> nn.Module:
+        """Seed k's policy as its checkpoint holds it: the weights' moving average where
+        the run keeps one (``policy_average``), else the last step's."""
+        return self.member_module("policy_average" if "policy_average" in self._stacks() else "policy", k)
 
     # -- hooks ---------------------------------------------------------------
     def _make_normalizer(self, dataset: Any) -> Normalizer:
@@ -203,6 +209,21 @@ class AlgorithmBase:
 
     def _adam(self, stack: Stack, lr: float, betas: Sequence[float] = (0.9, 0.999), weight_decay: float = 0.0) -> Adam:
         return Adam(stack.parameters(), self.size, lr, betas, weight_decay)
+
+    @staticmethod
+    def _average(stack: Stack) -> Stack:
+        """A copy of ``stack`` that ``_update_average`` moves towards it (no gradients of its own)."""
+        average = copy.deepcopy(stack)
+        for p in average.parameters():
+            p.requires_grad_(False)
+        return average
+
+    @staticmethod
+    @torch.no_grad()
+    def _update_average(average: Stack, stack: Stack, decay: float) -> None:
+        """Polyak averaging, every member at once: average <- decay average + (1 - decay) weights."""
+        for a, p in zip(average.parameters(), stack.parameters()):
+            a.lerp_(p, 1.0 - decay)
 
     def _record_losses(self, losses: dict[str, Tensor], members: Sequence[int] | None = None) -> None:
         """Per-member losses (tensors [K], or [len(members)] for those members) as floats."""

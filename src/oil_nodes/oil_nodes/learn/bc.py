@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from oil_nodes.learn.base import AlgorithmBase, nll
-from oil_nodes.learn.config import check, check_choice
+from oil_nodes.learn.config import check, check_average, check_choice
 from oil_nodes.learn.data import top_fraction
 from oil_nodes.learn.policy import TanhGaussianPolicy
 from oil_nodes.learn.stacked import Adam, Stack
@@ -48,6 +48,9 @@ class Config(VisionConfig):
     weight_decay: float = 0.0
     hidden: tuple[int, ...] = (256, 256)
     fixed_std: float | None = None  # None: learned std (COIL code's BC baseline)
+    # A moving average of the policy's weights, which the checkpoint then holds (the last step's
+    # wanders: seeds of one run fall in the closed loop or not); its decay, e.g. 0.999 (~1000 steps).
+    policy_average: float | None = None
     log_every: int = 500  # steps between progress callbacks
     deterministic: bool = True  # torch.use_deterministic_algorithms
 
@@ -59,6 +62,7 @@ class Config(VisionConfig):
         check(self.lr > 0, f"bc.lr must be > 0, got {self.lr}")
         check(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), f"bc.hidden: bad layer sizes {self.hidden}")
         check(self.log_every >= 1, f"bc.log_every must be >= 1, got {self.log_every}")
+        check_average("bc.policy_average", self.policy_average)
 
 
 def bc_update(policy: nn.Module, optimizer: Adam, obs_n: Tensor, act_unit: Tensor,
@@ -94,9 +98,10 @@ class BC(AlgorithmBase):
         self.policies = self._stack(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std,
                                                                   encoder=self.encoder), salt=1)
         self.optimizer = self._adam(self.policies, c.lr, c.betas, c.weight_decay)
+        self.policy_average = self._average(self.policies) if c.policy_average is not None else None
 
     def _stacks(self) -> dict[str, Stack]:
-        return {"policy": self.policies}
+        return {"policy": self.policies, **({"policy_average": self.policy_average} if self.policy_average is not None else {})}
 
     def _optimizers(self) -> dict[str, Adam]:
         return {"policy": self.optimizer}
@@ -112,6 +117,8 @@ class BC(AlgorithmBase):
                 break
             obs, act = self.data.sample_members(indices, c.batch_size, self.generators)
             loss = bc_update(self.policies.module, self.optimizer, obs, act)
+            if self.policy_average is not None:
+                self._update_average(self.policy_average, self.policies, c.policy_average)
             for s in self.states:
                 s["step"] += 1
             if st["step"] % c.log_every == 0 or st["step"] == c.steps:

@@ -46,3 +46,8 @@ def check_choice(name: str, value: Any, choices: Iterable[Any]) -> None:
     choices = tuple(choices)
     if value not in choices:
         raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}; got {value!r}")
+
+
+def check_average(name: str, decay: float | None) -> None:
+    """A moving average's decay: None (off) or in (0, 1)."""
+    check(decay is None or 0.0 < decay < 1.0, f"{name} must be in (0, 1) or null, got {decay}")

@@ -61,7 +61,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from oil_nodes.learn.base import AlgorithmBase
-from oil_nodes.learn.config import check, check_choice
+from oil_nodes.learn.config import check, check_average, check_choice
 from oil_nodes.learn.policy import TanhGaussianPolicy
 from oil_nodes.learn.stacked import Adam, Stack
 from oil_nodes.learn.vision import ConvEncoder, VisionConfig
@@ -144,6 +144,9 @@ class Config(VisionConfig):
     logpi_normalize: bool = True  # code: clip to [-20, 10] and rescale to [0, 1]
     hidden: tuple[int, ...] = (256, 256)
     fixed_std: float | None = None
+    # A moving average of the policy's weights, which the checkpoint then holds (the last step's
+    # wanders: seeds of one run fall in the closed loop or not); its decay, e.g. 0.999 (~1000 steps).
+    policy_average: float | None = None
     log_every: int = 500
     deterministic: bool = True
 
@@ -163,6 +166,7 @@ class Config(VisionConfig):
         check(self.d_clip_on == "both" or self.d_clip is not None, "dwbc.d_clip_on unlabelled needs a d_clip")
         check(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), f"dwbc.hidden: bad layer sizes {self.hidden}")
         check(self.log_every >= 1, f"dwbc.log_every must be >= 1, got {self.log_every}")
+        check_average("dwbc.policy_average", self.policy_average)
 
 
 class Discriminator(nn.Module):
@@ -287,9 +291,12 @@ class DWBC(AlgorithmBase):
                                                                 c.logpi_normalize, self.encoder), salt=2)
         self.policy_optimizer = self._adam(self.policies, c.lr, c.betas, c.weight_decay)
         self.discriminator_optimizer = self._adam(self.discriminators, c.d_lr, c.betas)
+        # Averaged weights are only exported: d keeps seeing the trained policy's log pi.
+        self.policy_average = self._average(self.policies) if c.policy_average is not None else None
 
     def _stacks(self) -> dict[str, Stack]:
-        return {"policy": self.policies, "discriminator": self.discriminators}
+        return {"policy": self.policies, "discriminator": self.discriminators,
+                **({"policy_average": self.policy_average} if self.policy_average is not None else {})}
 
     def _optimizers(self) -> dict[str, Adam]:
         return {"policy": self.policy_optimizer, "discriminator": self.discriminator_optimizer}
@@ -327,6 +334,8 @@ class DWBC(AlgorithmBase):
         self.policy_optimizer.zero_grad()
         p_loss.sum().backward()
         self.policy_optimizer.step()
+        if self.policy_average is not None:
+            self._update_average(self.policy_average, self.policies, c.policy_average)
         # The weights' means: how much of the policy's gradient the labelled set carries against
         # the unlabelled one (the code's expert weight falls to about 0.94 once d_e reaches the clip).
         losses.update({"policy": p_loss.detach(), "d_expert": d_e.detach().mean(-1),
@@ -363,7 +372,7 @@ class DWBC(AlgorithmBase):
         """d(s, a, log pi(a|s)) on transitions ``index`` of the dataset, under seed
         k's discriminator, log pi from ``policy`` (default: seed k's; a candidate
         policy with its own ``normalizer`` sees the observations normalised its way)."""
-        policy = self.member_module("policy", k) if policy is None else policy
+        policy = self.member_policy(k) if policy is None else policy
         discriminator = self.member_module("discriminator", k)
         was = policy.training
         policy.eval()
