@@ -48,8 +48,8 @@ class Config(VisionConfig):
     weight_decay: float = 0.0
     hidden: tuple[int, ...] = (256, 256)
     fixed_std: float | None = None  # None: learned std (COIL code's BC baseline)
-    # A moving average of the policy's weights, which the checkpoint then holds (the last step's
-    # wanders: seeds of one run fall in the closed loop or not); its decay, e.g. 0.999 (~1000 steps).
+    # The decay of a moving (Polyak) average of the policy's weights, which the checkpoint then
+    # holds, e.g. 0.9999; None: the last step's weights. Training is the same either way.
     policy_average: float | None = None
     log_every: int = 500  # steps between progress callbacks
     deterministic: bool = True  # torch.use_deterministic_algorithms

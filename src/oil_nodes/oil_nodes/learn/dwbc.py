@@ -144,9 +144,7 @@ class Config(VisionConfig):
     logpi_normalize: bool = True  # code: clip to [-20, 10] and rescale to [0, 1]
     hidden: tuple[int, ...] = (256, 256)
     fixed_std: float | None = None
-    # A moving average of the policy's weights, which the checkpoint then holds (the last step's
-    # wanders: seeds of one run fall in the closed loop or not); its decay, e.g. 0.999 (~1000 steps).
-    policy_average: float | None = None
+    policy_average: float | None = None  # as bc's (d keeps learning against the last step's policy)
     log_every: int = 500
     deterministic: bool = True
 
