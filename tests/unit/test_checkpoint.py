@@ -1,7 +1,9 @@
 """Checkpoints: self-describing, atomic, and never executing code when loaded."""
 
+import dataclasses
 import json
 import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,11 +12,11 @@ from safetensors.torch import save_file
 
 from conftest import CONFIG, REPO
 from oil_nodes.checkpoint import Checkpoint, CheckpointError, save_checkpoint
-from oil_nodes.dataset import Dataset
+from oil_nodes.dataset import ARRAYS, Dataset, write_dataset
 from oil_nodes.ingest import ingest
 from oil_nodes.learn.bc import BC
 from oil_nodes.learn.policy import make_act_fn
-from oil_nodes.train import TrainError, resumable_path, train
+from oil_nodes.train import TrainError, label_warnings, resumable_path, train
 
 
 @pytest.fixture(scope="module")
@@ -104,6 +106,27 @@ def test_validation_comes_first(tmp_path, dataset):
     with pytest.raises(TrainError, match="algorithm 'gail' is not one of"):
         train(dataset.path, "gail", tmp_path / "x.safetensors")
     assert not (tmp_path / "x.safetensors").exists()
+
+
+def test_expert_labelled_episodes_that_failed_are_named_before_training(tmp_path, dataset):
+    """An episode labelled expert that ended terminated with less return than the median of
+    those that ran their time (a locomotion demonstration that fell) is named; one that ended
+    early with more (a task done) is not, and algorithms that ignore the labels hear nothing."""
+    assert label_warnings("dwbc", dataset.path) == []  # the reacher's episodes all run their time
+    experts = sorted((e for e in dataset.episodes if e.label == "expert"), key=lambda e: e.episode_return)
+    arrays = {name: np.asarray(getattr(dataset, name)) for name in ARRAYS}
+
+    def ended(index: int) -> Path:  # the dataset with episode ``index`` marked terminated
+        episodes = [dataclasses.replace(e, outcome="terminated") if e.index == index else e for e in dataset.episodes]
+        return write_dataset(tmp_path / f"ended_{index}.oilds", dataset.spec, arrays, episodes)
+
+    fell = ended(experts[0].index)
+    (warning,) = label_warnings("bc_expert", fell)
+    assert f"dataset {fell}: 1 of {len(experts)} episodes labelled expert ended terminated" in warning
+    assert f"episode(s) {experts[0].index} (return {experts[0].episode_return:.1f} after {experts[0].length} steps)" in warning
+    assert label_warnings("bc", fell) == [] and label_warnings("coil", fell) == []
+    assert label_warnings("dwbc", ended(experts[-1].index)) == []
+    assert label_warnings("dwbc", tmp_path / "missing.oilds") == []  # train() gives that error
 
 
 def test_a_batched_job_writes_one_ordinary_checkpoint_per_seed(tmp_path, dataset):

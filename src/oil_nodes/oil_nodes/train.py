@@ -34,6 +34,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from oil_nodes import learn
@@ -125,6 +126,32 @@ def validate(name: str, dataset: Dataset, config: dict) -> dict:
     if name in NEEDS_UNLABELLED and "unlabelled" not in labels:
         raise TrainError(f"{where}: {name} needs unlabelled episodes besides the expert ones, and has none")
     return full
+
+
+def label_warnings(algorithm: str, dataset_path: str | Path) -> list[str]:
+    """What to tell the user about the expert labels before ``algorithm`` trains on them
+    (nothing is refused; a dataset that does not load gets its error from ``train``):
+    episodes labelled expert that ended terminated with less return than the median of
+    those that ran their time (on a locomotion task, demonstrations that fell). BC-expert
+    and DWBC imitate them like the rest, and a seed may learn the fall."""
+    if algorithm not in NEEDS_EXPERT:
+        return []
+    try:
+        dataset = Dataset.load(dataset_path)
+    except DatasetError:
+        return []
+    experts = [e for e in dataset.episodes if e.label == "expert"]
+    completed = [e.episode_return for e in experts if e.outcome != "terminated"]
+    if not completed:
+        return []
+    median = float(np.median(completed))
+    fell = [e for e in experts if e.outcome == "terminated" and e.episode_return < median]
+    if not fell:
+        return []
+    listed = ", ".join(f"{e.index} (return {e.episode_return:.1f} after {e.length} steps)" for e in fell)
+    return [f"dataset {dataset.path}: {len(fell)} of {len(experts)} episodes labelled expert ended terminated with "
+            f"less return than the median {median:.1f} of those that ran their time: episode(s) {listed}. "
+            f"{algorithm} imitates them like the others; if they failed, label only the demonstrations to repeat"]
 
 
 def train(dataset_path: str | Path, algorithm: str, output: str | Path, config: dict | None = None, seed: int = 0,

@@ -52,7 +52,7 @@ from tqdm import tqdm
 
 from oil_nodes.compute import ComputeError, connect, gpus_for
 from oil_nodes.nodes.runner import run_node
-from oil_nodes.train import TrainError, resumable_path, train, train_remotely
+from oil_nodes.train import TrainError, label_warnings, resumable_path, train, train_remotely
 
 
 def progress_msg(p: dict, run_id: str, algorithm: str, stamp) -> TrainingProgress:
@@ -167,6 +167,7 @@ class Trainer(Node):
             seeds = job["seeds"] or [job["seed"]]
             log.info(f"training {job['algorithm']} on {job['dataset_path']} "
                      f"(seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}, {job['device']})")
+            self.warn_about_labels(job["algorithm"], job["dataset_path"])
             result = self.train(job, lambda p: self.on_progress(p, run_id, job["algorithm"], bar))
             bar.close()
             if result["finished"]:
@@ -187,6 +188,10 @@ class Trainer(Node):
             # A job that ends at once must not take its last progress messages with it.
             self.progress_pub.wait_for_all_acked(Duration(seconds=2))
             self.finished = True
+
+    def warn_about_labels(self, algorithm: str, dataset_path: str) -> None:
+        for warning in label_warnings(algorithm, dataset_path):
+            self.get_logger().warning(warning)
 
     def train(self, job: dict, progress) -> dict:
         """The job here (in this thread), or with ``cluster`` naming Ray, as one task there (a GPU
@@ -216,6 +221,7 @@ class Trainer(Node):
 
         def job():
             try:
+                self.warn_about_labels(goal.algorithm or "coil", goal.dataset_path)
                 outcome["result"] = train(
                     goal.dataset_path, goal.algorithm or "coil", goal.output_path or "policy.safetensors",
                     load_config(goal.config_yaml, ""), resume=goal.resume_from or None, seeds=list(goal.seeds) or None,
