@@ -12,6 +12,7 @@ the weights of an uninterrupted one.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from types import SimpleNamespace
@@ -335,6 +336,20 @@ def test_dwbc_weights_follow_the_formulas():
     # log pi features: clipped to [-20, 10], rescaled to [0, 1].
     f = dwbc.logpi_features(torch.tensor([[-30.0, 10.0, -5.0]]))
     torch.testing.assert_close(f, torch.tensor([[0.0, 1.0, 0.5]]))
+
+
+def test_exclude_failed_leaves_out_the_episodes_that_fell():
+    """BC-expert and DWBC with exclude_failed: the labelled episode that ended terminated with
+    less return than those that ran their time is left out of D_e, the unlabelled ones that fell
+    (against D_o's own median) out of D_o; one ended early with more return stays."""
+    ds = synthetic(n_expert=4, n_random=4, labelled=3, returns=[9, 2, 10, 7, 1, 3, 6, 2])
+    ended = {1: "terminated", 2: "terminated", 4: "terminated", 5: "terminated"}  # 2 scored above D_e's median 9
+    ds.episodes = [dataclasses.replace(e, outcome=ended.get(e.index, e.outcome)) for e in ds.episodes]
+    assert bc.BC(ds, {"variant": "expert"}).episodes == [0, 1, 2]
+    assert bc.BC(ds, {"variant": "expert", "exclude_failed": True}).episodes == [0, 2]
+    both = dwbc.DWBC(ds, {"exclude_failed": True})
+    assert both.expert_episodes == [0, 2] and both.unlabelled_episodes == [3, 6, 7]  # 4 (1) and 5 (3): under D_o's 6
+    assert dwbc.DWBC(ds, {}).unlabelled_episodes == [3, 4, 5, 6, 7]
 
 
 def test_dwbc_discriminator_separates_expert_from_random():

@@ -40,6 +40,7 @@ import torch
 from oil_nodes import learn
 from oil_nodes.checkpoint import Checkpoint, CheckpointError, save_checkpoint
 from oil_nodes.dataset import Dataset, DatasetError
+from oil_nodes.learn.data import failed_episodes
 
 # name -> (algorithm of oil_nodes.learn, the config defaults the name implies)
 ALGORITHMS = {
@@ -128,30 +129,30 @@ def validate(name: str, dataset: Dataset, config: dict) -> dict:
     return full
 
 
-def label_warnings(algorithm: str, dataset_path: str | Path) -> list[str]:
+def label_warnings(algorithm: str, dataset_path: str | Path, config: dict | None = None) -> list[str]:
     """What to tell the user about the expert labels before ``algorithm`` trains on them
     (nothing is refused; a dataset that does not load gets its error from ``train``):
     episodes labelled expert that ended terminated with less return than the median of
     those that ran their time (on a locomotion task, demonstrations that fell). BC-expert
-    and DWBC imitate them like the rest, and a seed may learn the fall."""
-    if algorithm not in NEEDS_EXPERT:
+    and DWBC imitate them like the rest (unless ``exclude_failed``), and a seed may learn the fall."""
+    if algorithm not in NEEDS_EXPERT or (config or {}).get("exclude_failed"):
         return []
     try:
         dataset = Dataset.load(dataset_path)
     except DatasetError:
         return []
-    experts = [e for e in dataset.episodes if e.label == "expert"]
-    completed = [e.episode_return for e in experts if e.outcome != "terminated"]
-    if not completed:
-        return []
-    median = float(np.median(completed))
-    fell = [e for e in experts if e.outcome == "terminated" and e.episode_return < median]
+    episodes = dataset.episodes
+    experts = np.array([i for i, e in enumerate(episodes) if e.label == "expert"], dtype=np.int64)
+    fell = [episodes[i] for i in failed_episodes(np.array([e.episode_return for e in episodes]),
+                                                 np.array([e.outcome == "terminated" for e in episodes]), experts)]
     if not fell:
         return []
+    median = float(np.median([episodes[i].episode_return for i in experts if episodes[i].outcome != "terminated"]))
     listed = ", ".join(f"{e.index} (return {e.episode_return:.1f} after {e.length} steps)" for e in fell)
     return [f"dataset {dataset.path}: {len(fell)} of {len(experts)} episodes labelled expert ended terminated with "
             f"less return than the median {median:.1f} of those that ran their time: episode(s) {listed}. "
-            f"{algorithm} imitates them like the others; if they failed, label only the demonstrations to repeat"]
+            f"{algorithm} imitates them like the others; if they failed, label only the demonstrations to repeat, "
+            f"or leave them out with -p config.exclude_failed:=true"]
 
 
 def train(dataset_path: str | Path, algorithm: str, output: str | Path, config: dict | None = None, seed: int = 0,

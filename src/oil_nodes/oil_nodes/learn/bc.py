@@ -24,12 +24,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from oil_nodes.learn.base import AlgorithmBase, nll
 from oil_nodes.learn.config import check, check_average, check_choice
-from oil_nodes.learn.data import top_fraction
+from oil_nodes.learn.data import failed_episodes, top_fraction
 from oil_nodes.learn.policy import TanhGaussianPolicy
 from oil_nodes.learn.stacked import Adam, Stack
 from oil_nodes.learn.vision import VisionConfig
@@ -51,6 +52,9 @@ class Config(VisionConfig):
     # The decay of a moving (Polyak) average of the policy's weights, which the checkpoint then
     # holds, e.g. 0.9999; None: the last step's weights. Training is the same either way.
     policy_average: float | None = None
+    # Leave out the chosen episodes that failed: ended terminated with less return than the median
+    # of those that ran their time (learn.data.failed_episodes; on a locomotion task, falls).
+    exclude_failed: bool = False
     log_every: int = 500  # steps between progress callbacks
     deterministic: bool = True  # torch.use_deterministic_algorithms
 
@@ -93,6 +97,8 @@ class BC(AlgorithmBase):
                 raise ValueError("bc (variant expert): the dataset has no episode labelled expert")
         else:
             ids = top_fraction(d.returns, d.episode_ids(), c.top_percent)
+        if c.exclude_failed:
+            ids = np.setdiff1d(ids, failed_episodes(d.returns, d.terminated, ids))
         self.episodes = [int(i) for i in ids]
         self.index = d.index(ids)
         self.policies = self._stack(lambda: TanhGaussianPolicy(d.obs_dim, d.act_dim, c.hidden, c.fixed_std,

@@ -96,6 +96,7 @@ class TransitionData:
         self.lengths = np.array([e.length for e in eps], dtype=np.int64)
         self.returns = np.array([e.episode_return for e in eps], dtype=np.float64)
         self.labels = [e.label for e in eps]
+        self.terminated = np.array([e.outcome == "terminated" for e in eps], dtype=bool)
         self.num_episodes = len(eps)
         if np.any(self.starts + self.lengths > len(obs)) or np.any(self.starts < 0):
             raise ValueError("dataset: the episode table runs outside the arrays")
@@ -166,3 +167,14 @@ def top_fraction(returns: np.ndarray, ids: np.ndarray, percent: float) -> np.nda
     n = max(1, int(math.ceil(len(ids) * float(percent) / 100.0 - 1e-9)))
     order = np.argsort(-returns[ids], kind="stable")
     return np.sort(ids[order[:n]])
+
+
+def failed_episodes(returns: np.ndarray, terminated: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Of episodes ``ids``, those that ended terminated with less return than the median of
+    those of ``ids`` that ran their time (on a locomotion task, falls; an episode ended early
+    by a task done scores higher and stays). None where no episode of ``ids`` ran its time."""
+    ids = np.asarray(ids, dtype=np.int64)
+    ran = ids[~terminated[ids]]
+    if ran.size == 0:
+        return ids[:0]
+    return ids[terminated[ids] & (returns[ids] < np.median(returns[ran]))]

@@ -56,12 +56,14 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from oil_nodes.learn.base import AlgorithmBase
 from oil_nodes.learn.config import check, check_average, check_choice
+from oil_nodes.learn.data import failed_episodes
 from oil_nodes.learn.policy import TanhGaussianPolicy
 from oil_nodes.learn.stacked import Adam, Stack
 from oil_nodes.learn.vision import ConvEncoder, VisionConfig
@@ -145,6 +147,7 @@ class Config(VisionConfig):
     hidden: tuple[int, ...] = (256, 256)
     fixed_std: float | None = None
     policy_average: float | None = None  # as bc's (d keeps learning against the last step's policy)
+    exclude_failed: bool = False  # as bc's: D_e's and D_o's failed episodes (each against its own median) left out
     log_every: int = 500
     deterministic: bool = True
 
@@ -274,8 +277,13 @@ class DWBC(AlgorithmBase):
                  seed: int = 0, seeds: Sequence[int] | None = None):
         super().__init__(dataset, config, device, seed, seeds)
         c, d = self.config, self.data
-        self.expert_episodes = [int(i) for i in d.episode_ids("expert")]
-        self.unlabelled_episodes = [int(i) for i in d.episode_ids() if d.labels[i] != "expert"]
+        labelled = d.episode_ids("expert")
+        unlabelled = np.array([i for i in d.episode_ids() if d.labels[i] != "expert"], dtype=np.int64)
+        if c.exclude_failed:
+            labelled, unlabelled = (np.setdiff1d(ids, failed_episodes(d.returns, d.terminated, ids))
+                                    for ids in (labelled, unlabelled))
+        self.expert_episodes = [int(i) for i in labelled]
+        self.unlabelled_episodes = [int(i) for i in unlabelled]
         if not self.expert_episodes:
             raise ValueError("dwbc: the dataset has no episode labelled expert (D_e is empty)")
         if not self.unlabelled_episodes:

@@ -167,7 +167,7 @@ class Trainer(Node):
             seeds = job["seeds"] or [job["seed"]]
             log.info(f"training {job['algorithm']} on {job['dataset_path']} "
                      f"(seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}, {job['device']})")
-            self.warn_about_labels(job["algorithm"], job["dataset_path"])
+            self.warn_about_labels(job["algorithm"], job["dataset_path"], job["config"])
             result = self.train(job, lambda p: self.on_progress(p, run_id, job["algorithm"], bar))
             bar.close()
             if result["finished"]:
@@ -189,8 +189,8 @@ class Trainer(Node):
             self.progress_pub.wait_for_all_acked(Duration(seconds=2))
             self.finished = True
 
-    def warn_about_labels(self, algorithm: str, dataset_path: str) -> None:
-        for warning in label_warnings(algorithm, dataset_path):
+    def warn_about_labels(self, algorithm: str, dataset_path: str, config: dict) -> None:
+        for warning in label_warnings(algorithm, dataset_path, config):
             self.get_logger().warning(warning)
 
     def train(self, job: dict, progress) -> dict:
@@ -221,10 +221,11 @@ class Trainer(Node):
 
         def job():
             try:
-                self.warn_about_labels(goal.algorithm or "coil", goal.dataset_path)
+                config = load_config(goal.config_yaml, "")
+                self.warn_about_labels(goal.algorithm or "coil", goal.dataset_path, config)
                 outcome["result"] = train(
-                    goal.dataset_path, goal.algorithm or "coil", goal.output_path or "policy.safetensors",
-                    load_config(goal.config_yaml, ""), resume=goal.resume_from or None, seeds=list(goal.seeds) or None,
+                    goal.dataset_path, goal.algorithm or "coil", goal.output_path or "policy.safetensors", config,
+                    resume=goal.resume_from or None, seeds=list(goal.seeds) or None,
                     holdout=list(goal.holdout_episodes),
                     progress=lambda p: self.on_progress(p, Path(goal.output_path or "policy").stem, goal.algorithm),
                     should_stop=lambda: stop.is_set() or self.stop.is_set())
