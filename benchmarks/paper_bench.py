@@ -212,7 +212,8 @@ def run_part(part: dict) -> dict:
         checkpoint = Checkpoint.load(path)
         s = evaluate(task, checkpoint.act, seeds)
         per_seed.append({"seed": seed, "return": round(s.mean, 2), "normalized": round(s.normalized_score, 2),
-                         "returns": [round(r, 2) for r in s.returns], "curve": curves[len(per_seed)][::10]})
+                         "returns": [round(r, 2) for r in s.returns], "lengths": list(s.lengths),
+                         "outcomes": [e.outcome for e in s.episodes], "curve": curves[len(per_seed)][::10]})
         if dataset is not None:  # where its weight went: is D_o misjudged? (dwbc_weights.py)
             per_seed[-1]["weights_by_source"] = weights_by_source(dataset, checkpoint)
         if part["algo"] == "coil":
