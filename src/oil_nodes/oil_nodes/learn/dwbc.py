@@ -119,7 +119,19 @@ d, free of the clip, runs to 1.0, so its weight alpha - eta / (d (1 - d)) falls 
 expert_medium_7 the floor of 9 scored 2597 +- 651 (80.4; weakest seed 49 % of the
 best) against the defaults' 2666 +- 586 (82.5) and BC-expert's 2785 +- 778 (86.2),
 d as right as under the defaults (0.90 on D_e, 0.10 on the medium episodes). The
-other fixes there, and all four on walker2d expert_random_4, are not run yet."""
+other fixes there, and all four on walker2d expert_random_4, are not run yet.
+
+Nor is the spread the last step's wander: a moving average of the policy's weights
+(policy_average 0.9999, which the checkpoint then holds) scored 2140 +- 649 on hopper
+expert_random_4 (weakest seed 46 % of the best). It is the demonstrator's. The weak seeds
+fall: their episodes under 2000 end terminated after 340 to 740 steps. The expert
+snapshot fell too, in 4 of the 10 episodes of the corpus's expert pool (after 349, 364,
+519 and 790 steps): one of the 4 labelled there, 3 of the 7 on expert_medium_7. BC on the
+3 labelled episodes that ran their time scored 3173 +- 22 over 5 seeds, every episode
+standing (measured by a script over learn.bc; its paper_bench command, bc_expert with
+--variant exclude_failed --config '{"exclude_failed": true}', is not run yet).
+exclude_failed (learn.data.failed_episodes) leaves such episodes out of D_e and D_o;
+the trainer warns of them."""
 
 
 @dataclass
