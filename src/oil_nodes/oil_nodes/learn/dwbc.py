@@ -135,8 +135,8 @@ exclude_failed (learn.data.failed_episodes) leaves such episodes out of D_e and 
 the trainer warns of them. DWBC with it on hopper expert_random_4 (3 seeds so far):
 2739 +- 601 (3146, 3181, 1889; the third still falls in 7 of 10 episodes), so it is not
 a stable DWBC yet either. On hopper expert_medium_7 the cap of 1 on the unlabelled
-weight scored 2895 +- 229 (89.6; weakest seed 80 % of the best) against the defaults'
-82.5 and BC-expert's 86.2: the target met there, missed on expert_random_4 (35 %)."""
+weight scored 2895 +- 229 (89.6; weakest seed 79.9 % of the best) against the defaults'
+82.5 and BC-expert's 86.2: a hair short of the target there, far on expert_random_4 (35 %)."""
 
 
 @dataclass
