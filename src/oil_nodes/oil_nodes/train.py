@@ -40,7 +40,7 @@ import torch
 from oil_nodes import learn
 from oil_nodes.checkpoint import Checkpoint, CheckpointError, save_checkpoint
 from oil_nodes.dataset import Dataset, DatasetError
-from oil_nodes.learn.data import failed_episodes
+from oil_nodes.learn.data import completed_median, failed_episodes
 
 # name -> (algorithm of oil_nodes.learn, the config defaults the name implies)
 ALGORITHMS = {
@@ -143,11 +143,12 @@ def label_warnings(algorithm: str, dataset_path: str | Path, config: dict | None
         return []
     episodes = dataset.episodes
     experts = np.array([i for i, e in enumerate(episodes) if e.label == "expert"], dtype=np.int64)
-    fell = [episodes[i] for i in failed_episodes(np.array([e.episode_return for e in episodes]),
-                                                 np.array([e.outcome == "terminated" for e in episodes]), experts)]
+    returns = np.array([e.episode_return for e in episodes])
+    terminated = np.array([e.outcome == "terminated" for e in episodes])
+    fell = [episodes[i] for i in failed_episodes(returns, terminated, experts)]
     if not fell:
         return []
-    median = float(np.median([episodes[i].episode_return for i in experts if episodes[i].outcome != "terminated"]))
+    median = completed_median(returns, terminated, experts)
     listed = ", ".join(f"{e.index} (return {e.episode_return:.1f} after {e.length} steps)" for e in fell)
     return [f"dataset {dataset.path}: {len(fell)} of {len(experts)} episodes labelled expert ended terminated with "
             f"less return than the median {median:.1f} of those that ran their time: episode(s) {listed}. "

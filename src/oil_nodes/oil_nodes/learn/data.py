@@ -169,12 +169,19 @@ def top_fraction(returns: np.ndarray, ids: np.ndarray, percent: float) -> np.nda
     return np.sort(ids[order[:n]])
 
 
+def completed_median(returns: np.ndarray, terminated: np.ndarray, ids: np.ndarray) -> float | None:
+    """The median return of the episodes of ``ids`` that ran their time (None: none did)."""
+    ids = np.asarray(ids, dtype=np.int64)
+    ran = ids[~terminated[ids]]
+    return float(np.median(returns[ran])) if ran.size else None
+
+
 def failed_episodes(returns: np.ndarray, terminated: np.ndarray, ids: np.ndarray) -> np.ndarray:
     """Of episodes ``ids``, those that ended terminated with less return than the median of
     those of ``ids`` that ran their time (on a locomotion task, falls; an episode ended early
     by a task done scores higher and stays). None where no episode of ``ids`` ran its time."""
     ids = np.asarray(ids, dtype=np.int64)
-    ran = ids[~terminated[ids]]
-    if ran.size == 0:
+    median = completed_median(returns, terminated, ids)
+    if median is None:
         return ids[:0]
-    return ids[terminated[ids] & (returns[ids] < np.median(returns[ran]))]
+    return ids[terminated[ids] & (returns[ids] < median)]
