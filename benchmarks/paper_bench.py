@@ -73,27 +73,13 @@ D4RL_MANNER = ("random", "medium", "medium_replay", "medium_expert")
 TABLE_ROWS = {**{(t, c): PLAN[c] for t in TASKS for c in ("final",) + DWBC_SETTING},
               **{(t, c): ("bc", "bc_topk", "coil") for t in ("hopper", "walker2d", "halfcheetah") for c in D4RL_MANNER}}
 # Why a row of TABLE_ROWS is not there, where it is not simply waiting for CPU time.
-# {progress}: where the task's recording learner stands (its committed resume state).
 NOT_RUN_WHY = {
-    ("halfcheetah", "final"): "the recorded history is short of its target (mean within 25 % of the poster's 7122) "
-                              "{progress}; `python benchmarks/learners.py halfcheetah_history` goes on",
     ("ant", "final"): "the ant's recording learner (`benchmarks/learners.py ant_history`) has not been run",
 }
 
 PART_MINUTES = (20, 90)  # one part's 5 seeds on one core of the 2-core machine these ran on (train_s in paper.json)
 WAITING = "waiting for CPU time"
 FEWER_SEEDS = "run on fewer than the 5 seeds called for, the rest waiting for CPU time"
-
-
-def history_progress(task: str) -> str:
-    """'at N of its M env steps', from the recording learner's committed state."""
-    learner = REPO / "learners" / f"{task}_history"
-    try:
-        steps = json.loads((learner / "resume" / "state.json").read_text())["num_timesteps"]
-        budget = json.loads((learner / "log.json").read_text())["budget_steps"]
-    except (OSError, KeyError, ValueError):
-        return "(no resume state found)"
-    return f"at {steps:,} of its {budget:,} env steps"
 
 
 # The COIL code's specs (N = bc_traj_limit, alpha = 1 - filter_tau, L, lr, pre-training steps):
@@ -314,8 +300,6 @@ def write_table(doc: dict, path: Path) -> None:
                 cells.append("not run" if algo in called_for else "")
                 if algo in called_for:
                     why = NOT_RUN_WHY.get(tuple(name.split("/")), WAITING)
-                    if "{progress}" in why:  # the learner's state is read only where a reason names it
-                        why = why.format(progress=history_progress(name.partition("/")[0]))
                     missing.setdefault(why, []).append(f"{name} {algo}")
         paper = PAPER.get(name)
         ref = (f"{paper['source']}: BC {paper['bc'][0]:.0f}, COIL {paper['coil'][0]:.0f}, "

@@ -176,8 +176,7 @@ def test_paper_bench_quick_resumes(tmp_path, monkeypatch):
     assert "| hopper/final |" in table and ", 1 seed)" in table  # fewer than 5 seeds: said in the cell
     # Every row the tables call for is there, run or not, and the ones not run say why.
     assert "| walker2d/final | not built | not built | not run |" in table
-    assert "halfcheetah_history` goes on (4 parts): halfcheetah/final bc, halfcheetah/final bc_topk" in table
-    assert " env steps; `python benchmarks/learners.py halfcheetah_history`" in table  # its committed state
+    assert "`benchmarks/learners.py ant_history`) has not been run (4 parts): ant/final bc, ant/final bc_topk" in table
     # The quick run's single seed is short of the 5 called for; the waiting parts' cost is said.
     assert "- run on fewer than the 5 seeds called for" in table and "hopper/final bc" in table
     assert "- waiting for CPU time (" in table and " core-hours): " in table
