@@ -33,24 +33,35 @@ import torch
 from common import RESULTS, update_results
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
-from oil_nodes.learn.dwbc import Config, Discriminator, policy_weights, unlabelled_d
+from oil_nodes.learn.dwbc import Config, Discriminator, policy_weights, training_episodes, unlabelled_d
 
 LABELLED = "labelled expert (D_e)"
+LEFT_OUT = ", left out (failed)"
 
 
-def groups_of(dataset: Dataset) -> dict[str, np.ndarray]:
-    """Transition rows per group: the labelled episodes, then the unlabelled ones by source."""
+def groups_of(dataset: Dataset, exclude_failed: bool = False) -> dict[str, np.ndarray]:
+    """Transition rows per group: the labelled episodes, then the unlabelled ones by source. Under
+    ``exclude_failed`` the episodes DWBC left out (``learn.dwbc.training_episodes``) form groups of
+    their own, marked ``LEFT_OUT``."""
+    episodes = dataset.episodes
+    left_out: set[int] = set()
+    if exclude_failed:
+        ids = np.arange(len(episodes))
+        returns = np.array([e.episode_return for e in episodes], dtype=np.float64)
+        terminated = np.array([e.outcome == "terminated" for e in episodes], dtype=bool)
+        kept = training_episodes(ids, [e.label for e in episodes], returns, terminated, exclude_failed=True)
+        left_out = set(ids.tolist()) - set(np.concatenate(kept).tolist())
     rows: dict[str, list[np.ndarray]] = {}
-    for e in dataset.episodes:
+    for i, e in enumerate(episodes):
         key = LABELLED if e.label == "expert" else f"unlabelled {e.source or '(no source)'}"
-        rows.setdefault(key, []).append(np.arange(e.start, e.stop))
-    return {k: np.concatenate(v) for k, v in sorted(rows.items(), key=lambda kv: kv[0] != LABELLED)}
+        rows.setdefault(key + (LEFT_OUT if i in left_out else ""), []).append(np.arange(e.start, e.stop))
+    return {k: np.concatenate(v) for k, v in sorted(rows.items(), key=lambda kv: (LEFT_OUT in kv[0], kv[0] != LABELLED))}
 
 
 @torch.no_grad()
 def weights_by_source(dataset: Dataset, checkpoint: Checkpoint) -> dict[str, dict]:
     """Per group: transitions, mean d, the share of d >= 0.5, mean weight, the group's share
-    of all unlabelled weight (D_o rows only), and the policy's fit there."""
+    of all unlabelled weight (the D_o rows trained on only), and the policy's fit there."""
     c = Config.from_dict(checkpoint.meta["config"])
     discriminator = Discriminator(**checkpoint.meta["discriminator_config"])
     discriminator.load_state_dict(checkpoint.discriminator_tensors())
@@ -64,18 +75,19 @@ def weights_by_source(dataset: Dataset, checkpoint: Checkpoint) -> dict[str, dic
     w_e, w_o = policy_weights(d_e, d_o, c)
     squared_error = ((policy.act(obs) - act) ** 2).mean(-1)
     log_pi = log_pi.sum(-1)
-    groups = groups_of(dataset)
-    unlabelled_total = float(sum(w_o[rows].sum() for key, rows in groups.items() if key != LABELLED))
+    groups = groups_of(dataset, c.exclude_failed)
+    trained_on_o = [key for key in groups if not key.startswith(LABELLED) and LEFT_OUT not in key]
+    unlabelled_total = float(sum(w_o[groups[key]].sum() for key in trained_on_o))
     out = {}
     for key, rows in groups.items():
-        d, w = (d_e, w_e) if key == LABELLED else (d_o, w_o)
+        d, w = (d_e, w_e) if key.startswith(LABELLED) else (d_o, w_o)
         d, w = d[rows], w[rows]
         out[key] = {"transitions": int(rows.size), "d_mean": round(float(d.mean()), 4),
                     "d_at_least_half": round(float((d >= 0.5).float().mean()), 4),
                     "weight_mean": round(float(w.mean()), 4),
                     "action_mse": round(float(squared_error[rows].mean()), 5),
                     "log_pi_mean": round(float(log_pi[rows].mean()), 3)}
-        if key != LABELLED:
+        if key in trained_on_o:
             out[key]["unlabelled_weight_share"] = round(float(w.sum()) / max(unlabelled_total, 1e-12), 4)
     return out
 

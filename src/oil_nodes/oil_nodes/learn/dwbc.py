@@ -286,6 +286,17 @@ def policy_loss(log_pi_e: Tensor, log_pi_o: Tensor, w_e: Tensor, w_o: Tensor) ->
     return (-log_pi_e * w_e).mean(-1) + (-log_pi_o * w_o).mean(-1)
 
 
+def training_episodes(ids: np.ndarray, labels: Sequence[str], returns: np.ndarray, terminated: np.ndarray,
+                      exclude_failed: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Of episodes ``ids``, D_e's (labelled expert) and D_o's (the rest); under ``exclude_failed``
+    without the failed ones of each (``learn.data.failed_episodes``, each set against its own median)."""
+    expert = np.array([labels[i] == "expert" for i in ids], dtype=bool)
+    sets = ids[expert], ids[~expert]
+    if exclude_failed:
+        sets = tuple(np.setdiff1d(s, failed_episodes(returns, terminated, s)) for s in sets)
+    return sets
+
+
 class DWBC(AlgorithmBase):
     name = "dwbc"
     Config = Config
@@ -294,11 +305,7 @@ class DWBC(AlgorithmBase):
                  seed: int = 0, seeds: Sequence[int] | None = None):
         super().__init__(dataset, config, device, seed, seeds)
         c, d = self.config, self.data
-        labelled = d.episode_ids("expert")
-        unlabelled = np.array([i for i in d.episode_ids() if d.labels[i] != "expert"], dtype=np.int64)
-        if c.exclude_failed:
-            labelled, unlabelled = (np.setdiff1d(ids, failed_episodes(d.returns, d.terminated, ids))
-                                    for ids in (labelled, unlabelled))
+        labelled, unlabelled = training_episodes(d.episode_ids(), d.labels, d.returns, d.terminated, c.exclude_failed)
         self.expert_episodes = [int(i) for i in labelled]
         self.unlabelled_episodes = [int(i) for i in unlabelled]
         if not self.expert_episodes:
