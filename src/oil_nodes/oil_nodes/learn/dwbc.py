@@ -128,15 +128,17 @@ expert_random_4 (weakest seed 46 % of the best). It is the demonstrator's. The w
 fall: their episodes under 2000 end terminated after 340 to 740 steps. The expert
 snapshot fell too, in 4 of the 10 episodes of the corpus's expert pool (after 349, 364,
 519 and 790 steps): one of the 4 labelled there, 3 of the 7 on expert_medium_7. BC on the
-3 labelled episodes that ran their time scored 3173 +- 22 over 5 seeds, every episode
-standing (measured by a script over learn.bc; its paper_bench command, bc_expert with
---variant exclude_failed --config '{"exclude_failed": true}', is not run yet).
-exclude_failed (learn.data.failed_episodes) leaves such episodes out of D_e and D_o;
-the trainer warns of them. DWBC with it on hopper expert_random_4 (3 seeds so far):
-2739 +- 601 (3146, 3181, 1889; the third still falls in 7 of 10 episodes), so it is not
-a stable DWBC yet either. On hopper expert_medium_7 the cap of 1 on the unlabelled
-weight scored 2895 +- 229 (89.6; weakest seed 79.9 % of the best) against the defaults'
-82.5 and BC-expert's 86.2: a hair short of the target there, far on expert_random_4 (35 %)."""
+3 labelled episodes that ran their time (bc_expert with exclude_failed) scored 3173 +- 22
+over 5 seeds (98.1), every episode standing. exclude_failed (learn.data.failed_episodes)
+leaves such episodes out of D_e and D_o; the trainer warns of them. DWBC with it on hopper
+expert_random_4: 2918 +- 515 (90.3; 3146, 3181, 1889, 3156, 3219), above the defaults and
+BC-expert, but seed 2 still falls in 7 of 10 episodes. There D_o keeps only the 3 unlabelled
+experts that stood (the random episodes all fall), d is 0.75 on D_e and 0.35 on them, and
+seed 2's d, weights and fit (action MSE 0.024 on D_e) match the others': DWBC is weighted
+BC on 6 standing experts there, and one seed of 5 still falls. On hopper expert_medium_7
+the cap of 1 on the unlabelled weight scored 2895 +- 229 (89.6; weakest seed 79.9 % of the
+best) against the defaults' 82.5 and BC-expert's 86.2: a hair short of the target there,
+far on expert_random_4 (35 %)."""
 
 
 @dataclass
