@@ -137,8 +137,9 @@ experts that stood (the random episodes all fall), d is 0.75 on D_e and 0.35 on 
 seed 2's d, weights and fit (action MSE 0.024 on D_e) match the others': DWBC is weighted
 BC on 6 standing experts there, and one seed of 5 still falls. On hopper expert_medium_7
 it scored 3186 +- 19 (98.5; 3168 to 3212, every episode standing) against the defaults'
-82.5 and BC-expert's 86.2; there too every medium episode fell and was left out, so D_o held
-the 2 unlabelled experts that stood. On hopper the option thus does the discriminator's work
+82.5 and BC-expert's 86.2 (BC-expert with the option, on the 4 labelled that stood: 2981 +-
+152, 92.2, 5 of its 50 episodes falling); there too every medium episode fell and was left
+out, so D_o held the 2 unlabelled experts that stood. On hopper the option thus does the discriminator's work
 before it starts: it meets the target on expert_medium_7, not on expert_random_4 (weakest
 seed 59 % of the best). The cap of 1 on the unlabelled weight scored 2895 +- 229 on
 expert_medium_7 (89.6; weakest seed 79.9 % of the best), a hair short of the target there,
