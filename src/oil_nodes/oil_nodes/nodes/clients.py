@@ -83,6 +83,20 @@ def call(executor, client, request, what: str, timeout_s: float = 30.0, resend_s
     return _until_answered(executor, lambda: client.call_async(request), what, timeout_s, resend_s)
 
 
+def action_request(executor, client: ActionClient, send, timeout_s: float = 10.0):
+    """``send()``, an action client's goal, result or cancel request: its future.
+
+    rclpy's ActionClient registers a request's future only after sending it, and without a
+    lock (ros2/rclpy#1123): a thread spinning the node meanwhile may take the answer first, and
+    the call then raises ValueError ("list.remove(x): x not in list", seen here under load) or
+    its future never completes. So a worker (``executor`` None: another thread spins the node)
+    has the call made in that thread, where no answer can be taken while it runs."""
+    if executor is not None:
+        return send()
+    task = client._node.executor.create_task(send)
+    return wait_future(None, task, timeout_s, f"action {client._action_name}: sending a request")
+
+
 def wait_action_server(executor, client: ActionClient, timeout_s: float = 30.0, resend_s: float = 3.0) -> None:
     """Wait until the action server answers this client.
 
@@ -97,7 +111,8 @@ def wait_action_server(executor, client: ActionClient, timeout_s: float = 30.0, 
         raise TimeoutError(f"action {name} did not appear within {timeout_s:g} s")
 
     def probe():
-        return ClientGoalHandle(client, UUID(uuid=list(uuid.uuid4().bytes)), None).get_result_async()
+        handle = ClientGoalHandle(client, UUID(uuid=list(uuid.uuid4().bytes)), None)
+        return action_request(executor, client, handle.get_result_async, timeout_s)
 
     _until_answered(executor, probe, f"action {name}", timeout_s, resend_s)
 
@@ -105,8 +120,9 @@ def wait_action_server(executor, client: ActionClient, timeout_s: float = 30.0, 
 def send_goal(executor, client: ActionClient, goal, feedback_callback=None, timeout_s: float = 30.0):
     """Send ``goal`` once the server answers; the goal handle (raises if refused)."""
     wait_action_server(executor, client, timeout_s)
-    handle = wait_future(executor, client.send_goal_async(goal, feedback_callback=feedback_callback), timeout_s,
-                         f"action {client._action_name}: goal")
+    sent = action_request(executor, client, lambda: client.send_goal_async(goal, feedback_callback=feedback_callback),
+                          timeout_s)
+    handle = wait_future(executor, sent, timeout_s, f"action {client._action_name}: goal")
     if not handle.accepted:
         raise RuntimeError(f"action {client._action_name} refused the goal")
     return handle
@@ -146,7 +162,7 @@ class SimClient:
 
         handle = send_goal(self.executor, self.evaluate_client, goal, on_feedback, timeout_s=server_timeout_s)
         last[0] = time.monotonic()
-        future = handle.get_result_async()
+        future = action_request(self.executor, self.evaluate_client, handle.get_result_async)
         what = f"{self.name}/evaluate"
         if stall_s <= 0:
             return wait_future(self.executor, future, timeout_s, what).result
@@ -156,7 +172,7 @@ class SimClient:
             if now > deadline:
                 raise TimeoutError(f"{what}: no answer within {timeout_s:g} s")
             if now - last[0] > stall_s:  # given up: a server that is alive after all must not go on with it
-                handle.cancel_goal_async()
+                action_request(self.executor, self.evaluate_client, handle.cancel_goal_async)
                 self._until_done(future, 3.0)  # a live server lets go within ms; a retry then finds it free
                 raise TimeoutError(f"{what}: no episode ended for {stall_s:g} s (is sim_bridge still running?)")
             self._until_done(future, 0.05)
