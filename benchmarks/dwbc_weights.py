@@ -33,6 +33,7 @@ import torch
 from common import RESULTS, update_results
 from oil_nodes.checkpoint import Checkpoint
 from oil_nodes.dataset import Dataset
+from oil_nodes.learn.data import returns_and_terminations
 from oil_nodes.learn.dwbc import Config, Discriminator, policy_weights, training_episodes, unlabelled_d
 
 LABELLED = "labelled expert (D_e)"
@@ -47,9 +48,7 @@ def groups_of(dataset: Dataset, exclude_failed: bool = False) -> dict[str, np.nd
     left_out: set[int] = set()
     if exclude_failed:
         ids = np.arange(len(episodes))
-        returns = np.array([e.episode_return for e in episodes], dtype=np.float64)
-        terminated = np.array([e.outcome == "terminated" for e in episodes], dtype=bool)
-        kept = training_episodes(ids, [e.label for e in episodes], returns, terminated, exclude_failed=True)
+        kept = training_episodes(ids, [e.label for e in episodes], *returns_and_terminations(episodes), exclude_failed=True)
         left_out = set(ids.tolist()) - set(np.concatenate(kept).tolist())
     rows: dict[str, list[np.ndarray]] = {}
     for i, e in enumerate(episodes):

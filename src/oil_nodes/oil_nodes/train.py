@@ -40,7 +40,7 @@ import torch
 from oil_nodes import learn
 from oil_nodes.checkpoint import Checkpoint, CheckpointError, save_checkpoint
 from oil_nodes.dataset import Dataset, DatasetError
-from oil_nodes.learn.data import completed_median, failed_episodes
+from oil_nodes.learn.data import completed_median, failed_episodes, returns_and_terminations
 
 # name -> (algorithm of oil_nodes.learn, the config defaults the name implies)
 ALGORITHMS = {
@@ -143,8 +143,7 @@ def label_warnings(algorithm: str, dataset_path: str | Path, config: dict | None
         return []
     episodes = dataset.episodes
     experts = np.array([i for i, e in enumerate(episodes) if e.label == "expert"], dtype=np.int64)
-    returns = np.array([e.episode_return for e in episodes])
-    terminated = np.array([e.outcome == "terminated" for e in episodes])
+    returns, terminated = returns_and_terminations(episodes)
     fell = [episodes[i] for i in failed_episodes(returns, terminated, experts)]
     if not fell:
         return []

@@ -94,9 +94,8 @@ class TransitionData:
         eps = list(dataset.episodes)
         self.starts = np.array([e.start for e in eps], dtype=np.int64)
         self.lengths = np.array([e.length for e in eps], dtype=np.int64)
-        self.returns = np.array([e.episode_return for e in eps], dtype=np.float64)
+        self.returns, self.terminated = returns_and_terminations(eps)
         self.labels = [e.label for e in eps]
-        self.terminated = np.array([e.outcome == "terminated" for e in eps], dtype=bool)
         self.num_episodes = len(eps)
         if np.any(self.starts + self.lengths > len(obs)) or np.any(self.starts < 0):
             raise ValueError("dataset: the episode table runs outside the arrays")
@@ -167,6 +166,12 @@ def top_fraction(returns: np.ndarray, ids: np.ndarray, percent: float) -> np.nda
     n = max(1, int(math.ceil(len(ids) * float(percent) / 100.0 - 1e-9)))
     order = np.argsort(-returns[ids], kind="stable")
     return np.sort(ids[order[:n]])
+
+
+def returns_and_terminations(episodes: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Each episode's return, and whether it ended terminated: what ``failed_episodes`` reads."""
+    return (np.array([e.episode_return for e in episodes], dtype=np.float64),
+            np.array([e.outcome == "terminated" for e in episodes], dtype=bool))
 
 
 def completed_median(returns: np.ndarray, terminated: np.ndarray, ids: np.ndarray) -> float | None:
