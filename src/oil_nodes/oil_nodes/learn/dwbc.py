@@ -143,7 +143,16 @@ out, so D_o held the 2 unlabelled experts that stood. On hopper the option thus 
 before it starts: it meets the target on expert_medium_7, not on expert_random_4 (weakest
 seed 59 % of the best). The cap of 1 on the unlabelled weight scored 2895 +- 229 on
 expert_medium_7 (89.6; weakest seed 79.9 % of the best), a hair short of the target there,
-far on expert_random_4 (35 %)."""
+far on expert_random_4 (35 %).
+
+On walker2d expert_random_4 exclude_failed does harm: 3283 +- 1071 (71.5; 4070, 3523, 1211,
+3473, 4138) against the defaults' 3572 +- 375 (77.8), seed 2 falling in 7 of 10 episodes.
+There every random episode and 3 of the 6 unlabelled experts end terminated and are left
+out, so D_o holds 3 experts (d 0.76-0.80 on D_e, 0.39-0.42 on D_o, both weights about 2),
+where the defaults keep the random episodes in D_o at a small weight; whether those
+steady the defaults there is not tested. No fix run so far meets the target on the three
+corpora, so exclude_failed stays an option, not a default, and no option set has a name of
+its own."""
 
 
 @dataclass
