@@ -99,8 +99,9 @@ seeds are the closed loop's spread, not misjudged data, so no cap on the
 unlabelled weights was adopted. The same defaults beat both baselines on
 hopper expert_medium_4 (91.6 against BC-expert's 40.4) and walker2d
 expert_random_4 / expert_medium_4 (59.6 / 84.7 against 50.3 / 56.3; 3 seeds
-each; on a rebuild of expert_random_4, 5 seeds, 77.8 against 44.2), with d as
-right there (0.10 on the random or medium episodes). On
+each; on a rebuild of expert_random_4, 5 seeds, 77.8 against 44.2) and
+halfcheetah expert_random_4 (38.2 against 19.3, 5 seeds), with d as right there
+(0.10 on the random or medium episodes). On
 hopper expert_medium_7 BC-expert wins (86.2 against 82.5, 5 seeds), though the
 same 7 labelled episodes give it 66.5 on expert_random_7; the weakest seed of
 each scores like the 3 labelled episodes that fall.
