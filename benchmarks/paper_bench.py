@@ -25,8 +25,11 @@ part trained as one batched model. Every finished part is written to
 run, so the benchmark resumes where it was stopped: run it again with the
 same arguments. A part recorded on fewer seeds at the same budget and on the
 same corpus (``--seeds 3`` before, ``--seeds 5`` now) trains only the missing
-seeds and keeps the others, each seed naming the dataset it read. ``paper.md``
-is the table, with the papers' numbers beside.
+seeds and keeps the others, each seed naming the dataset it read. A part of an
+algorithm that reads no labels (BC-all, BC top-10%, COIL, BCND) recorded on another
+corpus of the task with the same data is copied, not trained again
+(``same_data_part``): the DWBC setting's ``_1``, ``_4`` and ``_7`` differ only in
+which episodes are labelled. ``paper.md`` is the table, with the papers' numbers beside.
 
     python benchmarks/paper_bench.py [--tasks hopper ...] [--corpora final ...] [--algos coil ...]
                                      [--seeds 5] [--jobs 1] [--dwbc-steps 100000] [--quick]
@@ -67,6 +70,7 @@ DWBC_SETTING = tuple(f"expert_{o}_{k}" for o in ("random", "medium") for k in (1
 PLAN = {**{c: ("bc", "bc_topk", "coil", "bcnd") for c in COIL_SETTING},
         **{c: ("bc", "bc_expert", "dwbc", "bcnd") for c in DWBC_SETTING}}
 EVAL_SEED0, EVAL_EPISODES = 5000, 10
+LABEL_BLIND = ("bc", "bc_topk", "coil", "bcnd")  # read no episode labels: train alike on any labelling of a dataset
 D4RL_MANNER = ("random", "medium", "medium_replay", "medium_expert")
 # The rows the tables are to hold (paper.md lists every one, run or not): each task's recorded history and
 # the DWBC setting with their PLAN, and the D4RL-manner corpora with COIL and its two BC baselines.
@@ -238,6 +242,27 @@ def topped_up(done: dict | None, seeds: list[int], config: dict, recorded: dict,
     return [{"dataset_sha256": sha, **s} for s in done["per_seed"]]
 
 
+def same_data_part(doc: dict, name: str, algo: str, variant: str | None, config: dict, about: dict,
+                   seeds: list[int], episodes: int) -> dict | None:
+    """A part recorded on another corpus of the task that stands for this one, marked
+    ``same_data_as``: a label-blind algorithm at this budget, seeds and scoring, every seed on a
+    dataset of this one's sha256. That hashes the arrays only (observations, actions, rewards,
+    terminals, timeouts: the same episodes), not the labels, which the meta holds."""
+    if algo not in LABEL_BLIND:
+        return None
+    task = name.partition("/")[0]
+    for other, row in sorted(doc["corpora"].items()):
+        if other == name or other.partition("/")[0] != task:
+            continue
+        r = (row["algorithms"] if variant is None else row.get("variants", {}).get(variant, {})).get(algo)
+        if (r and "same_data_as" not in r and r["config"] == config and r["seeds"] == seeds
+                and r["eval_episodes"] == episodes
+                and all(s.get("dataset_sha256", r["dataset_sha256"]) == about["dataset_sha256"]
+                        for s in [r] + r["per_seed"])):
+            return {**r, "same_data_as": other}
+    return None
+
+
 def split(part: dict, seeds_per_task: int) -> list[dict]:
     """A part as tasks of at most ``seeds_per_task`` seeds each (0: one task); each seed trains as
     it would in the whole batch (oil_nodes.train), so the merged part is the batched one's."""
@@ -295,7 +320,8 @@ def write_table(doc: dict, path: Path) -> None:
                 few = f", {n} seed{'s' if n > 1 else ''}" if n < 5 else ""
                 if few and algo in called_for:
                     missing.setdefault(FEWER_SEEDS, []).append(f"{name} {algo}")
-                cells.append(f"{r['return_mean']:.0f} ± {r['return_std']:.0f} ({r['normalized_mean']:.1f}{few})")
+                twin = f", as {r['same_data_as'].partition('/')[2]}" if "same_data_as" in r else ""
+                cells.append(f"{r['return_mean']:.0f} ± {r['return_std']:.0f} ({r['normalized_mean']:.1f}{few}{twin})")
             else:
                 cells.append("not run" if algo in called_for else "")
                 if algo in called_for:
@@ -363,7 +389,8 @@ def main(argv=None) -> int:
     seeds = list(range(args.seeds or (1 if args.quick else 5)))
     episodes = 2 if args.quick else EVAL_EPISODES
     doc = json.loads(args.out.read_text()) if args.out.is_file() else {"benchmark": "paper", "corpora": {}}
-    parts, skipped = [], 0
+    parts, skipped, copied = [], 0, 0
+    meta = {"quick": args.quick, "eval_seeds": [EVAL_SEED0, EVAL_SEED0 + episodes - 1], "paper": PAPER}
     for task_name in args.tasks:
         task = make_task(task_name)
         for corpus in args.corpora:
@@ -390,6 +417,15 @@ def main(argv=None) -> int:
                 if args.variant and defaults and not defaults_budget_matches(defaults, base, args.config):
                     ap.error(f"{name} {algo}: the defaults' part ran on {defaults['config']}, this variant's budget is "
                              f"{base}: a variant is compared at the same budget (or name the budget in --config)")
+                twin = None if args.force else same_data_part(doc, name, algo, args.variant, {**base, **args.config},
+                                                               about, seeds, episodes)
+                if twin:
+                    record_part(args.out, name, about["behaviour"], about["dataset_sha256"], algo, twin, meta,
+                                args.variant)
+                    print(f"  {name} {algo}: copied from {twin['same_data_as']}, the same data (labels apart) at "
+                          f"this budget", file=sys.stderr)
+                    copied += 1
+                    continue
                 if earlier:
                     print(f"  {name} {algo}: seeds {done['seeds']} done before at this budget on this corpus; "
                           f"training seeds {seeds[len(earlier):]} beside them", file=sys.stderr)
@@ -399,7 +435,8 @@ def main(argv=None) -> int:
                               "config": {**base, **args.config},
                               "options": args.config, "device": args.device, "progress_every_s": args.progress_every,
                               "dataset": str(path), "out": f"{task_name}_{corpus}_{algo}_{{seed}}.safetensors"})
-    print(f"paper_bench: {len(parts)} part(s) to run, {skipped} done before", file=sys.stderr, flush=True)
+    print(f"paper_bench: {len(parts)} part(s) to run, {skipped} done before, {copied} copied", file=sys.stderr,
+          flush=True)
     # The trained checkpoints stay there (a few MB a part), for dwbc_weights.py and the like.
     work = Path(tempfile.mkdtemp(prefix="oil_paper_bench_")) if parts else None
     for p in parts:
@@ -426,13 +463,11 @@ def main(argv=None) -> int:
                         sum(c["train_s"] for c in done) + p["earlier_train_s"])
             i += 1
             # every finished part at once: a stopped run loses at most the parts running
-            record_part(args.out, p["key"], p["behaviour"], p["dataset_sha256"], p["algo"], r,
-                        {"quick": args.quick, "eval_seeds": [EVAL_SEED0, EVAL_SEED0 + episodes - 1], "paper": PAPER},
-                        args.variant)
+            record_part(args.out, p["key"], p["behaviour"], p["dataset_sha256"], p["algo"], r, meta, args.variant)
             print(f"  [{i}/{len(parts)}] {p['key']:<28} {p['algo']:<9} return {r['return_mean']:.1f} ± "
                   f"{r['return_std']:.1f} (normalized {r['normalized_mean']:.1f}), {r['train_s']:.0f} s",
                   file=sys.stderr, flush=True)
-    print(json.dumps({"benchmark": "paper", "parts_run": len(parts), "parts_skipped": skipped,
+    print(json.dumps({"benchmark": "paper", "parts_run": len(parts), "parts_skipped": skipped, "parts_copied": copied,
                       "wall_s": round(time.monotonic() - t0, 1), "out": str(args.out),
                       **({"checkpoints": str(work)} if parts else {})}))
     return 0

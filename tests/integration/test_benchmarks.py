@@ -224,6 +224,24 @@ def test_paper_bench_quick_resumes(tmp_path, monkeypatch):
                            "--variant", "d_every_5", "--config", '{"d_update_every": 5}'],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "the defaults' part ran on {'steps': 100}" in proc.stderr, proc.stderr
+    # expert_random_1 holds expert_random_4's episodes, one labelled: the label-blind parts are copied, not trained.
+    relabelled = [PlannedEpisode(e.seed, e.level, "expert" if i < 1 else "unlabelled")
+                  for i, e in enumerate(plans["expert_random_4"])]
+    write_bag("hopper", relabelled, corpora, "hopper_expert_random_1", REPO / "learners")
+    ingest([corpora / "hopper_expert_random_1_mcap"], config_path("hopper"), corpora / "hopper_expert_random_1.oilds")
+    proc = subprocess.run(command[:6] + ["expert_random_1", "--corpora-dir", corpora, "--out", out,
+                                         "--algos", "bc", "bc_expert", "bcnd"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    line = json.loads(proc.stdout.strip().splitlines()[-1])
+    shutil.rmtree(line["checkpoints"])
+    assert (line["parts_run"], line["parts_copied"]) == (1, 2), proc.stderr
+    doc = json.loads(out.read_text())
+    er, er1 = doc["corpora"]["hopper/expert_random_4"], doc["corpora"]["hopper/expert_random_1"]
+    assert er1["behaviour"]["expert_episodes"] == 1 and er1["dataset_sha256"] == er["dataset_sha256"]
+    for algo in ("bc", "bcnd"):
+        assert er1["algorithms"][algo] == {**er["algorithms"][algo], "same_data_as": "hopper/expert_random_4"}
+    assert "same_data_as" not in er1["algorithms"]["bc_expert"]  # it reads the labels: trained on this corpus
+    assert ", as expert_random_4) |" in (tmp_path / "paper.md").read_text()
 
 
 def test_camera_pipeline_quick(tmp_path):
