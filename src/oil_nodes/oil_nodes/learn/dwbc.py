@@ -120,8 +120,12 @@ d, free of the clip, runs to 1.0, so its weight alpha - eta / (d (1 - d)) falls 
 -2.7e6). The clip on D_e is what keeps the released weights sane. On hopper
 expert_medium_7 the floor of 9 scored 2597 +- 651 (80.4; weakest seed 49 % of the
 best) against the defaults' 2666 +- 586 (82.5) and BC-expert's 2785 +- 778 (86.2),
-d as right as under the defaults (0.90 on D_e, 0.10 on the medium episodes). The
-other fixes there, and all four on walker2d expert_random_4, are not run yet.
+d as right as under the defaults (0.90 on D_e, 0.10 on the medium episodes). There the
+code's schedule (d_update_every 100) meets the target: 2974 +- 187 (92.0; 2755 to 3193,
+weakest seed 86 % of the best), above the defaults and BC-expert. Its d is less sharp (0.86
+on D_e, 0.15 on the medium episodes), so 33 to 54 % of D_o's weight falls on the medium
+episodes; on expert_random_4 the same schedule's weakest seed is 29 % of the best.
+d_clip_on unlabelled wrecks it there too (4 +- 1, D_e's weight -4.8e5).
 
 Nor is the spread the last step's wander: a moving average of the policy's weights
 (policy_average 0.9999, which the checkpoint then holds) scored 2140 +- 649 on hopper
@@ -150,9 +154,15 @@ On walker2d expert_random_4 exclude_failed does harm: 3283 +- 1071 (71.5; 4070, 
 3473, 4138) against the defaults' 3572 +- 375 (77.8), seed 2 falling in 7 of 10 episodes.
 There every random episode and 3 of the 6 unlabelled experts end terminated and are left
 out, so D_o holds 3 experts (d 0.76-0.80 on D_e, 0.39-0.42 on D_o, both weights about 2),
-where the defaults keep the random episodes in D_o at a small weight; whether those
-steady the defaults there is not tested. No fix run so far meets the target on the three
-corpora, so exclude_failed stays an option, not a default, and no option set has a name of
+where the defaults keep the random episodes in D_o at a small weight. The cap and the
+floor do harm there too: 1992 +- 1399 (43.4; 107 to 3583) and 2186 +- 1329 (47.6; 792 to
+4402). The defaults weigh the unlabelled experts' transitions 7.95 (d 0.81) against the
+labelled ones' 0.95; the cap (0.71-0.75) and the floor (9 on D_e, 5.3-5.8 on D_o's
+experts) both shift the weight to the 4 labelled episodes, which the policy then fits
+closer (action MSE 0.017-0.018 against 0.023-0.025) and the unlabelled ones worse
+(0.060-0.067 against 0.043-0.046), and more seeds fall. What steadies DWBC on walker2d, weight on the unlabelled experts, is what
+unsteadies it on hopper expert_random_4, where 3 of those experts fell. No fix run so far
+meets the target on the three corpora, so exclude_failed stays an option, not a default, and no option set has a name of
 its own."""
 
 
