@@ -160,10 +160,13 @@ floor do harm there too: 1992 +- 1399 (43.4; 107 to 3583) and 2186 +- 1329 (47.6
 labelled ones' 0.95; the cap (0.71-0.75) and the floor (9 on D_e, 5.3-5.8 on D_o's
 experts) both shift the weight to the 4 labelled episodes, which the policy then fits
 closer (action MSE 0.017-0.018 against 0.023-0.025) and the unlabelled ones worse
-(0.060-0.067 against 0.043-0.046), and more seeds fall. What steadies DWBC on walker2d, weight on the unlabelled experts, is what
-unsteadies it on hopper expert_random_4, where 3 of those experts fell. No fix run so far
-meets the target on the three corpora, so exclude_failed stays an option, not a default, and no option set has a name of
-its own."""
+(0.060-0.067 against 0.043-0.046), and more seeds fall. Yet the code's schedule
+(d_update_every 100), which weighs those experts more (8.4-8.5, d 0.87) and fits them
+closer (0.030-0.033), spreads too: 2739 +- 1191 (59.6; 4472, 1119, 2751, 1822, 3529). So
+on walker2d every fix run spreads more than the defaults, whichever way it moves the
+weight, and the defaults' own weakest seed (3101 of 3944, 79 %) is just under the target.
+No fix run so far meets the target on the three corpora, so exclude_failed stays an
+option, not a default, and no option set has a name of its own."""
 
 
 @dataclass
