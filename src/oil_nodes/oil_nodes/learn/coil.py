@@ -112,7 +112,11 @@ climbs to its best episodes in 72-142 stages and empties the pool after 3.6k-7.1
 gradient steps; BC on its top 10 % scores 3716) but 2085 on hopper and 7537 on
 halfcheetah (3 seeds each; the per-stage default 2888 and 8766). The per-stage
 default stays; where the curriculum ends before the policy has learned (few
-stages, a high filter), try filter_update "epoch"."""
+stages, a high filter), try filter_update "epoch". On walker2d's recorded
+1M-step history (`final`) no option rescues COIL (5 seeds each): the
+defaults 337, the code's filter 624, score_jacobian False 538, and
+loops_per_trajectory 200 at lr 1e-4 1284 (one seed 4260, three fall within
+120 steps); BC on the top 10 % scores 4095 there."""
 
 
 @dataclass
