@@ -116,7 +116,7 @@ stages, a high filter), try filter_update "epoch". On walker2d's recorded
 1M-step history (`final`) no option rescues COIL (5 seeds each): the
 defaults 337, the code's filter 624, score_jacobian False 538, and
 loops_per_trajectory 200 at lr 1e-4 1284 (one seed 4260, three fall within
-120 steps); BC on the top 10 % scores 4095 there."""
+230 steps); BC on the top 10 % scores 4095 there."""
 
 
 @dataclass
