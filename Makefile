@@ -52,7 +52,8 @@ bags-large: setup
 	@$(RUN) ros2 run oil_nodes collect --out out/bags --scale 10 --force
 
 # The locomotion corpora at the papers' scale, from the committed learner snapshots, into
-# out/corpora/ (deterministic; figures into benchmarks/results/corpora.json).
+# out/corpora/ (deterministic on one machine: another CPU's float rounding can part the
+# rollouts), with their figures in benchmarks/results/corpora.json.
 # TASKS=hopper CORPORA=final picks; JOBS=2 tasks in parallel.
 corpora: setup
 	@$(RUN) time ros2 run oil_nodes corpora --out out/corpora --force --jobs $(or $(JOBS),2) \
